@@ -1,0 +1,130 @@
+"""The one exception hierarchy of the IK service.
+
+Every error raised on purpose by the core (models, solver, differential IK) or by the wire edge is
+an :class:`IKError`. Each carries structured fields naming what was wrong and what is valid; the
+wire layer maps each class to an error code through a single table (``ik_service.wire.codes``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+
+
+def _choices(values: Iterable[str], limit: int = 30) -> str:
+    items = sorted(values)
+    shown = ", ".join(items[:limit])
+    if len(items) > limit:
+        shown += f", ... ({len(items) - limit} more)"
+    return f"[{shown}]"
+
+
+class IKError(Exception):
+    """Base class of every error the service raises on purpose."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(message)
+        self.message = message
+
+
+# --- core: models -------------------------------------------------------------------------------
+
+
+class ModelNotFound(IKError):
+    """A model id that the registry does not hold."""
+
+    def __init__(self, model: str, available: Iterable[str]) -> None:
+        self.model = model
+        self.available = sorted(available)
+        super().__init__(f"unknown model '{model}'; available models: {_choices(self.available)}")
+
+
+class FrameNotFound(IKError):
+    """A frame (tip) name that the model does not have."""
+
+    def __init__(self, frame: str, available: Iterable[str], what: str = "frame") -> None:
+        self.frame = frame
+        self.available = sorted(available)
+        super().__init__(f"unknown {what} '{frame}'; available: {_choices(self.available)}")
+
+
+class JointNotFound(IKError):
+    """A joint name that the model does not have."""
+
+    def __init__(self, joint: str, available: Iterable[str]) -> None:
+        self.joint = joint
+        self.available = sorted(available)
+        super().__init__(f"unknown joint '{joint}'; available joints: {_choices(self.available)}")
+
+
+class InvalidModel(IKError):
+    """A URDF (or model definition) that cannot be turned into a usable model."""
+
+
+class ModelExists(IKError):
+    """Registering a model under an id that is already taken."""
+
+    def __init__(self, model: str) -> None:
+        self.model = model
+        super().__init__(f"a model with id '{model}' is already registered; choose another id")
+
+
+class InvalidTarget(IKError):
+    """A target pose that is not finite, or whose quaternion is zero or not unit length."""
+
+
+class InvalidSeed(IKError):
+    """A seed (or initial) joint configuration of the wrong size, not finite, or out of limits."""
+
+
+class InvalidOptions(IKError):
+    """Solver or session options outside their valid range."""
+
+
+# --- wire edge ----------------------------------------------------------------------------------
+
+
+class MalformedRequest(IKError):
+    """A request that decodes but does not match its schema."""
+
+    def __init__(self, message: str, path: Sequence[str | int] = ()) -> None:
+        self.path = list(path)
+        super().__init__(message)
+
+
+class UnsupportedVersion(IKError):
+    """A request whose ``v`` field names a protocol version the service does not speak."""
+
+    def __init__(self, version: object, supported: Sequence[int] = (1,)) -> None:
+        self.version = version
+        self.supported = list(supported)
+        super().__init__(f"unsupported protocol version {version!r}; supported: {self.supported}")
+
+
+class Busy(IKError):
+    """The request queue is full; try again later or on another instance."""
+
+
+class TooLarge(IKError):
+    """A request over a size or count limit."""
+
+    def __init__(self, what: str, size: int, limit: int) -> None:
+        self.what = what
+        self.size = size
+        self.limit = limit
+        super().__init__(f"{what} is too large: {size} > limit {limit}")
+
+
+class UnknownSession(IKError):
+    """A session id that the service does not hold (never opened, or already closed)."""
+
+    def __init__(self, session: str, available: Iterable[str] = ()) -> None:
+        self.session = session
+        super().__init__(f"unknown session '{session}'; open sessions: {_choices(available)}")
+
+
+class SessionLimit(IKError):
+    """No more sessions can be opened on this service instance."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit = limit
+        super().__init__(f"session limit reached ({limit} open sessions); close one or retry later")
