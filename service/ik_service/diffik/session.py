@@ -1,0 +1,501 @@
+"""The session state machine of streaming differential IK (pure: I/O arrives as callables).
+
+States (DESIGN.md): ``idle`` (no fresh target, holding; measured joints re-synchronise the
+reference) -> ``tracking`` (a fresh target: one :class:`~ik_service.diffik.tick.DiffIK` step per
+tick) -> ``halting`` (stale target, pause or close: a smooth ramp to zero velocity) -> ``halted``
+(holding) -> ``closed``. A fresh target moves ``idle`` or ``halted`` back to ``tracking``.
+
+Threads: :meth:`Session.offer_target`, :meth:`Session.offer_state` and the commands
+(:meth:`Session.pause`, :meth:`Session.resume`, :meth:`Session.update`,
+:meth:`Session.request_close`, :meth:`Session.client_alive`) may be called from any thread (zenoh
+callbacks, query handlers); they only fill latest-value slots or a command queue.
+:meth:`Session.tick` is called by one scheduler thread; it alone changes the reference and the
+state.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+import pinocchio as pin
+
+from ik_service.diffik.params import SessionParams
+from ik_service.diffik.tick import DiffIK, StepInfo
+from ik_service.errors import IKError, InvalidOptions, InvalidSeed, InvalidTarget
+from ik_service.models.robot import RobotModel
+from ik_service.solver.types import make_pose
+
+Publish = Callable[[dict[str, Any]], None]
+
+STATUS_PERIOD_NS = 50_000_000
+"""Status messages are published on every state change and at least every 50 ms (20 Hz)."""
+
+
+class State(enum.Enum):
+    """Session states."""
+
+    IDLE = "idle"
+    TRACKING = "tracking"
+    HALTING = "halting"
+    HALTED = "halted"
+    CLOSED = "closed"
+
+
+@dataclass(frozen=True)
+class Target:
+    """A parsed target in the latest-value slot.
+
+    Attributes:
+        seq: sender's sequence number.
+        pose: desired tip pose.
+        twist: feed-forward twist (6,) or None.
+        arrival_ns: service clock (monotonic) at arrival [ns].
+        position: the position as sent [m] (for traces).
+        orientation: the quaternion as sent, ``[x, y, z, w]`` (for traces).
+
+    """
+
+    seq: int
+    pose: pin.SE3
+    twist: np.ndarray | None
+    arrival_ns: int
+    position: list[float]
+    orientation: list[float]
+
+
+@dataclass(frozen=True)
+class Measured:
+    """Measured joints in the latest-value slot."""
+
+    seq: int
+    values: np.ndarray
+    arrival_ns: int
+
+
+class _Held(NamedTuple):
+    pose: pin.SE3
+    J: np.ndarray
+
+
+class Session:
+    """One streaming differential-IK session."""
+
+    def __init__(
+        self,
+        sid: str,
+        model_id: str,
+        robot: RobotModel,
+        params: SessionParams,
+        initial: np.ndarray | None = None,
+        *,
+        publish_ref: Publish,
+        publish_status: Publish,
+        on_row: Callable[[dict[str, Any]], None] | None = None,
+        on_closed: Callable[[Session], None] | None = None,
+        require_liveliness: bool = False,
+        clock: Callable[[], int] = time.monotonic_ns,
+        wall_clock: Callable[[], int] = time.time_ns,
+    ) -> None:
+        """Create a session (state ``idle``).
+
+        Args:
+            sid: session id.
+            model_id: model id.
+            robot: the model.
+            params: parameters (``tip`` None: the model's default tip).
+            initial: initial joint values; default the mid-limit configuration.
+            publish_ref: called with each reference message (a dict, wire form).
+            publish_status: called with each status message.
+            on_row: optional tracer hook, called with one plain dict per tick.
+            on_closed: called once, after the final status, when the session closes.
+            require_liveliness: close the session if :meth:`client_alive` is not called with True
+                within ``params.liveliness_grace``.
+            clock: monotonic clock [ns] (injected in tests).
+            wall_clock: wall clock [ns] for message stamps.
+
+        Raises:
+            FrameNotFound: unknown tip.
+            InvalidSeed: bad initial joints.
+
+        """
+        tip = robot.check_tip(params.tip)
+        self.params = params if params.tip == tip else _replace(params, tip=tip)
+        values = robot.mid_values() if initial is None else robot.check_values(initial, "initial")
+        self.sid = sid
+        self.model_id = model_id
+        self.robot = robot
+        self.core = DiffIK(robot, self.params, values)
+        self.joint_names = robot.joint_names
+        self.state = State.IDLE
+        self.reason = "opened"
+        self._publish_ref = publish_ref
+        self._publish_status = publish_status
+        self.on_row = on_row
+        self._on_closed = on_closed
+        self._clock = clock
+        self._wall = wall_clock
+        now = clock()
+        self.opened_ns = now
+        self._last_activity_ns = now
+        self._last_status_ns = 0
+        self._require_alive = require_liveliness
+        self._alive_seen = False
+        self._alive_deadline_ns = now + int(params.liveliness_grace * 1e9)
+        self._target: Target | None = None
+        self._measured: Measured | None = None
+        self._last_state_seq = -1
+        self._last_target_seq: int | None = None
+        self._lock = threading.Lock()
+        self._commands: list[tuple[str, Any]] = []
+        self._paused = False
+        self._closing: str | None = None
+        # counters
+        self.ticks = 0
+        self.overruns = 0
+        self.rejected = 0
+        self.targets = 0
+        self.states = 0
+        self.halts = 0
+        self.last_lateness_ns = 0
+        self.max_lateness_ns = 0
+        self.last_error = ""
+        self._pos_err: float | None = None
+        self._rot_err: float | None = None
+        self._set_params_derived(self.params)
+
+    def _set_params_derived(self, params: SessionParams) -> None:
+        self.period_ns = round(1e9 / params.rate_hz)
+        self.dt = self.period_ns / 1e9
+        self._stale_ns = int(params.stale_timeout * 1e9)
+        self._idle_ns = int(params.idle_timeout * 1e9)
+
+    # -- inputs (any thread) ---------------------------------------------------------------------
+
+    def offer_target(self, msg: Mapping[str, Any]) -> bool:
+        """Put a target message (wire form: ``seq``, ``pose``, optional ``twist``) in the slot.
+
+        A bad message is rejected and counted; the session goes on with its previous target.
+
+        Returns:
+            True if accepted.
+
+        """
+        now = self._clock()
+        try:
+            seq = msg["seq"]
+            if isinstance(seq, bool) or not isinstance(seq, int) or seq < 0:
+                raise InvalidTarget(f"seq must be an integer >= 0, got {seq!r}")
+            last = self._last_target_seq
+            if last is not None and seq <= last:
+                raise InvalidTarget(f"seq {seq} is not newer than the last accepted seq {last}")
+            pose = msg["pose"]
+            position, orientation = pose["position"], pose["orientation"]
+            se3 = make_pose(position, orientation, "target pose")
+            twist = None
+            raw = msg.get("twist")
+            if raw is not None:
+                twist = np.asarray(raw, dtype=float).reshape(-1)
+                if twist.shape != (6,) or not np.all(np.isfinite(twist)):
+                    raise InvalidTarget("twist must be 6 finite numbers [vx, vy, vz, wx, wy, wz]")
+        except (KeyError, TypeError, ValueError, IKError) as exc:
+            self.reject(_describe(exc, "target"))
+            return False
+        self._last_target_seq = seq
+        self._target = Target(seq, se3, twist, now, list(position), list(orientation))
+        self.targets += 1
+        return True
+
+    def offer_state(self, msg: Mapping[str, Any]) -> bool:
+        """Put a measured-joints message (``seq``, ``joints: {name, position}``) in the slot.
+
+        Returns:
+            True if accepted.
+
+        """
+        now = self._clock()
+        try:
+            seq = msg["seq"]
+            if isinstance(seq, bool) or not isinstance(seq, int) or seq < 0:
+                raise InvalidSeed(f"seq must be an integer >= 0, got {seq!r}")
+            joints = msg["joints"]
+            values = self.robot.values_from_named(
+                list(joints["name"]), list(joints["position"]), "state joints"
+            )
+        except (KeyError, TypeError, ValueError, IKError) as exc:
+            self.reject(_describe(exc, "state"))
+            return False
+        self._measured = Measured(seq, values, now)
+        self.states += 1
+        return True
+
+    def reject(self, reason: str) -> None:
+        """Count a rejected inbound message (also used by the wire layer for undecodable bytes)."""
+        with self._lock:
+            self.rejected += 1
+            self.last_error = reason
+
+    def pause(self) -> None:
+        """Halt smoothly and hold until :meth:`resume` (targets are still received)."""
+        self._command("pause", None)
+
+    def resume(self) -> None:
+        """End a pause (the session goes ``idle`` and tracks the next fresh target)."""
+        self._command("resume", None)
+
+    def update(self, changes: Mapping[str, Any]) -> SessionParams:
+        """Validate new parameters now and apply them at the next tick.
+
+        Raises:
+            InvalidOptions: an unknown name, a value out of range, or a change of ``tip``.
+
+        Returns:
+            The effective parameters after the update.
+
+        """
+        params = SessionParams.from_dict(dict(changes), base=self.params)
+        if params.tip != self.params.tip:
+            raise InvalidOptions("tip cannot change during a session; open a new session")
+        self._command("update", params)
+        return params
+
+    def request_close(self, reason: str = "closed") -> None:
+        """Halt smoothly (if moving) and close."""
+        self._command("close", reason)
+
+    def client_alive(self, alive: bool) -> None:
+        """Report the opening client's liveliness token appearing (True) or vanishing (False)."""
+        if alive:
+            self._alive_seen = True
+        else:
+            self.request_close("client_lost")
+
+    def abort(self, reason: str) -> None:
+        """Close at once without a halt ramp (after an internal failure; scheduler thread)."""
+        if self.state is not State.CLOSED:
+            self._closing = reason
+            self._close(self._clock())
+
+    def _command(self, name: str, arg: Any) -> None:
+        with self._lock:
+            self._commands.append((name, arg))
+
+    # -- the tick (scheduler thread) -------------------------------------------------------------
+
+    @property
+    def closed(self) -> bool:
+        """True once the session is closed."""
+        return self.state is State.CLOSED
+
+    def tick(self, now_ns: int | None = None, lateness_ns: int = 0) -> None:
+        """Run one tick: apply commands, update the state, step the reference, publish.
+
+        Args:
+            now_ns: service clock [ns] (default: the session's clock).
+            lateness_ns: how late this tick started after its deadline [ns] (from the scheduler).
+
+        """
+        if self.state is State.CLOSED:
+            return
+        now = self._clock() if now_ns is None else now_ns
+        if self._commands:
+            self._apply_commands()
+        self.ticks += 1
+        self.last_lateness_ns = lateness_ns
+        if lateness_ns > self.max_lateness_ns:
+            self.max_lateness_ns = lateness_ns
+        target = self._target
+        age_ns = now - target.arrival_ns if target is not None else None
+        fresh = age_ns is not None and age_ns <= self._stale_ns
+        if target is not None:
+            self._last_activity_ns = max(self._last_activity_ns, target.arrival_ns)
+        state: State = self.state
+        core = self.core
+        dt = self.dt
+        info: StepInfo | _Held | None = None
+
+        if state is State.TRACKING and (self._closing or self._paused or not fresh):
+            reason = self._closing or ("paused" if self._paused else "stale_target")
+            state = self._change(State.HALTING, reason, now)
+            self.halts += 1
+        elif state in (State.IDLE, State.HALTED):
+            if self._closing:
+                self._close(now)
+                return
+            if self._require_alive and not self._alive_seen and now > self._alive_deadline_ns:
+                self._closing = "no_liveliness"
+                self._close(now)
+                return
+            if now - self._last_activity_ns > self._idle_ns:
+                self._closing = "idle_timeout"
+                self._close(now)
+                return
+            if fresh and not self._paused:
+                state = self._change(State.TRACKING, "target", now)
+
+        if state is State.TRACKING:
+            assert target is not None
+            info = core.track(target.pose, target.twist, dt)
+            e = info.e
+        else:
+            if state is State.HALTING:
+                if core.halt(dt):
+                    state = self._change(State.HALTED, "halted", now)
+                    if self._closing:
+                        self._publish(now, target, age_ns, None)
+                        self._close(now)
+                        return
+            else:
+                core.hold()
+                measured = self._measured
+                if (
+                    state is State.IDLE
+                    and measured is not None
+                    and measured.seq != self._last_state_seq
+                ):
+                    self._last_state_seq = measured.seq
+                    core.resync(measured.values)
+            e = None
+            if target is not None:
+                pose, e, J = core.linearize(target.pose)
+                info = _Held(pose, J)
+        if e is not None:
+            self._pos_err = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
+            self._rot_err = math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5])
+        self._publish(now, target, age_ns, info)
+        if now - self._last_status_ns >= STATUS_PERIOD_NS:
+            self._send_status(now)
+
+    def _publish(self, now: int, target: Target | None, age_ns: int | None, info: Any) -> None:
+        core = self.core
+        age_s = age_ns / 1e9 if age_ns is not None else None
+        self._publish_ref(
+            {
+                "session": self.sid,
+                "seq": self.ticks,
+                "stamp_ns": self._wall(),
+                "name": self.joint_names,
+                "position": core.q.tolist(),
+                "velocity": core.dq.tolist(),
+                "pos_err": self._pos_err,
+                "rot_err": self._rot_err,
+                "state": self.state.value,
+                "target_seq": target.seq if target is not None else None,
+                "target_age_s": age_s,
+            }
+        )
+        on_row = self.on_row
+        if on_row is not None:
+            if info is not None:
+                pose, J = info.pose, info.J
+            else:
+                pose, J = core.pose(), None
+            quat = pin.Quaternion(pose.rotation).coeffs()
+            cond = core.condition(J) if J is not None else math.nan
+            on_row(
+                {
+                    "session": self.sid,
+                    "model": self.model_id,
+                    "tick": self.ticks,
+                    "t": (now - self.opened_ns) / 1e9,
+                    "stamp_ns": self._wall(),
+                    "state": self.state.value,
+                    "pos_err": self._pos_err if self._pos_err is not None else math.nan,
+                    "rot_err": self._rot_err if self._rot_err is not None else math.nan,
+                    "q": core.q.tolist(),
+                    "dq": core.dq.tolist(),
+                    "joint_names": self.joint_names,
+                    "lateness_s": self.last_lateness_ns / 1e9,
+                    "target_age_s": age_s,
+                    "cond": cond,
+                    "target": None
+                    if target is None
+                    else {"position": target.position, "orientation": target.orientation},
+                    "achieved": {
+                        "position": pose.translation.tolist(),
+                        "orientation": quat.tolist(),
+                    },
+                    "tip": core.tip,
+                }
+            )
+
+    def _apply_commands(self) -> None:
+        with self._lock:
+            commands, self._commands = self._commands, []
+        for name, arg in commands:
+            if name == "pause":
+                self._paused = True
+            elif name == "resume":
+                if self._paused and self.state is State.HALTED:
+                    self._paused = False
+                    self._change(State.IDLE, "resumed", self._clock())
+                self._paused = False
+            elif name == "update":
+                self.params = arg
+                self.core.set_params(arg)
+                self._set_params_derived(arg)
+            elif name == "close" and not self._closing:
+                self._closing = str(arg)
+
+    def _change(self, state: State, reason: str, now: int) -> State:
+        self.state = state
+        self.reason = reason
+        self._send_status(now)
+        return state
+
+    def _close(self, now: int) -> None:
+        self.core.hold()
+        self.state = State.CLOSED
+        self.reason = self._closing or "closed"
+        self._send_status(now)
+        if self._on_closed is not None:
+            self._on_closed(self)
+
+    def _send_status(self, now: int) -> None:
+        self._last_status_ns = now
+        self._publish_status(self.status_message(now))
+
+    def status_message(self, now: int | None = None) -> dict[str, Any]:
+        """Build the status message (wire form)."""
+        now = self._clock() if now is None else now
+        target = self._target
+        return {
+            "session": self.sid,
+            "model": self.model_id,
+            "state": self.state.value,
+            "reason": self.reason,
+            "paused": self._paused,
+            "stamp_ns": self._wall(),
+            "ticks": self.ticks,
+            "overruns": self.overruns,
+            "rejected": self.rejected,
+            "targets": self.targets,
+            "states": self.states,
+            "halts": self.halts,
+            "target_seq": target.seq if target is not None else None,
+            "target_age_s": (now - target.arrival_ns) / 1e9 if target is not None else None,
+            "pos_err": self._pos_err,
+            "rot_err": self._rot_err,
+            "lateness_s": self.last_lateness_ns / 1e9,
+            "max_lateness_s": self.max_lateness_ns / 1e9,
+            "last_error": self.last_error,
+        }
+
+
+def _replace(params: SessionParams, **changes: Any) -> SessionParams:
+    return dataclasses.replace(params, **changes)
+
+
+def _describe(exc: BaseException, what: str) -> str:
+    if isinstance(exc, IKError):
+        return exc.message
+    if isinstance(exc, KeyError):
+        return f"{what} message lacks field {exc.args[0]!r}"
+    return f"{what} message is malformed: {exc}"

@@ -1,0 +1,264 @@
+"""One differential-IK tick (pure: numpy and Pinocchio, no I/O, no threads).
+
+Per tick (seed, "Numerical IK versus Differential IK"), with the world-aligned split error
+``e = [p_d - p; Log(R_d R^T)]`` at the current reference ``q_ref`` and its matching Jacobian ``J``:
+
+1. ``V_cmd = V_d + K e`` with ``K = diag(1/tau_p I3, 1/tau_o I3)`` (``V_d``: optional feed-forward
+   twist, world-aligned, ``[v; w]``);
+2. ``dq = J^T (J J^T + rho I)^-1 V_cmd`` (DLS, task-space form: a 6x6 solve);
+3. joint velocity limits on that physical command: if some ``|dq_i| > v_i`` the whole vector is
+   scaled by ``1 / max_i(|dq_i| / v_i)`` (the direction is kept);
+4. joint position limits with a margin: per joint ``dq_i`` is clamped so that
+   ``q_i + dt dq_i`` stays in ``[lower_i + margin, upper_i - margin]`` (a joint that starts inside
+   the margin band may stay there but never moves further out); this only shrinks ``|dq_i|``, so
+   the velocity limits still hold;
+5. ``q_ref <- integrate(q_ref, dt dq)``: joint values are one per degree of freedom, every joint
+   is 1-DoF, so this is ``q_ref + dt dq`` (continuous joints are wrapped into ``(-pi, pi]``, which
+   is what ``pinocchio.integrate`` on their ``(cos, sin)`` pair amounts to).
+
+With ``solver="qp"`` steps 2-4 are one velocity-level QP:
+``min_dq |J dq - V_cmd|^2 + rho |dq|^2`` subject to the velocity and position bounds of 3-4 as
+box constraints (``qpsolvers`` with ``daqp``); its solution need not keep the direction of the
+unconstrained step (that is the point: it is the best feasible step).
+
+With the exact Jacobian (``Jlog3`` in the rotation rows, the default) and no active limit, the
+error obeys ``de/dt = -K e`` to first order: it decays at the time constants ``tau``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import numpy as np
+import pinocchio as pin
+
+from ik_service.diffik import _kernels
+from ik_service.diffik.params import SessionParams
+from ik_service.models.robot import RobotModel
+
+DEFAULT_VELOCITY = 1.0
+"""Velocity limit [rad/s] or [m/s] used for a joint whose URDF gives none (0 or not finite)."""
+
+_WORLD = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+
+
+def warmup() -> None:
+    """Load (or compile) the numba kernels now, so that no session's first tick pays for it."""
+    J = np.eye(6, 7)
+    z7 = np.zeros(7)
+    ones = np.ones(7)
+    _kernels.dls_step(J, np.zeros(6), 1e-4, ones, -ones, ones, z7, 1e-3, np.zeros(7))
+    _kernels.integrate(z7.copy(), z7, 1e-3, -ones, ones, np.zeros(7, dtype=np.bool_))
+    _kernels.condition(J)
+
+
+class StepInfo(NamedTuple):
+    """What one tracking step computed (at the reference before the step).
+
+    Attributes:
+        pose: tip pose at the reference before the step.
+        e: world-aligned split error (6,) [m, rad] before the step.
+        J: its matching Jacobian (6, n).
+        scale: velocity-limit scale applied (1.0 when no limit was active).
+        clamped: number of joints whose velocity was clamped by a position limit.
+
+    """
+
+    pose: pin.SE3
+    e: np.ndarray
+    J: np.ndarray
+    scale: float
+    clamped: int
+
+
+class DiffIK:
+    """The differential-IK core of one session: the reference ``q_ref`` and the tick.
+
+    It owns a private ``pinocchio.Data`` (a shallow copy of the robot model), so several sessions
+    and the query handlers may share one :class:`RobotModel`.
+    """
+
+    def __init__(self, robot: RobotModel, params: SessionParams, initial: np.ndarray) -> None:
+        """Create the core.
+
+        Args:
+            robot: the model (its ``pin.Model`` is shared, read-only).
+            params: session parameters (``tip`` resolved or ``None`` for the default tip).
+            initial: initial joint values [rad] or [m]; must be within the hard limits.
+
+        """
+        self.robot = dataclasses.replace(robot)
+        self.tip = robot.check_tip(params.tip)
+        self.frame_id = robot.frame_id(self.tip)
+        self.n = robot.n
+        self.q = np.array(initial, dtype=float)
+        self.dq = np.zeros(self.n)
+        self._wrap = np.array([j.type == "continuous" for j in robot.joints], dtype=np.bool_)
+        self._values_are_q = robot.nq == robot.n
+        self._model = self.robot.model
+        self._data = self.robot.data
+        self._e = np.zeros(6)
+        self._V = np.zeros(6)
+        self._eye6 = np.eye(6)
+        self._qp_failures = 0
+        self.params = params
+        self.set_params(params)
+
+    # -- parameters ------------------------------------------------------------------------------
+
+    def set_params(self, params: SessionParams) -> None:
+        """Apply new parameters (the tip cannot change)."""
+        robot = self.robot
+        margin = params.limit_margin
+        lo = robot.lower + margin
+        hi = robot.upper - margin
+        narrow = lo > hi  # a range narrower than twice the margin: keep its middle
+        mid = np.where(
+            narrow, 0.5 * (np.where(narrow, robot.lower, 0) + np.where(narrow, robot.upper, 0)), 0
+        )
+        self.lo = np.where(narrow, mid, lo)
+        self.hi = np.where(narrow, mid, hi)
+        v = np.where(
+            (robot.velocity > 0) & np.isfinite(robot.velocity), robot.velocity, DEFAULT_VELOCITY
+        )
+        self.vmax = v * params.velocity_scale
+        self.inv_vmax = 1.0 / self.vmax
+        self.decel = self.vmax / params.halt_time
+        self.gain = np.array([1.0 / params.tau_position] * 3 + [1.0 / params.tau_orientation] * 3)
+        self.rho = params.damping
+        self.exact = params.exact_jacobian
+        self.use_qp = params.solver == "qp"
+        self.params = params
+
+    # -- ticks -----------------------------------------------------------------------------------
+
+    def linearize(self, target: pin.SE3) -> tuple[pin.SE3, np.ndarray, np.ndarray]:
+        """Tip pose, world-aligned split error and matching Jacobian at :attr:`q`.
+
+        The same quantities as :func:`ik_service.solver.pose_error.linearize_world` (the unit tests
+        check it), computed on this session's own ``pin.Data`` with fewer temporaries. The returned
+        error array is reused by the next call.
+        """
+        model, data, fid = self._model, self._data, self.frame_id
+        q = self.q if self._values_are_q else self.robot.to_q(self.q)
+        pin.computeJointJacobians(model, data, q)
+        pose = pin.updateFramePlacement(model, data, fid)
+        J = pin.getFrameJacobian(model, data, fid, _WORLD)
+        R = pose.rotation
+        R_err = target.rotation @ R.T
+        e = self._e
+        e[:3] = target.translation - pose.translation
+        e[3:] = pin.log3(R_err)
+        if self.exact:
+            J[3:] = pin.Jlog3(R_err) @ J[3:]
+        return pose, e, J
+
+    def track(self, target: pin.SE3, twist: np.ndarray | None, dt: float) -> StepInfo:
+        """One tracking step toward ``target``: updates :attr:`q` and :attr:`dq`.
+
+        Args:
+            target: desired tip pose (world frame).
+            twist: optional feed-forward twist ``[vx, vy, vz, wx, wy, wz]``, world-aligned
+                [m/s, rad/s].
+            dt: tick period [s].
+
+        Returns:
+            The pose, error and Jacobian *before* the step (the error the step reduces).
+
+        """
+        pose, e, J = self.linearize(target)
+        V = self._V
+        np.multiply(self.gain, e, out=V)
+        if twist is not None:
+            V += twist
+        scale = 1.0
+        if self.use_qp:
+            dq, clamped = self._qp(J, V, dt)
+            self.dq[:] = dq
+        else:
+            scale, clamped = _kernels.dls_step(
+                J, V, self.rho, self.inv_vmax, self.lo, self.hi, self.q, dt, self.dq
+            )
+        _kernels.integrate(self.q, self.dq, dt, self.lo, self.hi, self._wrap)
+        return StepInfo(pose, e, J, scale, clamped)
+
+    def halt(self, dt: float) -> bool:
+        """One step of the smooth halt: a linear ramp of :attr:`dq` to zero, direction kept.
+
+        The ramp's deceleration is bounded per joint by ``v_max_i / halt_time``, so a halt from the
+        velocity limits takes at most ``halt_time``.
+
+        Returns:
+            True when the reference is at rest.
+
+        """
+        dq = self.dq
+        t_stop = float(np.max(np.abs(dq) / self.decel))
+        if t_stop <= dt:
+            dq[:] = 0.0
+            return True
+        dq *= 1.0 - dt / t_stop
+        self._clamp_position(dq, dt)
+        _kernels.integrate(self.q, dq, dt, self.lo, self.hi, self._wrap)
+        return False
+
+    def hold(self) -> None:
+        """Hold the reference (zero velocity)."""
+        self.dq[:] = 0.0
+
+    def resync(self, values: np.ndarray) -> None:
+        """Move the reference to measured joint values (while holding)."""
+        self.q[:] = values
+        self.dq[:] = 0.0
+
+    def error(self, target: pin.SE3) -> tuple[pin.SE3, np.ndarray]:
+        """Tip pose at :attr:`q` and its world-aligned split error to ``target``."""
+        pose, e, _ = self.linearize(target)
+        return pose.copy(), e.copy()
+
+    def pose(self) -> pin.SE3:
+        """Tip pose at :attr:`q`."""
+        return self.robot.fk(self.q, self.tip)
+
+    @staticmethod
+    def condition(J: np.ndarray) -> float:
+        """Condition number of ``J`` (from the eigenvalues of ``J J^T``; inf when singular)."""
+        return float(_kernels.condition(np.ascontiguousarray(J)))
+
+    @property
+    def qp_failures(self) -> int:
+        """Ticks where the QP solver failed and the DLS step was used instead."""
+        return self._qp_failures
+
+    # -- internals -------------------------------------------------------------------------------
+
+    def _clamp_position(self, dq: np.ndarray, dt: float) -> int:
+        """Clamp ``dq`` in place so that ``q + dt dq`` stays within the margin band."""
+        lo_rate = np.minimum((self.lo - self.q) / dt, 0.0)
+        hi_rate = np.maximum((self.hi - self.q) / dt, 0.0)
+        below = dq < lo_rate
+        above = dq > hi_rate
+        if below.any() or above.any():
+            np.clip(dq, lo_rate, hi_rate, out=dq)
+            return int(below.sum() + above.sum())
+        return 0
+
+    def _qp(self, J: np.ndarray, V: np.ndarray, dt: float) -> tuple[np.ndarray, int]:
+        from qpsolvers import solve_qp  # imported lazily: only QP sessions pay for it
+
+        lb = np.maximum(-self.vmax, np.minimum((self.lo - self.q) / dt, 0.0))
+        ub = np.minimum(self.vmax, np.maximum((self.hi - self.q) / dt, 0.0))
+        P = J.T @ J + max(self.rho, 1e-9) * np.eye(self.n)
+        c = -(J.T @ V)
+        dq = solve_qp(P, c, lb=lb, ub=ub, solver="daqp")
+        if dq is None or not np.all(np.isfinite(dq)):
+            self._qp_failures += 1
+            dq = J.T @ np.linalg.solve(J @ J.T + max(self.rho, 1e-9) * self._eye6, V)
+            ratio = float(np.max(np.abs(dq) * self.inv_vmax))
+            if ratio > 1.0:
+                dq /= ratio
+            return dq, self._clamp_position(dq, dt)
+        dq = np.clip(dq, lb, ub)  # the solver's tolerance must not leak past the limits
+        active = int(np.count_nonzero((dq <= lb + 1e-12) | (dq >= ub - 1e-12)))
+        return dq, active

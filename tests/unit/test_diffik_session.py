@@ -1,0 +1,297 @@
+"""The session state machine with injected I/O and a fake clock."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+
+from ik_service.diffik import Session, SessionParams, State
+from ik_service.diffik.tick import warmup
+from ik_service.errors import InvalidOptions
+from ik_service.models import load_preset
+from ik_service.solver.types import pose_to_lists
+
+ROW_KEYS = {
+    "session", "model", "tick", "t", "stamp_ns", "state", "pos_err", "rot_err", "q", "dq",
+    "joint_names", "lateness_s", "target_age_s", "cond", "target", "achieved", "tip",
+}  # fmt: skip
+REF_KEYS = {
+    "session",
+    "seq",
+    "stamp_ns",
+    "name",
+    "position",
+    "velocity",
+    "pos_err",
+    "rot_err",
+    "state",
+}
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.ns = 1_000_000_000
+
+    def __call__(self) -> int:
+        return self.ns
+
+    def advance(self, s: float) -> None:
+        self.ns += round(s * 1e9)
+
+
+class Harness:
+    def __init__(self, robot, require_liveliness=False, on_row=None, **params) -> None:
+        self.clock = Clock()
+        self.refs: list[dict] = []
+        self.statuses: list[dict] = []
+        self.closed: list[Session] = []
+        self.params = SessionParams(**params)
+        q0 = robot.mid_values()
+        q0[3] = -1.6
+        self.q0 = q0
+        self.robot = robot
+        self.s = Session(
+            "s1", "panda", robot, self.params, q0,
+            publish_ref=self.refs.append, publish_status=self.statuses.append,
+            on_row=on_row, on_closed=self.closed.append, clock=self.clock,
+            require_liveliness=require_liveliness,
+        )  # fmt: skip
+        self.seq = 0
+        p, o = pose_to_lists(robot.fk(q0))
+        self.home = (p, o)
+
+    def target(self, dp=(0.0, 0.0, 0.0), **extra) -> bool:
+        p, o = self.home
+        self.seq += 1
+        msg = {
+            "seq": self.seq,
+            "pose": {"position": [a + b for a, b in zip(p, dp, strict=False)], "orientation": o},
+        }
+        msg.update(extra)
+        return self.s.offer_target(msg)
+
+    def tick(self, n=1):
+        for _ in range(n):
+            self.clock.advance(self.s.dt)
+            self.s.tick()
+
+    def states(self):
+        return [st["state"] for st in self.statuses]
+
+
+@pytest.fixture(scope="module")
+def panda():
+    warmup()
+    return load_preset("panda")
+
+
+def test_idle_until_a_target_then_tracking(panda):
+    h = Harness(panda)
+    h.tick(5)
+    assert h.s.state is State.IDLE
+    assert all(r["state"] == "idle" for r in h.refs)
+    assert all(r["velocity"] == [0.0] * 7 for r in h.refs)
+    assert h.target((0.01, 0, 0))
+    h.tick()
+    assert h.s.state is State.TRACKING
+    assert h.statuses[-1]["state"] == "tracking"
+    ref = h.refs[-1]
+    assert REF_KEYS <= set(ref)
+    assert ref["target_seq"] == 1 and ref["target_age_s"] == pytest.approx(h.s.dt)
+    assert ref["seq"] == 6 and ref["name"] == panda.joint_names
+    assert ref["pos_err"] == pytest.approx(0.01, rel=1e-6)
+
+
+def test_stale_target_halts_within_timeout_plus_halt_time(panda):
+    h = Harness(panda, rate_hz=500, stale_timeout=0.1, halt_time=0.2, tau_position=0.02)
+    for _ in range(50):  # stream at 100 Hz toward a far target: moving at the limits
+        h.target((0.2, 0.0, 0.0))
+        h.tick(5)
+    assert h.s.state is State.TRACKING
+    assert np.max(np.abs(h.s.core.dq)) > 0.5
+    last_arrival = h.clock.ns
+    while h.s.state is not State.HALTED:
+        h.tick()
+        assert h.clock.ns - last_arrival < 1e9
+    elapsed = (h.clock.ns - last_arrival) / 1e9
+    assert elapsed <= 0.1 + 0.2 + 2 * h.s.dt
+    assert elapsed >= 0.1
+    assert h.states()[-3:] == ["tracking", "halting", "halted"][-3:] or "halting" in h.states()
+    # velocity ramps down monotonically while halting
+    halting = [np.linalg.norm(r["velocity"]) for r in h.refs if r["state"] == "halting"]
+    assert halting and all(a >= b for a, b in itertools.pairwise(halting))
+    assert h.refs[-1]["velocity"] == [0.0] * 7
+    q_hold = h.refs[-1]["position"]
+    h.tick(20)
+    assert h.refs[-1]["position"] == q_hold and h.s.state is State.HALTED
+    # a fresh target resumes tracking
+    h.target((0.0, 0.0, 0.0))
+    h.tick()
+    assert h.s.state is State.TRACKING
+
+
+def test_bad_targets_counted_and_ignored(panda):
+    h = Harness(panda)
+    h.target((0.01, 0, 0))
+    h.tick()
+    p, o = h.home
+    bad = [
+        {"seq": 100},
+        {"seq": 101, "pose": {"position": [0, 0], "orientation": o}},
+        {"seq": 102, "pose": {"position": [math.nan, 0, 0], "orientation": o}},
+        {"seq": 103, "pose": {"position": p, "orientation": [0, 0, 0, 0]}},
+        {"seq": 104, "pose": {"position": p, "orientation": [0, 0, 0, 2]}},
+        {"seq": 105, "pose": {"position": p, "orientation": o}, "twist": [1, 2]},
+        {"seq": "x", "pose": {"position": p, "orientation": o}},
+        {"seq": 1, "pose": {"position": p, "orientation": o}},  # not newer
+        "not a map",
+    ]
+    for msg in bad:
+        assert not h.s.offer_target(msg)  # type: ignore[arg-type]
+        h.tick()
+    assert h.s.rejected == len(bad)
+    assert h.s.state is State.TRACKING
+    assert h.refs[-1]["target_seq"] == 1
+    assert h.s.status_message()["rejected"] == len(bad)
+    assert h.s.last_error
+
+
+def test_status_on_every_change_and_at_least_10_hz(panda):
+    h = Harness(panda, rate_hz=500)
+    h.tick(500)  # 1 s idle
+    stamps = [st["ticks"] for st in h.statuses]
+    assert len(h.statuses) >= 10
+    gaps = np.diff(stamps) * h.s.dt
+    assert np.all(gaps <= 0.1 + 1e-9)
+    n = len(h.statuses)
+    h.target()
+    h.tick()
+    assert len(h.statuses) == n + 1 and h.statuses[-1]["state"] == "tracking"
+    for key in ("ticks", "overruns", "rejected", "target_age_s", "targets"):
+        assert key in h.statuses[-1]
+
+
+def test_idle_timeout_closes(panda):
+    h = Harness(panda, rate_hz=100, idle_timeout=0.5)
+    h.tick(45)
+    assert h.s.state is State.IDLE
+    h.tick(10)
+    assert h.s.state is State.CLOSED
+    assert h.statuses[-1] == {**h.statuses[-1], "state": "closed", "reason": "idle_timeout"}
+    assert h.closed == [h.s]
+    n = len(h.refs)
+    h.tick(3)
+    assert len(h.refs) == n and h.closed == [h.s]
+
+
+def test_client_lost_halts_then_closes(panda):
+    h = Harness(panda, require_liveliness=True, rate_hz=500, tau_position=0.02, halt_time=0.1)
+    h.s.client_alive(True)
+    for _ in range(20):
+        h.target((0.2, 0, 0))
+        h.tick(2)
+    assert h.s.state is State.TRACKING
+    h.s.client_alive(False)
+    ticks = 0
+    while h.s.state is not State.CLOSED:
+        h.tick()
+        ticks += 1
+        assert ticks < 200
+    assert ticks * h.s.dt <= 0.1 + 3 * h.s.dt
+    assert "halting" in h.states() and h.statuses[-1]["reason"] == "client_lost"
+    assert h.refs[-1]["velocity"] == [0.0] * 7
+
+
+def test_no_liveliness_token_closes_after_grace(panda):
+    h = Harness(panda, require_liveliness=True, rate_hz=100, liveliness_grace=0.3)
+    h.tick(29)
+    assert h.s.state is State.IDLE
+    h.tick(3)
+    assert h.s.state is State.CLOSED and h.statuses[-1]["reason"] == "no_liveliness"
+
+
+def test_measured_joints_resync_only_while_idle(panda):
+    h = Harness(panda)
+    measured = h.q0 + 0.05
+    names = panda.joint_names
+    assert h.s.offer_state({"seq": 1, "joints": {"name": names, "position": measured.tolist()}})
+    h.tick()
+    np.testing.assert_allclose(h.refs[-1]["position"], measured)
+    assert not h.s.offer_state({"seq": 2, "joints": {"name": names[:3], "position": [0, 0, 0]}})
+    assert not h.s.offer_state({"seq": 3, "joints": {"name": ["nope"] * 7, "position": [0] * 7}})
+    assert h.s.rejected == 2
+    h.target()
+    h.tick()
+    assert h.s.state is State.TRACKING
+    q = np.array(h.refs[-1]["position"])
+    h.s.offer_state({"seq": 4, "joints": {"name": names, "position": h.q0.tolist()}})
+    h.tick()
+    assert np.linalg.norm(np.array(h.refs[-1]["position"]) - q) < 0.01  # not snapped to measured
+
+
+def test_pause_resume_and_update(panda):
+    h = Harness(panda, rate_hz=200, halt_time=0.05)
+    h.target((0.05, 0, 0))
+    h.tick()
+    h.s.pause()
+    for _ in range(30):
+        h.target((0.05, 0, 0))
+        h.tick()
+    assert h.s.state is State.HALTED and h.statuses[-1]["paused"] is True
+    h.s.resume()
+    h.target((0.05, 0, 0))
+    h.tick()
+    assert h.s.state is State.TRACKING
+    assert "idle" in h.states()[-3:]
+    eff = h.s.update({"rate_hz": 100, "tau": {"position": 0.2}})
+    assert eff.rate_hz == 100 and eff.tau_position == 0.2
+    h.tick()
+    assert h.s.period_ns == 10_000_000
+    with pytest.raises(InvalidOptions, match="rate_hz"):
+        h.s.update({"rate_hz": 5000})
+    with pytest.raises(InvalidOptions, match="unknown session parameters"):
+        h.s.update({"rate": 100})
+    with pytest.raises(InvalidOptions, match="tip"):
+        h.s.update({"tip": "panda_link8"})
+
+
+def test_explicit_close_from_idle_is_immediate(panda):
+    h = Harness(panda)
+    h.tick()
+    h.s.request_close("closed_by_client")
+    h.tick()
+    assert h.s.state is State.CLOSED and h.statuses[-1]["reason"] == "closed_by_client"
+
+
+def test_rows_have_exactly_the_tracer_keys(panda):
+    rows: list[dict] = []
+    h = Harness(panda, on_row=rows.append)
+    h.tick(2)
+    h.target((0.01, 0, 0))
+    h.tick(3)
+    assert all(set(r) == ROW_KEYS for r in rows)
+    idle, tracking = rows[0], rows[-1]
+    assert idle["target"] is None and idle["target_age_s"] is None and idle["state"] == "idle"
+    assert tracking["state"] == "tracking" and tracking["tip"] == "panda_hand_tcp"
+    assert tracking["target"]["position"][0] == pytest.approx(h.home[0][0] + 0.01)
+    assert len(tracking["q"]) == len(tracking["dq"]) == len(tracking["joint_names"]) == 7
+    assert isinstance(tracking["tick"], int) and isinstance(tracking["stamp_ns"], int)
+    assert 1 < tracking["cond"] < 1e6
+    assert len(tracking["achieved"]["orientation"]) == 4
+    assert tracking["t"] == pytest.approx(5 * h.s.dt)
+    for key in ("pos_err", "rot_err", "lateness_s", "t", "cond", "target_age_s"):
+        assert isinstance(tracking[key], float)
+
+
+def test_bad_initial_or_tip_rejected(panda):
+    from ik_service.errors import FrameNotFound, InvalidSeed
+
+    with pytest.raises(InvalidSeed):
+        Session("x", "panda", panda, SessionParams(), np.zeros(3),
+                publish_ref=print, publish_status=print)  # fmt: skip
+    with pytest.raises(FrameNotFound):
+        Session("x", "panda", panda, SessionParams(tip="nope"),
+                publish_ref=print, publish_status=print)  # fmt: skip
