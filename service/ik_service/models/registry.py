@@ -106,7 +106,9 @@ class Registry:
         self._models[model.id] = model
         return model
 
-    def register_urdf(self, model_id: str, urdf: str, tip: str, lock: Iterable[str] = ()) -> RobotModel:
+    def register_urdf(
+        self, model_id: str, urdf: str, tip: str, lock: Iterable[str] = ()
+    ) -> RobotModel:
         """Build a model from URDF text and add it (see :func:`model_from_urdf`)."""
         if model_id in self._models:
             raise ModelExists(model_id)

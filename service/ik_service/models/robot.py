@@ -130,9 +130,12 @@ class RobotModel:
     upper: np.ndarray = field(init=False, repr=False)
     velocity: np.ndarray = field(init=False, repr=False)
     _chains: dict[str, Chain] = field(init=False, repr=False, default_factory=dict)
+    _frame_ids: dict[str, int] = field(init=False, repr=False, default_factory=dict)
+    _continuous: bool = field(init=False, repr=False, default=False)
 
     def __post_init__(self) -> None:
         self.data = self.model.createData()
+        self._continuous = any(j.type == "continuous" for j in self.joints)
         self.lower = np.array([j.lower for j in self.joints])
         self.upper = np.array([j.upper for j in self.joints])
         self.velocity = np.array([j.velocity for j in self.joints])
@@ -251,10 +254,16 @@ class RobotModel:
         Raises:
             FrameNotFound: if the model has no such frame.
         """
-        for ftype in (pin.FrameType.BODY, pin.FrameType.OP_FRAME, pin.FrameType.FIXED_JOINT):
-            if self.model.existFrame(name, ftype):
-                return int(self.model.getFrameId(name, ftype))
-        raise FrameNotFound(name, self.frames)
+        fid = self._frame_ids.get(name)
+        if fid is not None:
+            return fid
+        if isinstance(name, str):
+            for ftype in (pin.FrameType.BODY, pin.FrameType.OP_FRAME, pin.FrameType.FIXED_JOINT):
+                if self.model.existFrame(name, ftype):
+                    fid = int(self.model.getFrameId(name, ftype))
+                    self._frame_ids[name] = fid
+                    return fid
+        raise FrameNotFound(str(name), self.frames)
 
     def check_tip(self, tip: str | None) -> str:
         """Return ``tip`` (or the default tip) after checking that it is a frame of the model.
@@ -281,6 +290,8 @@ class RobotModel:
 
     def to_q(self, values: np.ndarray) -> np.ndarray:
         """Joint values -> Pinocchio configuration."""
+        if not self._continuous:
+            return np.array(values, dtype=float)
         q = np.empty(self.nq)
         for j in self.joints:
             v = values[j.index]
@@ -293,6 +304,8 @@ class RobotModel:
 
     def to_values(self, q: np.ndarray) -> np.ndarray:
         """Pinocchio configuration -> joint values (continuous joints in ``(-pi, pi]``)."""
+        if not self._continuous:
+            return np.array(q, dtype=float)
         values = np.empty(self.n)
         for j in self.joints:
             if j.type == "continuous":
@@ -370,7 +383,7 @@ class RobotModel:
 
     def fk(self, values: np.ndarray, tip: str | None = None) -> pin.SE3:
         """World pose of a tip frame at the given joint values."""
-        fid = self.frame_id(self.check_tip(tip))
+        fid = self.frame_id(self.default_tip if tip is None else tip)
         q = self.to_q(np.asarray(values, dtype=float))
         pin.forwardKinematics(self.model, self.data, q)
         return pin.updateFramePlacement(self.model, self.data, fid).copy()

@@ -93,7 +93,9 @@ class SolveOptions:
         if not (0 < self.alpha <= 1):
             raise InvalidOptions(f"alpha must be in (0, 1], got {self.alpha!r}")
         if not (isinstance(self.max_iterations, int) and 1 <= self.max_iterations <= 100_000):
-            raise InvalidOptions(f"max_iterations must be in [1, 100000], got {self.max_iterations!r}")
+            raise InvalidOptions(
+                f"max_iterations must be in [1, 100000], got {self.max_iterations!r}"
+            )
         if not (isinstance(self.max_restarts, int) and 0 <= self.max_restarts <= 1_000_000):
             raise InvalidOptions(f"max_restarts must be in [0, 1000000], got {self.max_restarts!r}")
         choices: dict[str, tuple[str, ...]] = {
@@ -104,7 +106,9 @@ class SolveOptions:
         }
         for name, valid in choices.items():
             if getattr(self, name) not in valid:
-                raise InvalidOptions(f"{name} must be one of {list(valid)}, got {getattr(self, name)!r}")
+                raise InvalidOptions(
+                    f"{name} must be one of {list(valid)}, got {getattr(self, name)!r}"
+                )
 
 
 @dataclass(frozen=True)
@@ -181,7 +185,9 @@ def make_pose(position: Any, orientation: Any, what: str = "target") -> pin.SE3:
     if p.shape != (3,):
         raise InvalidTarget(f"{what}: position must have 3 values [x, y, z], got {p.size}")
     if quat.shape != (4,):
-        raise InvalidTarget(f"{what}: orientation must have 4 values [qx, qy, qz, qw], got {quat.size}")
+        raise InvalidTarget(
+            f"{what}: orientation must have 4 values [qx, qy, qz, qw], got {quat.size}"
+        )
     if not (np.all(np.isfinite(p)) and np.all(np.isfinite(quat))):
         raise InvalidTarget(f"{what}: position and orientation must be finite (no NaN or inf)")
     norm = float(np.linalg.norm(quat))

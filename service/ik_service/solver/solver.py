@@ -1,0 +1,362 @@
+"""The IK solver: attempts from the seed, from a pose database, then random, within a budget."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+from scipy.spatial import cKDTree
+
+from ik_service.models.robot import TWO_PI, Chain, RobotModel
+from ik_service.solver import kernel, reference
+from ik_service.solver.types import IterationRecord, SolveOptions, SolveResult, Status
+
+_DEFAULT_OPTIONS = SolveOptions()
+
+
+@dataclass
+class SeedDatabase:
+    """Precomputed FK samples of one tip, searched by target pose.
+
+    Each sample is stored twice (quaternion and its negative) so the Euclidean distance between
+    ``[p, s q]`` features is a pose distance regardless of the quaternion's sign.
+    """
+
+    configs: np.ndarray
+    tree: cKDTree
+    rotation_scale: float
+
+    @classmethod
+    def build(
+        cls, chain: Chain, size: int, rng: np.random.Generator, rotation_scale: float = 0.15
+    ) -> SeedDatabase:
+        """Sample ``size`` configurations within limits and index their tip poses."""
+        lo = np.where(np.isfinite(chain.lower), chain.lower, -math.pi)
+        hi = np.where(np.isfinite(chain.upper), chain.upper, math.pi)
+        X = rng.uniform(lo, hi, size=(size, lo.size))
+        P, Rs = kernel.fk_batch(chain.placement, chain.axis, chain.kind, chain.tip_placement, X)
+        quats = _rotations_to_quats(Rs)
+        feats = np.concatenate(
+            [
+                np.hstack([P, rotation_scale * quats]),
+                np.hstack([P, -rotation_scale * quats]),
+            ]
+        )
+        return cls(X, cKDTree(feats), rotation_scale)
+
+    def nearest(self, pose: pin.SE3, k: int) -> np.ndarray:
+        """Up to ``k`` distinct configurations whose tip poses are nearest ``pose``."""
+        q = pin.Quaternion(pose.rotation).coeffs()
+        feat = np.concatenate([pose.translation, self.rotation_scale * q])
+        _, idx = self.tree.query(feat, k=2 * k)
+        rows = np.atleast_1d(idx) % len(self.configs)
+        _, first = np.unique(rows, return_index=True)
+        return self.configs[rows[np.sort(first)][:k]]
+
+
+def _rotations_to_quats(Rs: np.ndarray) -> np.ndarray:
+    """(m, 3, 3) rotation matrices -> (m, 4) quaternions (x, y, z, w)."""
+    from scipy.spatial.transform import Rotation
+
+    return np.asarray(Rotation.from_matrix(Rs).as_quat())
+
+
+@dataclass
+class _TipContext:
+    chain: Chain
+    frame_id: int
+    lim: np.ndarray
+    database: SeedDatabase | None = None
+
+
+_NO_TRACE = np.empty((0, 4))
+
+
+class IKSolver:
+    """Numerical IK on one model (pure: no I/O, no threads; not thread-safe).
+
+    Args:
+        robot: the model.
+        database_size: FK samples per tip in the seed database (0 disables it).
+        database_seed: rng seed of the database samples.
+    """
+
+    def __init__(self, robot: RobotModel, database_size: int = 20_000, database_seed: int = 0):
+        self.robot = robot
+        self.database_size = database_size
+        self.database_seed = database_seed
+        self._tips: dict[str, _TipContext] = {}
+        self._wrap = np.array(
+            [j.type != "prismatic" and j.upper - j.lower >= TWO_PI - 1e-9 for j in robot.joints]
+        )
+        self._mid = robot.mid_values()
+        self._names = robot.joint_names
+
+    def _tip(self, tip: str | None) -> _TipContext:
+        key = tip or self.robot.default_tip
+        ctx = self._tips.get(key)
+        if ctx is None:
+            key = self.robot.check_tip(tip)
+            chain = self.robot.chain(key)
+            lim = np.ascontiguousarray(
+                np.column_stack([chain.lower, chain.upper, chain.wrap.astype(float)])
+            )
+            ctx = _TipContext(chain, self.robot.frame_id(key), lim)
+            self._tips[key] = ctx
+        return ctx
+
+    def warm_up(self, tips: list[str] | None = None) -> None:
+        """Build chains and seed databases now (and compile the kernel) instead of on first use."""
+        for tip in tips or list(self.robot.tips):
+            self._database(self._tip(tip))
+            reachable = self.robot.fk(self._mid, tip)
+            far = pin.SE3(reachable.rotation, reachable.translation + 1e3)
+            for record in (False, True):
+                quick = SolveOptions(record=record, timeout_ms=1.0, rng_seed=0)
+                self.solve(reachable, tip=tip, options=quick)
+                self.solve(far, tip=tip, options=quick)
+
+    def _database(self, ctx: _TipContext) -> SeedDatabase | None:
+        if ctx.database is None and self.database_size > 0:
+            rng = np.random.default_rng(self.database_seed)
+            ctx.database = SeedDatabase.build(ctx.chain, self.database_size, rng)
+        return ctx.database
+
+    # -- solving ---------------------------------------------------------------------------------
+
+    def solve(
+        self,
+        target: pin.SE3,
+        seed: np.ndarray | None = None,
+        options: SolveOptions | None = None,
+        tip: str | None = None,
+    ) -> SolveResult:
+        """Solve IK for one target pose (world frame).
+
+        Attempts start from the seed, then from the seed database's configurations whose tip
+        poses are nearest the target, then from random configurations, until a solution is
+        found (``speed`` mode) or the time budget ends (``distance`` mode).
+
+        Args:
+            target: desired tip pose.
+            seed: joint values to start from (model order); the mid-limit pose if None.
+            options: solver options.
+            tip: tip frame; the model's default tip if None.
+
+        Returns:
+            The result; its values always lie within the joint limits.
+
+        Raises:
+            FrameNotFound: unknown tip.
+            InvalidSeed: seed of the wrong size, not finite, or outside limits.
+        """
+        t0 = time.perf_counter()
+        opts = options or _DEFAULT_OPTIONS
+        ctx = self._tip(tip)
+        seed_values = self._mid if seed is None else self.robot.check_values(seed, "seed")
+        deadline = t0 + opts.timeout_ms * 1e-3
+        if opts.error == "world" and opts.step == "task" and opts.damping == "adaptive":
+            values, solved, timed_out, iterations, attempts, records, pos_res, rot_res = (
+                self._solve_fast(ctx, target, seed_values, opts, deadline)
+            )
+        else:
+            values, solved, timed_out, iterations, attempts, records, pos_res, rot_res = (
+                self._solve_reference(ctx, target, seed_values, opts, deadline)
+            )
+        if solved:
+            status = Status.SOLVED
+        elif timed_out:
+            status = Status.TIMED_OUT
+        else:
+            status = Status.NO_SOLUTION
+        return SolveResult(
+            joint_names=list(self._names),
+            values=values,
+            status=status,
+            position_residual=pos_res,
+            rotation_residual=rot_res,
+            iterations=iterations,
+            restarts=max(attempts - 1, 0),
+            elapsed_s=time.perf_counter() - t0,
+            tip=ctx.chain.tip,
+            trace=records,
+        )
+
+    def _solve_fast(
+        self,
+        ctx: _TipContext,
+        target: pin.SE3,
+        seed: np.ndarray,
+        opts: SolveOptions,
+        deadline: float,
+    ) -> tuple[np.ndarray, bool, bool, int, int, list[IterationRecord], float, float]:
+        chain = ctx.chain
+        idx = chain.index
+        target_m = np.asarray(target.homogeneous[:3], order="C")
+        distance = opts.mode == "distance"
+        trace = np.empty((4096, 4)) if opts.record else _NO_TRACE
+        params = np.array(
+            [
+                opts.position_weight,
+                opts.orientation_weight,
+                opts.position_tolerance,
+                opts.rotation_tolerance,
+                opts.lm_lambda,
+                opts.rho,
+                opts.alpha,
+                opts.max_iterations,
+                1.0 if distance else 0.0,
+                0.0,
+            ]
+        )
+        seed_c = np.ascontiguousarray(seed[idx])
+        out = np.empty(idx.size)
+        stats = np.zeros(8)
+        rng_seed = 0 if opts.rng_seed is None else int(opts.rng_seed) % (2**32)
+        args = (chain.placement, chain.axis, chain.kind, chain.tip_placement, ctx.lim, target_m)
+        # First the seed alone (most targets end here), then database neighbours and random.
+        kernel.solve_chain(
+            *args, params, seed_c[None, :], seed_c, 0, rng_seed, deadline, out, stats, trace
+        )
+        iterations, attempts = int(stats[1]), int(stats[2])
+        solved, timed_out = stats[0] > 0.5, False
+        if (not solved or distance) and opts.max_restarts > 0:
+            best = out.copy()
+            best_stats = stats.copy()
+            db = self._database(ctx)
+            starts = db.nearest(target, 6) if db is not None else np.empty((0, idx.size))
+            starts = starts[: opts.max_restarts]
+            params[9] = stats[6]
+            n_random = max(opts.max_restarts - len(starts), 0)
+            kernel.solve_chain(
+                *args,
+                params,
+                np.ascontiguousarray(starts),
+                seed_c,
+                n_random,
+                rng_seed,
+                deadline,
+                out,
+                stats,
+                trace,
+            )
+            iterations += int(stats[1])
+            attempts += int(stats[2])
+            second_solved = stats[0] > 0.5
+            timed_out = stats[5] > 0.5
+            if solved and second_solved:
+                # distance mode: keep the nearer of the two solutions
+                if np.sum((best - seed_c) ** 2) <= np.sum((out - seed_c) ** 2):
+                    out = best
+            elif solved or (
+                not second_solved and self._score(best_stats, opts) <= self._score(stats, opts)
+            ):
+                out = best
+            solved = solved or second_solved
+        values = seed.copy()
+        values[idx] = out
+        records: list[IterationRecord] = []
+        if opts.record:
+            rows = min(int(stats[6]), len(trace))
+            records = [
+                IterationRecord(int(r[0]), float(r[1]), float(r[2]), float(r[3]))
+                for r in trace[:rows]
+            ]
+        return values, solved, timed_out, iterations, attempts, records, stats[3], stats[4]
+
+    @staticmethod
+    def _score(stats: np.ndarray, opts: SolveOptions) -> float:
+        s = 0.0
+        if opts.position_weight > 0:
+            s += (stats[3] / opts.position_tolerance) ** 2
+        if opts.orientation_weight > 0:
+            s += (stats[4] / opts.rotation_tolerance) ** 2
+        return float(s)
+
+    def _solve_reference(
+        self,
+        ctx: _TipContext,
+        target: pin.SE3,
+        seed: np.ndarray,
+        opts: SolveOptions,
+        deadline: float,
+    ) -> tuple[np.ndarray, bool, bool, int, int, list[IterationRecord], float, float]:
+        rng = np.random.default_rng(opts.rng_seed)
+        best: tuple[float, np.ndarray, float, float] | None = None
+        solutions: list[np.ndarray] = []
+        records: list[IterationRecord] = []
+        iterations = attempts = 0
+        timed_out = False
+        for start in self._starts(ctx, seed, rng, target):
+            if attempts > opts.max_restarts:
+                break
+            if attempts > 0 and time.perf_counter() >= deadline:
+                timed_out = True
+                break
+            res = reference.lm_attempt(self.robot, ctx.frame_id, target, start, opts, self._wrap)
+            if opts.record:
+                records.extend(IterationRecord(attempts, *r) for r in res.trace)
+            attempts += 1
+            iterations += res.iterations
+            stats = np.array([0, 0, 0, res.position_error, res.rotation_error])
+            score = self._score(stats, opts)
+            if best is None or score < best[0]:
+                best = (score, res.values, res.position_error, res.rotation_error)
+            if res.converged:
+                solutions.append(self._nearest_equivalent(res.values, seed))
+                if opts.mode == "speed":
+                    break
+        if solutions:
+            dists = [float(np.sum((v - seed) ** 2)) for v in solutions]
+            values = solutions[int(np.argmin(dists))]
+        else:
+            assert best is not None
+            values = best[1]
+        pose = self.robot.fk(values, ctx.chain.tip)
+        p, R = pose.translation, pose.rotation
+        pos_res = float(np.linalg.norm(target.translation - p))
+        rot_res = float(np.linalg.norm(pin.log3(target.rotation @ R.T)))
+        solved = bool(solutions)
+        return (
+            values,
+            solved,
+            timed_out and not solved,
+            iterations,
+            attempts,
+            records,
+            pos_res,
+            rot_res,
+        )
+
+    def _starts(
+        self, ctx: _TipContext, seed: np.ndarray, rng: np.random.Generator, target: pin.SE3
+    ) -> Iterator[np.ndarray]:
+        """Start configurations: the seed, database neighbours of the target, then random."""
+        yield seed
+        db = self._database(ctx)
+        idx = ctx.chain.index
+        if db is not None:
+            for row in db.nearest(target, 6):
+                start = seed.copy()
+                start[idx] = row
+                yield start
+        while True:
+            start = seed.copy()
+            start[idx] = self.robot.random_values(rng)[idx]
+            yield start
+
+    def _nearest_equivalent(self, values: np.ndarray, seed: np.ndarray) -> np.ndarray:
+        """Shift full-turn joints by multiples of 2 pi, within limits, towards the seed."""
+        out = values.copy()
+        lo, hi = self.robot.lower, self.robot.upper
+        for i in np.flatnonzero(self._wrap):
+            k = round((seed[i] - out[i]) / TWO_PI)
+            for shift in (k, k - 1, k + 1):
+                cand = out[i] + shift * TWO_PI
+                if lo[i] <= cand <= hi[i] and abs(cand - seed[i]) < abs(out[i] - seed[i]):
+                    out[i] = cand
+        return out
