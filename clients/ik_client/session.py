@@ -1,0 +1,345 @@
+"""Client side of streaming differential-IK sessions.
+
+::
+
+    import zenoh
+    from ik_client.session import open_session
+
+    with zenoh.open(conf) as z, open_session(z, "panda", rate_hz=500, tau=0.05) as s:
+        s.send_target({"position": [0.5, 0.0, 0.4], "orientation": [1, 0, 0, 0]})
+        for ref in s.refs(timeout=1.0, max_count=100):
+            print(ref["position"], ref["pos_err"])
+
+The session declares the liveliness token ``.../alive`` right after the open reply: if this process
+dies or closes its zenoh session, the service halts the session smoothly and closes it.
+Depends on zenoh, msgpack and the schemas only (never on the service's code).
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from typing import Any
+
+import msgpack
+import zenoh
+
+ENCODING = zenoh.Encoding("application/msgpack")
+Pose = Mapping[str, Sequence[float]] | tuple[Sequence[float], Sequence[float]]
+"""``{"position": [x, y, z], "orientation": [qx, qy, qz, qw]}`` or ``(position, orientation)``."""
+RefCallback = Callable[[dict[str, Any]], None]
+
+
+class SessionError(Exception):
+    """A session request answered with an error (or not answered).
+
+    Attributes:
+        code: wire error code (``error_code``), 0 when there was no reply.
+        name: its name (``error_name``).
+        message: what went wrong.
+
+    """
+
+    def __init__(self, code: int, name: str, message: str) -> None:
+        super().__init__(f"{name} ({code}): {message}")
+        self.code = code
+        self.name = name
+        self.message = message
+
+
+def _zenoh_session(client: Any) -> zenoh.Session:
+    if isinstance(client, zenoh.Session):
+        return client
+    for attr in ("session", "zsession", "_session", "_z"):
+        z = getattr(client, attr, None)
+        if isinstance(z, zenoh.Session):
+            return z
+    raise TypeError("open_session needs a zenoh.Session or an ik_client client holding one")
+
+
+def request(
+    z: zenoh.Session, key: str, body: Mapping[str, Any], timeout: float = 5.0
+) -> dict[str, Any]:
+    """Send one query and return its reply map (``SessionError`` unless SUCCESS)."""
+    replies = z.get(key, payload=msgpack.packb(dict(body)), encoding=ENCODING, timeout=timeout)
+    for reply in replies:
+        if reply.ok is None:
+            err = reply.err
+            text = err.payload.to_bytes() if err is not None else b""
+            raise SessionError(0, "REPLY_ERROR", f"{key}: {text!r}")
+        out: dict[str, Any] = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
+        if out.get("error_code") != 1:
+            raise SessionError(
+                int(out.get("error_code", 0)), str(out.get("error_name")), str(out.get("message"))
+            )
+        return out
+    raise SessionError(0, "NO_REPLY", f"no reply on {key} within {timeout} s: is the service up?")
+
+
+def _pose_map(pose: Pose) -> dict[str, list[float]]:
+    if isinstance(pose, Mapping):
+        position, orientation = pose["position"], pose["orientation"]
+    else:
+        position, orientation = pose
+    return {
+        "position": [float(v) for v in position],
+        "orientation": [float(v) for v in orientation],
+    }
+
+
+def open_session(
+    client: Any,
+    model: str,
+    *,
+    timeout: float = 5.0,
+    on_ref: RefCallback | None = None,
+    queue_size: int = 10_000,
+    initial: Mapping[str, Sequence[Any]] | None = None,
+    **params: Any,
+) -> Session:
+    """Open a streaming session on ``model``.
+
+    Args:
+        client: a ``zenoh.Session`` (or an ik_client client holding one).
+        model: model id, e.g. ``panda``.
+        timeout: reply timeout [s].
+        on_ref: optional callback for each reference (called on a zenoh thread: keep it short).
+        queue_size: references buffered for :meth:`Session.refs` (oldest dropped beyond).
+        initial: initial joints ``{"name": [...], "position": [...]}``.
+        **params: session parameters (``tip``, ``rate_hz``, ``tau``, ``damping``,
+            ``velocity_scale``, ``limit_margin``, ``stale_timeout``, ``halt_time``,
+            ``idle_timeout``, ``liveliness_grace``, ``solver``, ``exact_jacobian``).
+
+    Raises:
+        SessionError: the service refused (unknown model, bad parameter, session limit...) or
+            did not answer.
+
+    """
+    z = _zenoh_session(client)
+    body: dict[str, Any] = {"v": 1, "request_id": f"open-{time.time_ns()}", **params}
+    if initial is not None:
+        body["initial"] = {"name": list(initial["name"]), "position": list(initial["position"])}
+    reply = request(z, f"ik/v1/{model}/svc/session/open", body, timeout)
+    return Session(z, model, reply, on_ref=on_ref, queue_size=queue_size, timeout=timeout)
+
+
+class Session:
+    """An open session: send targets, receive references and status; a context manager."""
+
+    def __init__(
+        self,
+        z: zenoh.Session,
+        model: str,
+        reply: Mapping[str, Any],
+        *,
+        on_ref: RefCallback | None = None,
+        queue_size: int = 10_000,
+        timeout: float = 5.0,
+    ) -> None:
+        """Attach to a session from its open reply (use :func:`open_session`)."""
+        self._z = z
+        self.model = model
+        self.sid: str = reply["session"]
+        self.keys: dict[str, str] = dict(reply["keys"])
+        self.params: dict[str, Any] = dict(reply.get("params") or {})
+        joints = reply.get("joints") or {}
+        self.joint_names: list[str] = list(joints.get("name") or [])
+        self.initial: list[float] = list(joints.get("position") or [])
+        self._timeout = timeout
+        self._callbacks: list[RefCallback] = [on_ref] if on_ref is not None else []
+        self._refs: collections.deque[dict[str, Any]] = collections.deque(maxlen=queue_size)
+        self._cond = threading.Condition()
+        self._status: dict[str, Any] | None = None
+        self._status_cond = threading.Condition()
+        self.last_ref: dict[str, Any] | None = None
+        self._seq = 0
+        self._state_seq = 0
+        self._closed = False
+        self._token = z.liveliness().declare_token(self.keys["alive"])
+        self._ref_sub = z.declare_subscriber(self.keys["ref"], self._on_ref)
+        self._status_sub = z.declare_subscriber(self.keys["status"], self._on_status)
+        self._target_pub = z.declare_publisher(
+            self.keys["target"],
+            encoding=ENCODING,
+            congestion_control=zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.REAL_TIME,
+            express=True,
+        )
+        self._state_pub = z.declare_publisher(
+            self.keys["state"],
+            encoding=ENCODING,
+            congestion_control=zenoh.CongestionControl.DROP,
+            express=True,
+        )
+
+    # -- streams ---------------------------------------------------------------------------------
+
+    def send_target(self, pose: Pose, twist: Sequence[float] | None = None) -> int:
+        """Publish a target pose (and an optional world-aligned feed-forward twist).
+
+        Args:
+            pose: ``{"position": [x, y, z], "orientation": [qx, qy, qz, qw]}`` [m] or a tuple.
+            twist: ``[vx, vy, vz, wx, wy, wz]`` [m/s, rad/s].
+
+        Returns:
+            The message's ``seq``.
+
+        """
+        self._seq += 1
+        msg: dict[str, Any] = {
+            "seq": self._seq,
+            "pose": _pose_map(pose),
+            "stamp_ns": time.time_ns(),
+        }
+        if twist is not None:
+            msg["twist"] = [float(v) for v in twist]
+        self._target_pub.put(msgpack.packb(msg))
+        return self._seq
+
+    def send_raw(self, payload: bytes | Mapping[str, Any]) -> None:
+        """Publish an arbitrary target message (tests of the service's input checks)."""
+        data = payload if isinstance(payload, bytes) else msgpack.packb(dict(payload))
+        self._target_pub.put(data)
+
+    def send_state(self, names: Sequence[str], positions: Sequence[float]) -> int:
+        """Publish measured joints (a robot driver's feedback)."""
+        self._state_seq += 1
+        msg = {
+            "seq": self._state_seq,
+            "joints": {"name": list(names), "position": [float(v) for v in positions]},
+        }
+        self._state_pub.put(msgpack.packb(msg))
+        return self._state_seq
+
+    def on_ref(self, callback: RefCallback) -> None:
+        """Call ``callback(ref)`` for every reference (on a zenoh thread: keep it short)."""
+        self._callbacks.append(callback)
+
+    def refs(
+        self, timeout: float | None = None, max_count: int | None = None
+    ) -> Iterator[dict[str, Any]]:
+        """Iterate over references as they arrive.
+
+        Args:
+            timeout: stop when no reference arrives for this long [s] (None: wait forever).
+            max_count: stop after this many.
+
+        """
+        count = 0
+        while max_count is None or count < max_count:
+            with self._cond:
+                if not self._refs and not self._cond.wait_for(
+                    lambda: bool(self._refs) or self._closed, timeout
+                ):
+                    return
+                if not self._refs:
+                    return
+                ref = self._refs.popleft()
+            count += 1
+            yield ref
+
+    def drain(self) -> list[dict[str, Any]]:
+        """Take every buffered reference."""
+        with self._cond:
+            out = list(self._refs)
+            self._refs.clear()
+        return out
+
+    @property
+    def status(self) -> dict[str, Any] | None:
+        """The latest status message (None before the first)."""
+        return self._status
+
+    def wait_status(
+        self, predicate: Callable[[dict[str, Any]], bool], timeout: float = 5.0
+    ) -> dict[str, Any] | None:
+        """Wait until a status message satisfies ``predicate``; None on timeout."""
+        with self._status_cond:
+            ok = self._status_cond.wait_for(
+                lambda: self._status is not None and predicate(self._status), timeout
+            )
+            return self._status if ok else None
+
+    # -- control ---------------------------------------------------------------------------------
+
+    def update(
+        self, params: Mapping[str, Any] | None = None, action: str | None = None
+    ) -> dict[str, Any]:
+        """Change parameters and/or ``pause``/``resume``; returns the effective parameters."""
+        body: dict[str, Any] = {"v": 1, "session": self.sid, "params": dict(params or {})}
+        if action is not None:
+            body["action"] = action
+        reply = request(self._z, f"ik/v1/{self.model}/svc/session/update", body, self._timeout)
+        self.params = dict(reply.get("params") or self.params)
+        return self.params
+
+    def pause(self) -> None:
+        """Halt smoothly and hold."""
+        self.update(action="pause")
+
+    def resume(self) -> None:
+        """Track fresh targets again."""
+        self.update(action="resume")
+
+    def close(self) -> None:
+        """Ask the service to halt and close the session; release this side (idempotent)."""
+        if self._closed:
+            return
+        try:
+            request(
+                self._z,
+                f"ik/v1/{self.model}/svc/session/close",
+                {"v": 1, "session": self.sid},
+                self._timeout,
+            )
+        except SessionError as exc:
+            if exc.name != "UNKNOWN_SESSION":
+                raise
+        finally:
+            self._release()
+
+    def _release(self) -> None:
+        self._closed = True
+        for entity in (self._target_pub, self._state_pub, self._token):
+            try:
+                entity.undeclare()
+            except Exception:  # the zenoh session may be closed already
+                pass
+        with self._cond:
+            self._cond.notify_all()
+
+    def __enter__(self) -> Session:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+        for sub in (self._ref_sub, self._status_sub):
+            try:
+                sub.undeclare()
+            except Exception:
+                pass
+
+    # -- zenoh callbacks -------------------------------------------------------------------------
+
+    def _on_ref(self, sample: zenoh.Sample) -> None:
+        try:
+            ref = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+        except Exception:
+            return
+        self.last_ref = ref
+        for cb in self._callbacks:
+            cb(ref)
+        with self._cond:
+            self._refs.append(ref)
+            self._cond.notify_all()
+
+    def _on_status(self, sample: zenoh.Sample) -> None:
+        try:
+            status = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+        except Exception:
+            return
+        with self._status_cond:
+            self._status = status
+            self._status_cond.notify_all()
