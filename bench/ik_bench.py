@@ -144,7 +144,9 @@ def main() -> int:
         try:
             import roboticstoolbox  # noqa: F401
         except ImportError:
-            print("roboticstoolbox-python not installed: pip install -e '.[bench]'", file=sys.stderr)
+            print(
+                "roboticstoolbox-python not installed: pip install -e '.[bench]'", file=sys.stderr
+            )
             with_rtb = False
     rows = [bench_robot(r, args.n, args.seed, args.rtb_tol, with_rtb) for r in args.robots]
     hdr = f"{'robot':<13}{'solver':<10}{'success%':>9}{'mean':>8}{'median':>8}{'p95':>8}{'p99':>8}"

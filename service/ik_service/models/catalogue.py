@@ -23,6 +23,7 @@ def robots_dir() -> Path:
 
     Raises:
         InvalidModel: if example-robot-data is not installed or ships no robots folder.
+
     """
     try:
         dist = importlib.metadata.distribution(_DIST)
@@ -48,6 +49,7 @@ def urdf_path(relative: str) -> Path:
 
     Raises:
         InvalidModel: if the package does not ship that file.
+
     """
     path = robots_dir() / relative
     if not path.is_file():

@@ -18,6 +18,7 @@ class Preset:
         chain: joints that the solver moves; every other joint is locked.
         tips: frames that may be targeted; the first is the default tip.
         description: one line for listings.
+
     """
 
     urdf: str
@@ -26,8 +27,11 @@ class Preset:
     description: str
 
 
-_UR = ("shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint") + tuple(
-    f"wrist_{i}_joint" for i in (1, 2, 3)
+_UR = (
+    "shoulder_pan_joint",
+    "shoulder_lift_joint",
+    "elbow_joint",
+    *tuple(f"wrist_{i}_joint" for i in (1, 2, 3)),
 )
 _SO = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll")
 _BAXTER_ARM = ("s0", "s1", "e0", "e1", "w0", "w1", "w2")

@@ -22,6 +22,7 @@ def load_preset(name: str) -> RobotModel:
 
     Raises:
         ModelNotFound: if there is no such preset.
+
     """
     preset = PRESETS.get(name)
     if preset is None:
@@ -61,6 +62,7 @@ def model_from_urdf(
 
     Raises:
         InvalidModel, TooLarge, JointNotFound, FrameNotFound: see the model builders.
+
     """
     check_model_id(model_id)
     full, _ = build_model(urdf, max_bytes)
@@ -75,6 +77,7 @@ def check_model_id(model_id: str) -> str:
 
     Raises:
         InvalidModel: otherwise.
+
     """
     if not isinstance(model_id, str) or not MODEL_ID.match(model_id):
         raise InvalidModel(f"model id {model_id!r} must match {MODEL_ID.pattern}")
@@ -99,6 +102,7 @@ class Registry:
 
         Raises:
             ModelExists: if the id is taken and ``replace`` is false.
+
         """
         check_model_id(model.id)
         if model.id in self._models and not replace:
@@ -119,6 +123,7 @@ class Registry:
 
         Raises:
             ModelNotFound: if there is none.
+
         """
         try:
             return self._models[model_id]

@@ -36,6 +36,7 @@ class JointInfo:
         index: position of the joint's value in the joint-value vector (``idx_v``).
         idx_q: first index of the joint in Pinocchio's configuration vector.
         pin_id: Pinocchio joint id.
+
     """
 
     name: str
@@ -64,6 +65,7 @@ class Chain:
         lower, upper: (n,) limits of the chain joints (``+-inf`` when unbounded).
         wrap: (n,) True where a revolute joint's range spans a full turn, so a value may be shifted
             by 2 pi to re-enter the limits.
+
     """
 
     tip: str
@@ -171,6 +173,7 @@ class RobotModel:
             JointNotFound: if ``keep`` or ``lock`` names a joint the model does not have.
             FrameNotFound: if a tip is not a frame of the model.
             InvalidModel: if no tip is given, or a remaining joint is not 1-DoF.
+
         """
         if not tips:
             raise InvalidModel("a model needs at least one tip frame")
@@ -253,6 +256,7 @@ class RobotModel:
 
         Raises:
             FrameNotFound: if the model has no such frame.
+
         """
         fid = self._frame_ids.get(name)
         if fid is not None:
@@ -280,6 +284,7 @@ class RobotModel:
 
         Raises:
             JointNotFound: if the model has no such movable joint.
+
         """
         for j in self.joints:
             if j.name == name:
@@ -335,6 +340,7 @@ class RobotModel:
 
         Raises:
             InvalidSeed: if it has the wrong size, is not finite, or lies outside the limits.
+
         """
         try:
             arr = np.asarray(values, dtype=float).reshape(-1)
@@ -366,6 +372,7 @@ class RobotModel:
         Raises:
             InvalidSeed: on a size mismatch, a duplicate, or a missing joint.
             JointNotFound: on a name that is not a movable joint of the model.
+
         """
         if len(names) != len(positions):
             raise InvalidSeed(f"{what}: {len(names)} names but {len(positions)} positions")

@@ -44,6 +44,7 @@ def check_urdf_text(text: str, max_bytes: int = MAX_URDF_BYTES) -> list[UrdfJoin
         TooLarge: if the text is over ``max_bytes``.
         InvalidModel: if it declares a DOCTYPE or entities, is not well-formed XML, has no
             ``<robot>`` root, or has a joint without a name or type.
+
     """
     if not isinstance(text, str):
         raise InvalidModel(f"URDF must be text, got {type(text).__name__}")
@@ -77,6 +78,7 @@ def build_model(text: str, max_bytes: int = MAX_URDF_BYTES) -> tuple[pin.Model, 
     Raises:
         TooLarge: see :func:`check_urdf_text`.
         InvalidModel: if the text fails the checks or Pinocchio cannot build a model from it.
+
     """
     joints = check_urdf_text(text, max_bytes)
     try:

@@ -36,10 +36,11 @@ def _log3(R: np.ndarray, out: np.ndarray) -> float:  # pragma: no cover - compil
     tr = R[0, 0] + R[1, 1] + R[2, 2]
     c = 0.5 * (tr - 1.0)
     c = min(1.0, max(-1.0, c))
-    theta = math.acos(c)
     vx = R[2, 1] - R[1, 2]
     vy = R[0, 2] - R[2, 0]
     vz = R[1, 0] - R[0, 1]
+    # atan2(sin, cos) is accurate at every angle (acos loses half the digits near 0).
+    theta = math.atan2(0.5 * math.sqrt(vx * vx + vy * vy + vz * vz), c)
     if theta < 1e-6:
         f = 0.5 * (1.0 + theta * theta / 6.0)
         out[0] = f * vx
@@ -379,6 +380,7 @@ def lm_attempt(
 
     Returns:
         (converged 1/0, iterations, |e_p|, |e_R|, trace rows written) at the returned ``x``.
+
     """
     n = x_io.shape[0]
     x = x_io.copy()
@@ -496,6 +498,7 @@ def solve_chain(
         out: (n,) the returned configuration (solution, or best approximation).
         stats: (8,) written: solved, iterations, attempts, |e_p|, |e_R|, timed_out, trace rows.
         trace: (m, 4) per-iteration trace buffer (see ``lm_attempt``), or a (0, 4) array.
+
     """
     n = seed.shape[0]
     R_d = np.ascontiguousarray(target[:, :3])
@@ -510,7 +513,7 @@ def solve_chain(
     distance_mode = params[8] > 0.5
     trace_pos = int(params[9])
     if n_random > 0:
-        np.random.seed(rng_seed)
+        np.random.seed(rng_seed)  # noqa: NPY002 - numba supports the legacy API only
     x = np.empty(n)
     best_score = np.inf
     best_dist = np.inf
@@ -530,7 +533,7 @@ def solve_chain(
             for j in range(n):
                 lo = lower[j] if math.isfinite(lower[j]) else -math.pi
                 hi = upper[j] if math.isfinite(upper[j]) else math.pi
-                x[j] = lo + (hi - lo) * np.random.random()
+                x[j] = lo + (hi - lo) * np.random.random()  # noqa: NPY002
         conv, its, pe, re, rows = lm_attempt(
             placement,
             axis,

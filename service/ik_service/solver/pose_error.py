@@ -71,6 +71,7 @@ def linearize_world(
         target: desired tip pose.
         exact: include ``Jlog3`` in the rotation rows (exact derivative); False gives the
             common ``J_omega`` approximation, equal at zero error.
+
     """
     pose, (J,) = tip_jacobians(robot, values, frame_id, (_WORLD,))
     R_err = target.rotation @ pose.rotation.T

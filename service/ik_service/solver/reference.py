@@ -40,6 +40,7 @@ def apply_limits(
 
     Returns:
         (values within limits, mask of joints that were clamped).
+
     """
     lo, hi = robot.lower, robot.upper
     out = values.copy()

@@ -70,6 +70,7 @@ class _TipContext:
     chain: Chain
     frame_id: int
     lim: np.ndarray
+    full_chain: bool
     database: SeedDatabase | None = None
 
 
@@ -83,6 +84,7 @@ class IKSolver:
         robot: the model.
         database_size: FK samples per tip in the seed database (0 disables it).
         database_seed: rng seed of the database samples.
+
     """
 
     def __init__(self, robot: RobotModel, database_size: int = 20_000, database_seed: int = 0):
@@ -105,7 +107,8 @@ class IKSolver:
             lim = np.ascontiguousarray(
                 np.column_stack([chain.lower, chain.upper, chain.wrap.astype(float)])
             )
-            ctx = _TipContext(chain, self.robot.frame_id(key), lim)
+            full = bool(np.array_equal(chain.index, np.arange(self.robot.n)))
+            ctx = _TipContext(chain, self.robot.frame_id(key), lim, full)
             self._tips[key] = ctx
         return ctx
 
@@ -153,6 +156,7 @@ class IKSolver:
         Raises:
             FrameNotFound: unknown tip.
             InvalidSeed: seed of the wrong size, not finite, or outside limits.
+
         """
         t0 = time.perf_counter()
         opts = options or _DEFAULT_OPTIONS
@@ -196,24 +200,12 @@ class IKSolver:
     ) -> tuple[np.ndarray, bool, bool, int, int, list[IterationRecord], float, float]:
         chain = ctx.chain
         idx = chain.index
+        full = ctx.full_chain
         target_m = np.asarray(target.homogeneous[:3], order="C")
         distance = opts.mode == "distance"
         trace = np.empty((4096, 4)) if opts.record else _NO_TRACE
-        params = np.array(
-            [
-                opts.position_weight,
-                opts.orientation_weight,
-                opts.position_tolerance,
-                opts.rotation_tolerance,
-                opts.lm_lambda,
-                opts.rho,
-                opts.alpha,
-                opts.max_iterations,
-                1.0 if distance else 0.0,
-                0.0,
-            ]
-        )
-        seed_c = np.ascontiguousarray(seed[idx])
+        params = np.array(opts.kernel_params)
+        seed_c = seed if full else np.ascontiguousarray(seed[idx])
         out = np.empty(idx.size)
         stats = np.zeros(8)
         rng_seed = 0 if opts.rng_seed is None else int(opts.rng_seed) % (2**32)
@@ -250,15 +242,19 @@ class IKSolver:
             timed_out = stats[5] > 0.5
             if solved and second_solved:
                 # distance mode: keep the nearer of the two solutions
-                if np.sum((best - seed_c) ** 2) <= np.sum((out - seed_c) ** 2):
-                    out = best
-            elif solved or (
-                not second_solved and self._score(best_stats, opts) <= self._score(stats, opts)
-            ):
-                out = best
+                keep_first = np.sum((best - seed_c) ** 2) <= np.sum((out - seed_c) ** 2)
+            else:
+                keep_first = solved or (
+                    not second_solved and self._score(best_stats, opts) <= self._score(stats, opts)
+                )
+            if keep_first:
+                out, stats[3:5] = best, best_stats[3:5]
             solved = solved or second_solved
-        values = seed.copy()
-        values[idx] = out
+        if full:
+            values = out
+        else:
+            values = seed.copy()
+            values[idx] = out
         records: list[IterationRecord] = []
         if opts.record:
             rows = min(int(stats[6]), len(trace))

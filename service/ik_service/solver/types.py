@@ -55,6 +55,7 @@ class SolveOptions:
         lm_lambda: scale of the error-dependent damping in the adaptive mode.
         alpha: step size, ``0 < alpha <= 1``.
         record: keep the per-iteration convergence trace in the result.
+
     """
 
     position_tolerance: float = 1e-5
@@ -70,7 +71,7 @@ class SolveOptions:
     step: StepForm = "task"
     damping: Damping = "adaptive"
     rho: float = 1e-6
-    lm_lambda: float = 0.1
+    lm_lambda: float = 1.0
     alpha: float = 1.0
     record: bool = False
 
@@ -109,6 +110,22 @@ class SolveOptions:
                 raise InvalidOptions(
                     f"{name} must be one of {list(valid)}, got {getattr(self, name)!r}"
                 )
+        # The compiled kernel's parameter vector, built once (see kernel.solve_chain).
+        kernel_params = (
+            self.position_weight,
+            self.orientation_weight,
+            self.position_tolerance,
+            self.rotation_tolerance,
+            self.lm_lambda,
+            self.rho,
+            self.alpha,
+            float(self.max_iterations),
+            1.0 if self.mode == "distance" else 0.0,
+            0.0,
+        )
+        object.__setattr__(self, "kernel_params", kernel_params)
+
+    kernel_params: tuple[float, ...] = field(init=False, repr=False, compare=False, default=())
 
 
 @dataclass(frozen=True)
@@ -136,6 +153,7 @@ class SolveResult:
         elapsed_s: wall time of the solve [s].
         tip: the tip frame solved for.
         trace: per-iteration records when ``SolveOptions.record`` is set.
+
     """
 
     joint_names: list[str]
@@ -176,6 +194,7 @@ def make_pose(position: Any, orientation: Any, what: str = "target") -> pin.SE3:
     Raises:
         InvalidTarget: if a value is not finite, the sizes are wrong, or the quaternion is zero or
             not unit length (``| |q| - 1 | > 1e-3``; it is normalised within that band).
+
     """
     try:
         p = np.asarray(position, dtype=float).reshape(-1)
@@ -195,7 +214,8 @@ def make_pose(position: Any, orientation: Any, what: str = "target") -> pin.SE3:
         raise InvalidTarget(f"{what}: orientation quaternion is zero; give a unit quaternion")
     if abs(norm - 1.0) > 1e-3:
         raise InvalidTarget(
-            f"{what}: orientation quaternion has norm {norm:.6g}; it must be unit length (within 1e-3)"
+            f"{what}: orientation quaternion has norm {norm:.6g}; "
+            "it must be unit length (within 1e-3)"
         )
     x, y, z, w = quat / norm
     return pin.SE3(pin.Quaternion(w, x, y, z).toRotationMatrix(), p)
