@@ -1,1 +1,66 @@
-"""trace."""
+"""Rerun traces of solves and session ticks (the only service package that uses rerun).
+
+Typical use in the service::
+
+    from ik_service.trace import add_trace_arguments, tracer_from_args
+
+    add_trace_arguments(parser)            # --rerun-save DIR, --rerun-connect [URL], --rerun-serve
+    args = parser.parse_args()
+    tracer = tracer_from_args(args, registry.get)   # None when tracing is off
+    ...
+    on_row = tracer.on_row if tracer else None      # the session loop's per-tick hook
+    if tracer: tracer.log_solve(model_id, request_index, result, target)
+    ...
+    if tracer: tracer.close()
+
+rerun itself is imported lazily (by :mod:`ik_service.trace.tracer`), so importing this package
+and building the parser do not load the SDK.
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import TYPE_CHECKING
+
+from ik_service.trace.columns import ROW_KEYS, RowBuffer, SessionColumns, columns_from_rows
+from ik_service.trace.config import (
+    DEFAULT_CONNECT_URL,
+    TraceConfig,
+    add_trace_arguments,
+    config_from_args,
+)
+
+if TYPE_CHECKING:
+    from ik_service.trace.tracer import ModelLookup, Tracer
+
+
+def tracer_from_args(args: argparse.Namespace, models: ModelLookup | None = None) -> Tracer | None:
+    """Return a started :class:`~ik_service.trace.tracer.Tracer` for the ``--rerun-*`` flags.
+
+    Args:
+        args: parsed arguments of a parser that :func:`add_trace_arguments` extended.
+        models: model lookup (``registry.get``) to draw robots.
+
+    Raises:
+        InvalidOptions: if the flags are inconsistent.
+
+    """
+    config = config_from_args(args)
+    if not config.enabled:
+        return None
+    from ik_service.trace.tracer import Tracer
+
+    return Tracer(config, models).start()
+
+
+__all__ = [
+    "DEFAULT_CONNECT_URL",
+    "ROW_KEYS",
+    "RowBuffer",
+    "SessionColumns",
+    "TraceConfig",
+    "add_trace_arguments",
+    "columns_from_rows",
+    "config_from_args",
+    "tracer_from_args",
+]

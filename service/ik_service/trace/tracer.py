@@ -1,0 +1,414 @@
+"""The tracer: buffers what the service produces and a logger thread sends it to Rerun.
+
+Producers never call rerun. A session loop calls :meth:`Tracer.on_row` once per tick (O(1): a
+reference append under a lock); a solve handler calls :meth:`Tracer.log_solve` once per solve
+(also a queue append). A single logger thread wakes every ``flush_interval_s`` (50-100 ms),
+drains the queues, turns each session's rows into columns and sends them with
+``send_columns`` through :mod:`ik_service.trace.adapter`.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+
+from ik_service.errors import IKError
+from ik_service.models.catalogue import robots_dir, urdf_path
+from ik_service.models.robot import RobotModel
+from ik_service.solver.types import SolveResult, pose_to_lists
+from ik_service.trace import adapter
+from ik_service.trace.columns import RowBuffer, SessionColumns, columns_from_rows, group_by_session
+from ik_service.trace.config import TraceConfig
+
+log = logging.getLogger(__name__)
+
+ModelLookup = Callable[[str], RobotModel]
+"""Returns the model of an id (e.g. ``Registry.get``); may raise :class:`IKError`."""
+
+_PRESET_SOURCE = "example-robot-data:"
+
+
+def urdf_file_of(robot: RobotModel) -> Path | None:
+    """Return the URDF file a model was built from, when it ships with example-robot-data."""
+    if robot.source.startswith(_PRESET_SOURCE):
+        try:
+            return urdf_path(robot.source[len(_PRESET_SOURCE) :])
+        except IKError:
+            return None
+    return None
+
+
+@dataclass
+class TraceStats:
+    """Counters of a tracer (read them after :meth:`Tracer.flush` for exact values).
+
+    Attributes:
+        rows_received: rows offered through ``on_row``.
+        rows_dropped: rows discarded because the buffer was full.
+        rows_logged: rows sent to Rerun.
+        solves_logged: solves sent to Rerun.
+        flushes: logger-thread flushes that sent something.
+        errors: batches that could not be logged (malformed rows, SDK errors).
+        flush_seconds: total wall time of the flushes [s].
+        files: .rrd files written (run file first).
+
+    """
+
+    rows_received: int = 0
+    rows_dropped: int = 0
+    rows_logged: int = 0
+    solves_logged: int = 0
+    flushes: int = 0
+    errors: int = 0
+    flush_seconds: float = 0.0
+    files: list[Path] = field(default_factory=list)
+
+
+@dataclass
+class _Session:
+    view: adapter.SessionView
+    recording: adapter.Recording
+    own_recording: bool
+    last_state: str | None = None
+    rows: int = 0
+
+
+@dataclass
+class _SolveEvent:
+    model: str
+    request: int | None
+    result: SolveResult
+    target: pin.SE3 | None
+
+
+class Tracer:
+    """Records solves and session ticks to Rerun (see the module docstring).
+
+    Args:
+        config: sinks and timing; ``config.enabled`` must be true.
+        models: looks up a model by id, to draw the robot (``Registry.get``). Without it, or for
+            an unknown id, the poses and plots are still logged but no robot.
+
+    Use as a context manager, or call :meth:`start` and :meth:`close`.
+
+    """
+
+    def __init__(self, config: TraceConfig, models: ModelLookup | None = None) -> None:
+        if not config.enabled:
+            raise ValueError(
+                "Tracer needs a sink: set save_dir, connect_url or serve in TraceConfig"
+            )
+        self.config = config
+        self._models = models
+        self._rows = RowBuffer(config.buffer_rows)
+        self._events_lock = threading.Lock()
+        self._solves: list[_SolveEvent] = []
+        self._ended: list[str] = []
+        self._sessions: dict[str, _Session] = {}
+        self._solve_views: dict[str, adapter.SolveView] = {}
+        self._solve_data: dict[str, tuple[RobotModel, pin.Data]] = {}
+        self._request_counter: dict[str, int] = {}
+        self._solver_steps: dict[str, int] = {}
+        self._run: adapter.Recording | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._wake = threading.Event()
+        self._flushed = threading.Condition()
+        self._flush_generation = 0
+        self._stats = TraceStats()
+        self.run_name = config.resolved_run_name()
+
+    # -- lifecycle ------------------------------------------------------------------------------
+
+    def start(self) -> Tracer:
+        """Open the run recording and start the logger thread (idempotent)."""
+        if self._thread is not None:
+            return self
+        adapter.ensure_package_path(robots_dir().parent.parent)
+        cfg = self.config
+        run_file = None
+        if cfg.save_dir is not None:
+            run_file = Path(cfg.save_dir) / f"{self.run_name}.rrd"
+            self._stats.files.append(run_file)
+        self._run = adapter.Recording(
+            cfg.application_id,
+            self.run_name,
+            file=run_file,
+            connect_url=cfg.connect_url,
+            serve_ports=(cfg.serve_grpc_port, cfg.serve_web_port) if cfg.serve else None,
+        )
+        if self._run.web_url:
+            log.info("tracing: web viewer at %s", self._run.web_url)
+        if run_file is not None:
+            log.info("tracing to %s", run_file)
+        self._thread = threading.Thread(target=self._loop, name="ik-trace-logger", daemon=True)
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        """Send what is pending, stop the logger thread and close every recording (idempotent)."""
+        if self._thread is None:
+            return
+        self._stop.set()
+        self._wake.set()
+        self._thread.join(timeout=30.0)
+        self._thread = None
+        for sid in list(self._sessions):
+            self._end_session(sid)
+        if self._run is not None:
+            self._run.close()
+            self._run = None
+
+    def __enter__(self) -> Tracer:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def web_url(self) -> str | None:
+        """URL of the hosted web viewer (with ``serve``), else None."""
+        return self._run.web_url if self._run is not None else None
+
+    @property
+    def run_file(self) -> Path | None:
+        """The run's .rrd file (with ``save_dir``), else None."""
+        return self._stats.files[0] if self._stats.files else None
+
+    def stats(self) -> TraceStats:
+        """Return a snapshot of the counters."""
+        s = self._stats
+        return TraceStats(
+            rows_received=self._rows.received,
+            rows_dropped=self._rows.dropped,
+            rows_logged=s.rows_logged,
+            solves_logged=s.solves_logged,
+            flushes=s.flushes,
+            errors=s.errors,
+            flush_seconds=s.flush_seconds,
+            files=list(s.files),
+        )
+
+    # -- producers (any thread; never call rerun) -------------------------------------------------
+
+    def on_row(self, row: dict[str, Any]) -> None:
+        """Hand over one session tick row (the session loop's hook; O(1), never blocks on I/O).
+
+        The tracer keeps a reference: the caller must not mutate the row afterwards.
+        """
+        self._rows.append(row)
+
+    def log_solve(
+        self,
+        model_id: str,
+        request_index: int | None,
+        result: SolveResult,
+        target: pin.SE3 | None = None,
+    ) -> None:
+        """Queue one solve for the ``request`` timeline.
+
+        Args:
+            model_id: the model solved on.
+            request_index: index on the ``request`` timeline (None: the tracer counts per model).
+            result: the solve's result; ``result.trace`` is filled when solved with
+                ``SolveOptions(record=True)`` (else only the per-request summary is logged).
+            target: the target pose, drawn as axes next to the achieved tip pose.
+
+        """
+        event = _SolveEvent(
+            model_id, request_index, result, target.copy() if target is not None else None
+        )
+        with self._events_lock:
+            self._solves.append(event)
+
+    def end_session(self, session_id: str) -> None:
+        """Tell the tracer a session is over (its per-session file is closed at the next flush)."""
+        with self._events_lock:
+            self._ended.append(session_id)
+
+    def flush(self, timeout_s: float = 10.0) -> bool:
+        """Wake the logger thread and wait until it has sent everything queued so far.
+
+        Returns:
+            True if a flush completed within ``timeout_s``.
+
+        """
+        if self._thread is None:
+            return False
+        with self._flushed:
+            target = self._flush_generation + 2  # the next complete pass after this call
+            self._wake.set()
+            return self._flushed.wait_for(
+                lambda: self._flush_generation >= target, timeout=timeout_s
+            )
+
+    # -- logger thread --------------------------------------------------------------------------
+
+    def _loop(self) -> None:
+        interval = self.config.flush_interval_s
+        while True:
+            self._wake.wait(timeout=interval)
+            self._wake.clear()
+            stopping = self._stop.is_set()
+            self._flush_once()
+            with self._flushed:
+                self._flush_generation += 1
+                self._flushed.notify_all()
+            if stopping:
+                return
+
+    def _flush_once(self) -> None:
+        start = time.perf_counter()
+        rows = self._rows.drain()
+        with self._events_lock:
+            solves, self._solves = self._solves, []
+            ended, self._ended = self._ended, []
+        if not rows and not solves and not ended:
+            return
+        new_tabs: set[adapter.Recording] = set()
+        for sid, batch in group_by_session(rows).items():
+            try:
+                self._log_rows(sid, batch, new_tabs)
+            except Exception as exc:  # a bad batch must not stop the logger thread
+                self._stats.errors += 1
+                log.warning("tracing: cannot log %d rows of session %s: %s", len(batch), sid, exc)
+        for ev in solves:
+            try:
+                self._log_solve(ev, new_tabs)
+            except Exception as exc:
+                self._stats.errors += 1
+                log.warning("tracing: cannot log a solve on %s: %s", ev.model, exc)
+        for rec in new_tabs:
+            self._send_blueprint(rec)
+        for sid in ended:
+            self._end_session(sid)
+        self._stats.flushes += 1
+        self._stats.flush_seconds += time.perf_counter() - start
+
+    def _robot(self, model_id: str) -> RobotModel | None:
+        if self._models is None:
+            return None
+        try:
+            return self._models(model_id)
+        except IKError:
+            return None
+
+    def _log_rows(
+        self, sid: str, rows: list[dict[str, Any]], new_tabs: set[adapter.Recording]
+    ) -> None:
+        state = self._sessions.get(sid)
+        cols: SessionColumns = columns_from_rows(rows, state.last_state if state else None)
+        if state is None:
+            state = self._open_session(cols)
+            new_tabs.add(state.recording)
+        state.view.send(cols)
+        state.last_state = cols.last_state or state.last_state
+        state.rows += len(cols)
+        self._stats.rows_logged += len(cols)
+
+    def _open_session(self, cols: SessionColumns) -> _Session:
+        assert self._run is not None
+        cfg = self.config
+        if cfg.per_session and cfg.save_dir is not None:
+            path = Path(cfg.save_dir) / f"session-{cols.session}.rrd"
+            self._stats.files.append(path)
+            rec = adapter.Recording(
+                cfg.application_id,
+                f"{self.run_name}-{cols.session}",
+                file=path,
+                connect_url=cfg.connect_url,
+            )
+            own = True
+        else:
+            rec, own = self._run, False
+        robot = self._robot(cols.model)
+        if robot is not None and robot.joint_names != cols.joint_names:
+            log.warning(
+                "tracing: session %s joints differ from model %s; no robot drawn",
+                cols.session,
+                cols.model,
+            )
+            robot = None
+        view = adapter.SessionView(
+            rec.rec, cols.session, robot, urdf_file_of(robot) if robot else None, cols.joint_names
+        )
+        state = _Session(view, rec, own)
+        self._sessions[cols.session] = state
+        return state
+
+    def _end_session(self, sid: str) -> None:
+        state = self._sessions.pop(sid, None)
+        if state is not None and state.own_recording:
+            state.recording.close()
+
+    def _log_solve(self, ev: _SolveEvent, new_tabs: set[adapter.Recording]) -> None:
+        assert self._run is not None
+        robot_data = self._solve_data.get(ev.model)
+        view = self._solve_views.get(ev.model)
+        if view is None or robot_data is None:
+            robot = self._robot(ev.model)
+            if robot is None:
+                log.warning("tracing: solve on unknown model %s not logged", ev.model)
+                self._stats.errors += 1
+                return
+            view = adapter.SolveView(self._run.rec, robot, urdf_file_of(robot))
+            robot_data = (robot, robot.model.createData())
+            self._solve_views[ev.model] = view
+            self._solve_data[ev.model] = robot_data
+            new_tabs.add(self._run)
+        robot, data = robot_data
+        res = ev.result
+        request = ev.request if ev.request is not None else self._request_counter.get(ev.model, 0)
+        self._request_counter[ev.model] = request + 1
+        trace = np.array(
+            [(r.attempt, r.position_error, r.rotation_error, r.damping) for r in res.trace],
+            dtype=np.float64,
+        ).reshape(-1, 4)
+        first = self._solver_steps.get(ev.model, 0)
+        self._solver_steps[ev.model] = first + trace.shape[0]
+        values = np.asarray(res.values, dtype=np.float64)
+        pin.forwardKinematics(robot.model, data, robot.to_q(values))
+        tip = pin.updateFramePlacement(robot.model, data, robot.frame_id(res.tip))
+        achieved = _pose_arrays(tip)
+        target = _pose_arrays(ev.target) if ev.target is not None else None
+        summary = {
+            "status": res.status.value,
+            "elapsed_s": res.elapsed_s,
+            "iterations": res.iterations,
+            "restarts": res.restarts,
+            "position_residual": res.position_residual,
+            "rotation_residual": res.rotation_residual,
+            "tip": res.tip,
+        }
+        view.send(request, first, summary, trace, values, target, achieved)
+        self._stats.solves_logged += 1
+
+    def _send_blueprint(self, rec: adapter.Recording) -> None:
+        tabs = [s.view.blueprint() for s in self._sessions.values() if s.recording is rec]
+        has_sessions = bool(tabs)
+        if rec is self._run:
+            tabs += [v.blueprint() for v in self._solve_views.values()]
+        if tabs:
+            rec.send_blueprint(
+                adapter.blueprint(tabs, "tick" if has_sessions else "solver_iteration")
+            )
+
+
+def _pose_arrays(pose: pin.SE3) -> tuple[np.ndarray, np.ndarray]:
+    pos, quat = pose_to_lists(pose)
+    return np.asarray(pos), np.asarray(quat)
+
+
+def tracer_from_config(config: TraceConfig, models: ModelLookup | None = None) -> Tracer | None:
+    """Return a started tracer, or None when ``config`` has no sink (tracing off)."""
+    if not config.enabled:
+        return None
+    return Tracer(config, models).start()

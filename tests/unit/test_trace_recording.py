@@ -1,0 +1,256 @@
+"""The real Tracer and logger thread write an .rrd that rerun's own readers read back."""
+
+from __future__ import annotations
+
+import math
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+import pytest
+import rerun as rr
+
+from ik_service.models import Registry, model_from_urdf
+from ik_service.models.robot import RobotModel
+from ik_service.solver.types import IterationRecord, SolveResult, Status
+from ik_service.trace import TraceConfig
+from ik_service.trace.tracer import Tracer
+
+TWO_LINK = """<?xml version="1.0"?>
+<robot name="two_link">
+  <link name="base"/>
+  <link name="l1"/>
+  <link name="l2"/>
+  <link name="tool"/>
+  <joint name="a" type="revolute"><parent link="base"/><child link="l1"/>
+    <origin xyz="0 0 0.1"/><axis xyz="0 0 1"/>
+    <limit lower="-3" upper="3" effort="1" velocity="2"/></joint>
+  <joint name="b" type="revolute"><parent link="l1"/><child link="l2"/>
+    <origin xyz="0.3 0 0"/><axis xyz="0 1 0"/>
+    <limit lower="-2" upper="2" effort="1" velocity="2"/></joint>
+  <joint name="t" type="fixed"><parent link="l2"/><child link="tool"/>
+    <origin xyz="0.2 0 0"/></joint>
+</robot>
+"""
+
+
+@pytest.fixture(scope="module")
+def registry() -> Registry:
+    reg = Registry.with_presets(["panda"])
+    reg.add(model_from_urdf("twolink", TWO_LINK, "tool"))
+    return reg
+
+
+def rows_for(robot: RobotModel, sid: str, n: int, rng: np.random.Generator) -> list[dict[str, Any]]:
+    """Session-like rows: a random walk of the joints, the tip pose from Pinocchio's FK."""
+    q = robot.mid_values()
+    rows = []
+    for k in range(n):
+        q = np.clip(q + rng.normal(0.0, 0.01, robot.n), robot.lower, robot.upper)
+        pose = robot.fk(q)
+        quat = pin.Quaternion(pose.rotation).coeffs().tolist()
+        has_target = k >= 5
+        state = "idle" if k < 5 else ("tracking" if k < n - 10 else "halting")
+        rows.append(
+            {
+                "session": sid,
+                "model": robot.id,
+                "tick": k + 1,
+                "t": 0.002 * k,
+                "stamp_ns": time.time_ns(),
+                "state": state,
+                "pos_err": float(rng.uniform(0, 0.05)) if has_target else math.nan,
+                "rot_err": float(rng.uniform(0, 0.1)) if has_target else math.nan,
+                "q": q.tolist(),
+                "dq": rng.normal(0.0, 0.1, robot.n).tolist(),
+                "joint_names": robot.joint_names,
+                "lateness_s": float(rng.uniform(0, 1e-4)),
+                "target_age_s": 0.002 * (k - 5) if has_target else None,
+                "cond": float(rng.uniform(1, 100)),
+                "target": {"position": (pose.translation + 0.01).tolist(), "orientation": quat}
+                if has_target
+                else None,
+                "achieved": {"position": pose.translation.tolist(), "orientation": quat},
+                "tip": robot.default_tip,
+            }
+        )
+    return rows
+
+
+def chunks_of(path: Path) -> dict[str, list[Any]]:
+    out: dict[str, list[Any]] = {}
+    for chunk in rr.chunk.RrdReader(path).stream().to_chunks():
+        out.setdefault(chunk.entity_path, []).append(chunk)
+    return out
+
+
+def column(
+    chunks: dict[str, list[Any]], entity: str, name: str, index: str
+) -> tuple[list[int], list[Any]]:
+    """Values of one component column of an entity, sorted by a sequence timeline."""
+    pairs: list[tuple[int, Any]] = []
+    for chunk in chunks.get(entity, []):
+        rb = chunk.to_record_batch()
+        if name not in rb.schema.names:
+            continue
+        idx = rb.column(index).to_pylist()
+        pairs.extend(zip(idx, rb.column(name).to_pylist(), strict=True))
+    pairs.sort(key=lambda p: p[0])
+    return [p[0] for p in pairs], [p[1] for p in pairs]
+
+
+def rerun_cli() -> str:
+    exe = Path(sys.executable).with_name("rerun")
+    return str(exe) if exe.exists() else (shutil.which("rerun") or "rerun")
+
+
+def test_session_rows_and_solves_round_trip_through_an_rrd(
+    registry: Registry, tmp_path: Path
+) -> None:
+    rng = np.random.default_rng(7)
+    panda = registry.get("panda")
+    rows = rows_for(panda, "s1", 150, rng)
+    cfg = TraceConfig(save_dir=tmp_path, run_name="run", flush_interval_s=0.05)
+    with Tracer(cfg, registry.get) as tracer:
+        # Feed from another thread in several bursts, as a session loop would, while the logger
+        # thread flushes in between.
+        for start in range(0, len(rows), 40):
+            for r in rows[start : start + 40]:
+                tracer.on_row(r)
+            assert tracer.flush()
+        trace = [
+            IterationRecord(a, 10.0 ** -(i % 6), 2 * 10.0 ** -(i % 6), 1e-3 * (i + 1))
+            for i, a in enumerate([0] * 6 + [1] * 6)
+        ]
+        result = SolveResult(
+            panda.joint_names,
+            panda.mid_values(),
+            Status.SOLVED,
+            1e-6,
+            2e-6,
+            12,
+            1,
+            4e-4,
+            panda.default_tip,
+            trace,
+        )
+        tracer.log_solve("panda", 3, result, panda.fk(panda.random_values(rng)))
+        failed = SolveResult(
+            panda.joint_names,
+            panda.mid_values(),
+            Status.TIMED_OUT,
+            0.1,
+            0.2,
+            7,
+            0,
+            5e-3,
+            panda.default_tip,
+            trace[:7],
+        )
+        tracer.log_solve("panda", 4, failed, None)
+    stats = tracer.stats()
+    assert stats.rows_received == stats.rows_logged == len(rows)
+    assert stats.rows_dropped == 0 and stats.errors == 0 and stats.solves_logged == 2
+    path = tmp_path / "run.rrd"
+    assert stats.files == [path] and path.is_file()
+
+    verify = subprocess.run(
+        [rerun_cli(), "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120
+    )
+    assert verify.returncode == 0, verify.stderr
+
+    chunks = chunks_of(path)
+    ticks, pos = column(chunks, "/sessions/s1/error/position", "Scalars:scalars", "tick")
+    assert ticks == [r["tick"] for r in rows]
+    np.testing.assert_allclose([p[0] for p in pos], [r["pos_err"] for r in rows], equal_nan=True)
+    _, rot = column(chunks, "/sessions/s1/error/rotation", "Scalars:scalars", "tick")
+    np.testing.assert_allclose([p[0] for p in rot], [r["rot_err"] for r in rows], equal_nan=True)
+    _, q = column(chunks, "/sessions/s1/joints/q", "Scalars:scalars", "tick")
+    np.testing.assert_allclose(q, [r["q"] for r in rows])
+    age_ticks, _ = column(chunks, "/sessions/s1/timing/target_age", "Scalars:scalars", "tick")
+    assert age_ticks == [r["tick"] for r in rows if r["target_age_s"] is not None]
+    _, states = column(chunks, "/sessions/s1/state", "TextLog:text", "tick")
+    assert [s[0].split(": ")[1] for s in states] == ["idle", "tracking", "halting"]
+
+    # The URDF: visual meshes of every panda link under the session, joints driven per tick.
+    visual = [e for e in chunks if e.startswith("/sessions/s1/robot/panda/visual_geometries/")]
+    links = {e.split("/")[6] for e in visual}
+    assert {f"panda_link{i}" for i in range(8)} <= links and "panda_hand" in links
+    assert any(
+        "Asset3D:blob" in c.to_record_batch().schema.names for e in visual for c in chunks[e]
+    )
+    for i, name in enumerate(panda.joint_names):
+        jt, _ = column(chunks, f"/sessions/s1/joint_tf/{name}", "Transform3D:quaternion", "tick")
+        assert jt == ticks, name
+        _, child = column(
+            chunks, f"/sessions/s1/joint_tf/{name}", "Transform3D:child_frame", "tick"
+        )
+        assert child[0] == [f"s1/panda_link{i + 1}"]
+    _, achieved = column(chunks, "/sessions/s1/achieved", "Transform3D:translation", "tick")
+    np.testing.assert_allclose(
+        [a[0] for a in achieved], [r["achieved"]["position"] for r in rows], atol=1e-6
+    )
+
+    # Solves: the convergence trace per iteration, the summary per request.
+    it, perr = column(
+        chunks, "/solves/panda/convergence/position_error", "Scalars:scalars", "solver_iteration"
+    )
+    assert it == list(range(12 + 7))
+    np.testing.assert_allclose([p[0] for p in perr], [r.position_error for r in trace + trace[:7]])
+    req, status = column(chunks, "/solves/panda/result/status", "Scalars:scalars", "request")
+    assert req == [3, 4] and [s[0] for s in status] == [0.0, 2.0]
+    _, text = column(chunks, "/solves/panda/result/log", "TextLog:text", "request")
+    assert "solved" in text[0][0] and "timed_out" in text[1][0]
+
+
+def test_uploaded_model_gets_a_skeleton_and_per_session_files(
+    registry: Registry, tmp_path: Path
+) -> None:
+    rng = np.random.default_rng(3)
+    robot = registry.get("twolink")
+    rows = rows_for(robot, "u1", 30, rng)
+    cfg = TraceConfig(save_dir=tmp_path, per_session=True, run_name="run", flush_interval_s=0.05)
+    with Tracer(cfg, registry.get) as tracer:
+        for r in rows:
+            tracer.on_row(r)
+        assert tracer.flush()
+        tracer.end_session("u1")
+        assert tracer.flush()
+    session_file = tmp_path / "session-u1.rrd"
+    assert tracer.stats().files == [tmp_path / "run.rrd", session_file]
+    chunks = chunks_of(session_file)
+    ticks, strips = column(chunks, "/sessions/u1/robot/skeleton", "LineStrips3D:strips", "tick")
+    assert ticks == [r["tick"] for r in rows]
+    # base, joint a, joint b, tool: the last point is the tip, equal to the row's achieved pose.
+    last = np.asarray(strips[-1][0])
+    assert last.shape == (4, 3)
+    np.testing.assert_allclose(last[-1], rows[-1]["achieved"]["position"], atol=1e-6)
+    assert "/sessions/u1/error/position" not in chunks_of(tmp_path / "run.rrd")
+
+
+def test_malformed_rows_are_counted_not_fatal(registry: Registry, tmp_path: Path) -> None:
+    rng = np.random.default_rng(1)
+    good = rows_for(registry.get("panda"), "ok", 5, rng)
+    bad = dict(good[0], session="bad", q=[1.0])
+    with Tracer(TraceConfig(save_dir=tmp_path, run_name="run"), registry.get) as tracer:
+        tracer.on_row(bad)
+        assert tracer.flush()
+        for r in good:
+            tracer.on_row(r)
+        assert tracer.flush()
+        tracer.log_solve(
+            "nosuchmodel", 0, SolveResult([], np.zeros(0), Status.SOLVED, 0, 0, 0, 0, 0, "x")
+        )
+        assert tracer.flush()
+    stats = tracer.stats()
+    assert stats.errors == 2 and stats.rows_logged == 5
+
+
+def test_tracer_needs_a_sink() -> None:
+    with pytest.raises(ValueError, match="sink"):
+        Tracer(TraceConfig())
