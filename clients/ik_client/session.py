@@ -147,6 +147,9 @@ class Session:
         joints = reply.get("joints") or {}
         self.joint_names: list[str] = list(joints.get("name") or [])
         self.initial: list[float] = list(joints.get("position") or [])
+        self.pose: dict[str, list[float]] | None = reply.get("pose")
+        """Tip pose at the initial reference."""
+        self.limits: dict[str, list[float | None]] = dict(reply.get("limits") or {})
         self._timeout = timeout
         self._callbacks: list[RefCallback] = [on_ref] if on_ref is not None else []
         self._refs: collections.deque[dict[str, Any]] = collections.deque(maxlen=queue_size)

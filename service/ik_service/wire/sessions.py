@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import logging
+import math
 import queue
 import secrets
 import signal
@@ -41,6 +42,7 @@ from ik_service import errors
 from ik_service.diffik import Scheduler, Session, SessionParams
 from ik_service.diffik.tick import warmup
 from ik_service.models.registry import Registry
+from ik_service.solver.types import pose_to_lists
 from ik_service.wire.codes import Code, code_of
 
 log = logging.getLogger(__name__)
@@ -331,6 +333,12 @@ class SessionManager:
             "keys": keys,
             "params": sess.params.to_dict(),
             "joints": {"name": robot.joint_names, "position": sess.core.q.tolist()},
+            "pose": _pose_map(sess.core.pose()),
+            "limits": {
+                "lower": _finite_or_none(sess.core.lo),
+                "upper": _finite_or_none(sess.core.hi),
+                "velocity": sess.core.vmax.tolist(),
+            },
             "state": sess.state.value,
         }
 
@@ -402,6 +410,15 @@ class SessionManager:
         for e in live.entities:
             _undeclare_quietly(e)
         live.entities.clear()
+
+
+def _finite_or_none(values: Any) -> list[float | None]:
+    return [float(v) if math.isfinite(v) else None for v in values]
+
+
+def _pose_map(pose: Any) -> dict[str, list[float]]:
+    position, orientation = pose_to_lists(pose)
+    return {"position": position, "orientation": orientation}
 
 
 def _undeclare_quietly(entity: Any) -> None:

@@ -1,0 +1,96 @@
+"""A robot stand-in: consumes a session's joint references, publishes measured joints.
+
+It models a position-controlled arm as a first-order servo per joint
+(``q_meas += (q_ref - q_meas) * dt / T``) and publishes the measured joints on the session's
+``state`` key, which re-synchronises the reference while the session is idle.
+
+    python clients/examples/robot_standin.py --model panda --session <sid>
+
+(the session id is printed by stream_figure_eight.py). The last line is a JSON summary.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+import time
+
+import msgpack
+import zenoh
+
+
+def zenoh_config(connect: list[str]) -> zenoh.Config:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps(connect))
+    return conf
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
+    ap.add_argument("--connect", action="append", default=[], help="zenoh endpoint")
+    ap.add_argument("--model", default="panda")
+    ap.add_argument("--session", required=True, help="session id")
+    ap.add_argument("--rate", type=float, default=100.0, help="measured-joint rate [Hz]")
+    ap.add_argument("--servo-time", type=float, default=0.02, help="servo time constant T [s]")
+    ap.add_argument("--duration", type=float, default=10.0, help="stop after this long [s]")
+    args = ap.parse_args(argv)
+    connect = args.connect or ["tcp/127.0.0.1:7447"]
+    base = f"ik/v1/{args.model}/sess/{args.session}"
+    lock = threading.Lock()
+    latest: dict = {}
+    closed = threading.Event()
+    count = [0]
+
+    def on_ref(sample: zenoh.Sample) -> None:
+        ref = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+        with lock:
+            latest["ref"] = ref
+            count[0] += 1
+
+    def on_status(sample: zenoh.Sample) -> None:
+        if msgpack.unpackb(sample.payload.to_bytes(), raw=False).get("state") == "closed":
+            closed.set()
+
+    with zenoh.open(zenoh_config(connect)) as z:
+        subs = [z.declare_subscriber(f"{base}/ref", on_ref)]
+        subs.append(z.declare_subscriber(f"{base}/status", on_status))
+        pub = z.declare_publisher(
+            f"{base}/state", congestion_control=zenoh.CongestionControl.DROP, express=True
+        )
+        print(f"stand-in attached to {base}", flush=True)
+        q: list[float] | None = None
+        names: list[str] = []
+        dt = 1.0 / args.rate
+        seq = 0
+        lag_max = 0.0
+        t0 = time.monotonic()
+        next_t = t0
+        while not closed.is_set() and time.monotonic() - t0 < args.duration:
+            with lock:
+                ref = latest.get("ref")
+            if ref is not None:
+                if q is None:
+                    q, names = list(ref["position"]), list(ref["name"])
+                k = min(1.0, dt / args.servo_time)
+                q = [m + (r - m) * k for m, r in zip(q, ref["position"], strict=True)]
+                lag_max = max(
+                    lag_max, max(abs(r - m) for m, r in zip(q, ref["position"], strict=True))
+                )
+                seq += 1
+                pub.put(msgpack.packb({"seq": seq, "joints": {"name": names, "position": q}}))
+            next_t += dt
+            closed.wait(max(0.0, next_t - time.monotonic()))
+        for sub in subs:
+            sub.undeclare()
+        pub.undeclare()
+    print(json.dumps({"refs": count[0], "states_sent": seq, "max_lag_rad": lag_max,
+                      "session_closed": closed.is_set()}), flush=True)  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

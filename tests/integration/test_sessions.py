@@ -1,0 +1,417 @@
+"""Streaming sessions end to end: a session service process, client processes, real zenoh.
+
+The service runs as its own process (``python -m ik_service.wire.sessions``, the sessions part of
+the service) on a free loopback port with multicast scouting off; clients are this test process
+or further subprocesses (a killed client, the sample clients).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+import zenoh
+
+from ik_client.session import SessionError, open_session
+from ik_service.models import load_preset
+from ik_service.solver.types import pose_to_lists
+
+pytestmark = pytest.mark.integration
+
+ROOT = Path(__file__).resolve().parents[2]
+PY = sys.executable
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def zconf(endpoint: str) -> zenoh.Config:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    return conf
+
+
+def poll(cond, timeout: float, what: str):
+    deadline = time.monotonic() + timeout
+    ev = threading.Event()
+    while True:
+        value = cond()
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        ev.wait(0.01)
+
+
+@pytest.fixture(scope="module")
+def endpoint():
+    port = free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    proc = subprocess.Popen(
+        [PY, "-m", "ik_service.wire.sessions", "--listen", ep, "--models", "panda,ur5",
+         "--max-sessions", "6"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
+    )  # fmt: skip
+    assert proc.stdout is not None
+    line = proc.stdout.readline()  # the service prints one line when ready (bounded by its start)
+    assert "sessions ready" in line, line
+    yield ep
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
+@pytest.fixture()
+def z(endpoint):
+    with zenoh.open(zconf(endpoint)) as session:
+        yield session
+
+
+@pytest.fixture(scope="module")
+def panda():
+    return load_preset("panda")
+
+
+def start_pose(panda):
+    q0 = panda.mid_values()
+    q0[3] = -1.6
+    return q0, panda.fk(q0)
+
+
+def initial(panda, q0):
+    return {"name": panda.joint_names, "position": q0.tolist()}
+
+
+class Streamer:
+    """Sends the same target at a fixed rate from a background thread (bounded in time)."""
+
+    def __init__(self, session, pose, rate=100.0, duration=10.0) -> None:
+        self.session, self.pose, self.period, self.duration = session, pose, 1 / rate, duration
+        self.stop = threading.Event()
+        self.last_sent = 0.0
+        self.thread = threading.Thread(target=self.run, daemon=True)
+        self.thread.start()
+
+    def run(self) -> None:
+        end = time.monotonic() + self.duration
+        while not self.stop.is_set() and time.monotonic() < end:
+            self.session.send_target(self.pose)
+            self.last_sent = time.monotonic()
+            self.stop.wait(self.period)
+
+    def halt(self) -> float:
+        self.stop.set()
+        self.thread.join(2)
+        return self.last_sent
+
+
+def lists(pose):
+    p, o = pose_to_lists(pose)
+    return {"position": p, "orientation": o}
+
+
+def test_open_reply_and_keys(z, panda):
+    q0, _ = start_pose(panda)
+    with open_session(z, "panda", rate_hz=250, tau=0.1, initial=initial(panda, q0)) as s:
+        assert s.keys["ref"] == f"ik/v1/panda/sess/{s.sid}/ref"
+        assert s.params["rate_hz"] == 250 and s.params["tau"] == {
+            "position": 0.1,
+            "orientation": 0.1,
+        }
+        assert s.params["tip"] == "panda_hand_tcp"
+        np.testing.assert_allclose(s.initial, q0)
+        # publishers and subscribers exist before the reply: the first refs arrive without retry
+        refs = list(s.refs(timeout=2.0, max_count=5))
+        assert len(refs) == 5 and all(r["session"] == s.sid and r["state"] == "idle" for r in refs)
+        np.testing.assert_allclose(refs[-1]["position"], q0)
+
+
+def test_error_decays_at_tau(z, panda):
+    tau, rate = 0.1, 500
+    q0, pose0 = start_pose(panda)
+    target = lists(pose0)
+    target["position"][0] += 0.01
+    target["position"][2] -= 0.008
+    with open_session(z, "panda", rate_hz=rate, tau=tau, damping=1e-6, stale_timeout=1.0,
+                      initial=initial(panda, q0)) as s:  # fmt: skip
+        st = Streamer(s, target, rate=50, duration=5)
+        first = None
+        got = {}
+        for ref in s.refs(timeout=2.0, max_count=5000):
+            if ref["state"] != "tracking":
+                continue
+            if first is None:
+                first = ref
+            k = ref["seq"] - first["seq"]
+            got[k] = ref["pos_err"]
+            if k >= 5 * tau * rate + 5:
+                break
+        st.halt()
+    assert first is not None
+    e0 = first["pos_err"]
+    assert e0 == pytest.approx(math.hypot(0.01, 0.008), rel=1e-3)
+    one_tau = got[int(tau * rate)] / e0
+    five_tau = got[int(5 * tau * rate)] / e0
+    assert one_tau == pytest.approx(math.exp(-1), abs=0.03)
+    assert five_tau < 0.01
+
+
+def test_references_respect_limits_under_jumping_targets(z, panda):
+    rng = np.random.default_rng(7)
+    rate = 500
+    with open_session(z, "panda", rate_hz=rate, tau=0.01, velocity_scale=0.5,
+                      limit_margin=0.05) as s:  # fmt: skip
+        lo = np.array(s.limits["lower"], dtype=float)
+        hi = np.array(s.limits["upper"], dtype=float)
+        vmax = np.array(s.limits["velocity"])
+        np.testing.assert_allclose(vmax, panda.velocity * 0.5)
+        np.testing.assert_allclose(lo, panda.lower + 0.05)
+        end = time.monotonic() + 1.5
+        while time.monotonic() < end:
+            s.send_target(lists(panda.fk(panda.random_values(rng))))
+            threading.Event().wait(0.02)
+        refs = s.drain()
+    tracking = [r for r in refs if r["state"] in ("tracking", "halting")]
+    assert len(tracking) > 300
+    prev = None
+    saturated = 0
+    for r in refs:
+        q, dq = np.array(r["position"]), np.array(r["velocity"])
+        assert np.all(np.abs(dq) <= vmax * (1 + 1e-9))
+        assert np.all(q >= lo - 1e-9) and np.all(q <= hi + 1e-9)
+        if np.max(np.abs(dq) / vmax) > 0.999:
+            saturated += 1
+        if prev is not None and r["seq"] == prev["seq"] + 1:
+            step = np.abs(q - np.array(prev["position"]))
+            assert np.all(step <= vmax / rate * (1 + 1e-6))
+        prev = r
+    assert saturated > 100  # far targets are approached at the velocity limits
+
+
+def test_stale_target_halts_within_timeout_plus_halt_time(z, panda):
+    stale, halt = 0.1, 0.2
+    q0, pose0 = start_pose(panda)
+    target = lists(pose0)
+    target["position"][1] += 0.3  # far: moving at the limits when the stream stops
+    with open_session(z, "panda", rate_hz=500, tau=0.05, stale_timeout=stale, halt_time=halt,
+                      initial=initial(panda, q0)) as s:  # fmt: skip
+        st = Streamer(s, target, rate=100, duration=5)
+        poll(lambda: (s.status or {}).get("state") == "tracking", 3, "tracking")
+        poll(lambda: s.last_ref and max(map(abs, s.last_ref["velocity"])) > 0.3, 3, "motion")
+        last = st.halt()
+        halted = s.wait_status(lambda m: m["state"] == "halted", 3)
+        t_halted = time.monotonic()
+        assert halted is not None and halted["reason"] == "halted"
+        assert t_halted - last <= stale + halt + 0.1
+        refs = s.drain()
+        assert any(r["state"] == "halting" for r in refs)
+        assert refs[-1]["velocity"] == [0.0] * 7 or s.last_ref["velocity"] == [0.0] * 7
+        q_hold = s.last_ref["position"]
+        n = s.last_ref["seq"]
+        poll(lambda: s.last_ref["seq"] > n + 20, 2, "more refs")
+        assert s.last_ref["position"] == q_hold and s.last_ref["state"] == "halted"
+
+
+KILLED_CLIENT = r"""
+import json, sys, time, zenoh
+from ik_client.session import open_session
+conf = zenoh.Config()
+conf.insert_json5("mode", '"peer"')
+conf.insert_json5("scouting/multicast/enabled", "false")
+conf.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
+z = zenoh.open(conf)
+s = open_session(z, "panda", rate_hz=200, stale_timeout=30.0, idle_timeout=600.0)
+pose = s.pose
+pose["position"][2] += 0.1
+s.send_target(pose)
+print(s.sid, flush=True)
+for _ in range(6000):  # until killed (bounded: 60 s)
+    s.send_target(pose)
+    time.sleep(0.01)
+"""
+
+
+def test_killed_client_closes_its_session_within_2s(z, endpoint):
+    proc = subprocess.Popen([PY, "-c", KILLED_CLIENT, endpoint], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        sid = proc.stdout.readline().strip()
+        assert sid, "client did not open a session"
+        statuses: list[dict] = []
+        sub = z.declare_subscriber(
+            f"ik/v1/panda/sess/{sid}/status",
+            lambda smp: statuses.append(msgpack.unpackb(smp.payload.to_bytes())),
+        )
+        poll(lambda: any(m["state"] == "tracking" for m in statuses), 3, "tracking")
+        os.kill(proc.pid, signal.SIGKILL)
+        t_kill = time.monotonic()
+        proc.wait(5)
+        poll(lambda: any(m["state"] == "closed" for m in statuses), 2.0, "closed within 2 s")
+        elapsed = time.monotonic() - t_kill
+        sub.undeclare()
+        closed = next(m for m in statuses if m["state"] == "closed")
+        assert closed["reason"] == "client_lost"
+        assert elapsed < 2.0
+        with pytest.raises(SessionError) as err:
+            from ik_client.session import request
+
+            request(z, "ik/v1/panda/svc/session/close", {"v": 1, "session": sid})
+        assert err.value.name == "UNKNOWN_SESSION"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+
+
+def converged(s, tol=1e-4) -> bool:
+    ref = s.last_ref or {}
+    return (
+        ref.get("state") == "tracking" and ref.get("pos_err") is not None and ref["pos_err"] < tol
+    )
+
+
+def test_two_sessions_do_not_interfere(z, panda):
+    q0, pose0 = start_pose(panda)
+    a_t, b_t = lists(pose0), lists(pose0)
+    a_t["position"][0] += 0.03
+    b_t["position"][2] += 0.03
+    with (
+        open_session(z, "panda", rate_hz=500, tau=0.05, initial=initial(panda, q0)) as a,
+        open_session(z, "panda", rate_hz=250, tau=0.1, initial=initial(panda, q0)) as b,
+    ):
+        assert a.sid != b.sid
+        sa, sb = Streamer(a, a_t, 100, 5), Streamer(b, b_t, 100, 5)
+        for _ in range(3):
+            b.send_raw(b"\x00not msgpack")
+        poll(lambda: converged(a), 5, "a converged")
+        poll(lambda: converged(b), 5, "b converged")
+        qa, qb = np.array(a.last_ref["position"]), np.array(b.last_ref["position"])
+        pa, pb = panda.fk(qa).translation, panda.fk(qb).translation
+        np.testing.assert_allclose(pa, a_t["position"], atol=2e-4)
+        np.testing.assert_allclose(pb, b_t["position"], atol=2e-4)
+        refs_a, refs_b = a.drain(), b.drain()
+        assert all(r["session"] == a.sid for r in refs_a)
+        assert all(r["session"] == b.sid for r in refs_b)
+        poll(lambda: (b.status or {}).get("rejected") == 3, 2, "b rejected count")
+        poll(lambda: (a.status or {}).get("ticks", 0) > 0, 2, "a status")
+        assert a.status["rejected"] == 0
+        sa.halt()
+        sb.halt()
+
+
+def test_bad_targets_counted_and_ignored(z, panda):
+    q0, pose0 = start_pose(panda)
+    good = lists(pose0)
+    good["position"][0] += 0.01
+    with open_session(z, "panda", rate_hz=500, tau=0.05, initial=initial(panda, q0)) as s:
+        st = Streamer(s, good, 100, 5)
+        poll(lambda: (s.last_ref or {}).get("state") == "tracking", 3, "tracking")
+        bad = [
+            b"garbage",
+            {"seq": 10**6},
+            {"seq": 10**6 + 1, "pose": {"position": [0, 0], "orientation": [0, 0, 0, 1]}},
+            {"seq": 10**6 + 2, "pose": {"position": [0, 0, 0], "orientation": [0, 0, 0, 0]}},
+            {"seq": 10**6 + 3, "pose": {"position": [0, 0, 0], "orientation": [0, 0, 0, 3]}},
+            {
+                "seq": 10**6 + 4,
+                "pose": {"position": [1e308 * 10, 0, 0], "orientation": [0, 0, 0, 1]},
+            },
+            [1, 2, 3],
+        ]
+        for msg in bad:
+            s.send_raw(msg if isinstance(msg, bytes) else msgpack.packb(msg))
+        poll(lambda: (s.status or {}).get("rejected") == len(bad), 3, "rejected count")
+        poll(lambda: s.last_ref["pos_err"] < 1e-4, 3, "converged on the good target")
+        assert s.last_ref["state"] == "tracking"
+        assert s.last_ref["target_seq"] < 10**6
+        st.halt()
+
+
+def test_update_pause_resume_and_errors(z, panda):
+    q0, pose0 = start_pose(panda)
+    with open_session(z, "panda", rate_hz=200, initial=initial(panda, q0)) as s:
+        st = Streamer(s, lists(pose0), 100, 5)
+        poll(lambda: (s.status or {}).get("state") == "tracking", 3, "tracking")
+        s.pause()
+        assert s.wait_status(lambda m: m["state"] == "halted" and m["paused"], 3)
+        s.resume()
+        assert s.wait_status(lambda m: m["state"] == "tracking", 3)
+        eff = s.update({"rate_hz": 100, "tau": {"orientation": 0.2}})
+        assert eff["rate_hz"] == 100 and eff["tau"] == {"position": 0.05, "orientation": 0.2}
+        with pytest.raises(SessionError) as err:
+            s.update({"rate_hz": 5000})
+        assert err.value.name == "INVALID_OPTIONS" and "rate_hz" in err.value.message
+        st.halt()
+    for kwargs, name in [
+        ({"rate_hz": 10}, "MALFORMED_REQUEST"),
+        ({"tip": "nope"}, "INVALID_LINK_NAME"),
+        ({"solver": "magic"}, "MALFORMED_REQUEST"),
+        ({"initial": {"name": ["a"], "position": [0.0]}}, "INVALID_JOINT_NAME"),
+        ({"bogus": 1}, "MALFORMED_REQUEST"),
+    ]:
+        with pytest.raises(SessionError) as err:
+            open_session(z, "panda", **kwargs)
+        assert err.value.name == name, (kwargs, err.value)
+        assert err.value.message
+    with pytest.raises(SessionError) as err:
+        open_session(z, "nosuchmodel")
+    assert err.value.name == "INVALID_GROUP_NAME" and "panda" in err.value.message
+
+
+def test_session_limit(z):
+    opened = []
+    try:
+        with pytest.raises(SessionError) as err:
+            for _ in range(10):
+                opened.append(open_session(z, "ur5", rate_hz=50))
+        assert err.value.name == "SESSION_LIMIT"
+        assert len(opened) <= 6
+    finally:
+        for s in opened:
+            s.close()
+
+
+def test_sample_clients_figure_eight_and_standin(endpoint):
+    ex = ROOT / "clients" / "examples"
+    fig = subprocess.Popen(
+        [PY, str(ex / "stream_figure_eight.py"), "--connect", endpoint, "--duration", "3"],
+        stdout=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        assert fig.stdout is not None
+        first = fig.stdout.readline()
+        sid = first.split()[1]
+        standin = subprocess.run(
+            [PY, str(ex / "robot_standin.py"), "--connect", endpoint, "--session", sid,
+             "--duration", "8"],
+            capture_output=True, text=True, timeout=30,
+        )  # fmt: skip
+        out, _ = fig.communicate(timeout=30)
+    finally:
+        if fig.poll() is None:
+            fig.kill()
+    summary = json.loads(out.strip().splitlines()[-1])
+    assert summary["refs_tracking"] > 500
+    assert summary["pos_err_max_m"] < 0.005
+    assert summary["rejected"] == 0
+    stand = json.loads(standin.stdout.strip().splitlines()[-1])
+    assert stand["refs"] > 500 and stand["states_sent"] > 50
+    assert stand["session_closed"] is True
