@@ -6,6 +6,7 @@ Use :class:`IKSolver` (one per model)::
     result = solver.solve(make_pose([0.4, 0.1, 0.5], [1, 0, 0, 0]), options=SolveOptions())
 """
 
+from ik_service.solver.solver import IKSolver, SeedDatabase
 from ik_service.solver.types import (
     IterationRecord,
     SolveOptions,
@@ -16,7 +17,9 @@ from ik_service.solver.types import (
 )
 
 __all__ = [
+    "IKSolver",
     "IterationRecord",
+    "SeedDatabase",
     "SolveOptions",
     "SolveResult",
     "Status",
