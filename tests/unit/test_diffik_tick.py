@@ -283,3 +283,46 @@ def test_initial_values_inside_margin_band_stay_legal(panda):
     for _ in range(50):
         core.track(target, None, params.dt)
         assert core.q[0] <= q0[0] + 1e-12
+
+
+def test_compiled_linearization_matches_pinocchio():
+    """The compiled tick's error and Jacobian equal Pinocchio's, on chains with off-chain joints."""
+    rng = np.random.default_rng(3)
+    wrist = model_from_urdf("wrist", CONTINUOUS_URDF, "tool")
+    for robot in (load_preset("panda"), load_preset("baxter"), load_preset("ur5"), wrist):
+        for tip in robot.tips:
+            for exact in (True, False):
+                core = DiffIK(
+                    robot, SessionParams(tip=tip, exact_jacobian=exact), robot.mid_values()
+                )
+                for _ in range(5):
+                    core.q[:] = robot.random_values(rng)
+                    target = robot.fk(robot.random_values(rng), tip)
+                    info = core.evaluate(target)
+                    ref = linearize_world(robot, core.q, core.frame_id, target, exact=exact)
+                    np.testing.assert_allclose(info.e, ref.e, atol=1e-10)
+                    np.testing.assert_allclose(info.J, ref.J, atol=1e-10)
+                    np.testing.assert_allclose(info.R, ref.pose.rotation, atol=1e-12)
+                    np.testing.assert_allclose(info.p, ref.pose.translation, atol=1e-12)
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    pos=st.lists(st.floats(-10, 10), min_size=3, max_size=3),
+    quat=st.lists(st.floats(-1, 1), min_size=4, max_size=4),
+)
+def test_parse_pose_matches_make_pose(pos, quat):
+    from ik_service.diffik.session import parse_pose
+    from ik_service.errors import InvalidTarget
+    from ik_service.solver.types import make_pose
+
+    try:
+        expect = make_pose(pos, quat)
+    except InvalidTarget as exc:
+        with pytest.raises(InvalidTarget) as err:
+            parse_pose(pos, quat)
+        assert err.value.message == exc.message
+        return
+    R, p = parse_pose(pos, quat)
+    np.testing.assert_allclose(R, expect.rotation, atol=1e-12)
+    np.testing.assert_allclose(p, expect.translation, atol=0)

@@ -10,6 +10,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from ik_service.solver.kernel import _jlog3, _log3, fk_chain
+
 
 @njit(cache=True, fastmath=False)
 def dls_step(
@@ -136,3 +138,155 @@ def condition(J: np.ndarray) -> float:  # pragma: no cover - compiled
     if w[0] <= 1e-300:
         return np.inf
     return np.sqrt(w[-1] / w[0])
+
+
+@njit(cache=True)
+def linearize_chain(
+    placement: np.ndarray,
+    axis: np.ndarray,
+    kind: np.ndarray,
+    tip: np.ndarray,
+    index: np.ndarray,
+    q: np.ndarray,
+    p_d: np.ndarray,
+    R_d: np.ndarray,
+    exact: bool,
+    e: np.ndarray,
+    J: np.ndarray,
+    R: np.ndarray,
+    p: np.ndarray,
+) -> None:  # pragma: no cover - compiled
+    """World-aligned split error, its Jacobian and the tip pose of a chain at joint values ``q``.
+
+    Args:
+        placement: (m, 4, 4) chain joint placements (``Chain.placement``).
+        axis: (m, 3) joint axes.
+        kind: (m,) joint kinds.
+        tip: (4, 4) tip placement.
+        index: (m,) index of each chain joint in ``q``.
+        q: (n,) joint values.
+        p_d: (3,) desired position.
+        R_d: (3, 3) desired rotation.
+        exact: multiply the rotation rows by ``Jlog3(R_d R^T)``.
+        e: (6,) output error ``[p_d - p; Log(R_d R^T)]``.
+        J: (6, n) output Jacobian (columns of joints off the chain are zero).
+        R: (3, 3) output tip rotation.
+        p: (3,) output tip position.
+
+    """
+    m = index.shape[0]
+    x = np.empty(m)
+    for k in range(m):
+        x[k] = q[index[k]]
+    origins = np.empty((m, 3))
+    axes_w = np.empty((m, 3))
+    ws = np.empty((7, 3))
+    fk_chain(placement, axis, kind, tip, x, R, p, origins, axes_w, ws)
+    Rerr = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            Rerr[i, j] = R_d[i, 0] * R[j, 0] + R_d[i, 1] * R[j, 1] + R_d[i, 2] * R[j, 2]
+    w = np.empty(3)
+    theta = _log3(Rerr, w)
+    for i in range(3):
+        e[i] = p_d[i] - p[i]
+        e[3 + i] = w[i]
+    Jl = np.eye(3)
+    if exact:
+        _jlog3(w, theta, Jl)
+    J[:, :] = 0.0
+    for k in range(m):
+        c = index[k]
+        a0, a1, a2 = axes_w[k, 0], axes_w[k, 1], axes_w[k, 2]
+        if kind[k] == 1:
+            J[0, c] = a0
+            J[1, c] = a1
+            J[2, c] = a2
+        else:
+            d0 = p[0] - origins[k, 0]
+            d1 = p[1] - origins[k, 1]
+            d2 = p[2] - origins[k, 2]
+            J[0, c] = a1 * d2 - a2 * d1
+            J[1, c] = a2 * d0 - a0 * d2
+            J[2, c] = a0 * d1 - a1 * d0
+            for i in range(3):
+                J[3 + i, c] = Jl[i, 0] * a0 + Jl[i, 1] * a1 + Jl[i, 2] * a2
+
+
+@njit(cache=True)
+def track(
+    placement: np.ndarray,
+    axis: np.ndarray,
+    kind: np.ndarray,
+    tip: np.ndarray,
+    index: np.ndarray,
+    q: np.ndarray,
+    p_d: np.ndarray,
+    R_d: np.ndarray,
+    twist: np.ndarray,
+    has_twist: bool,
+    gain: np.ndarray,
+    rho: float,
+    inv_vmax: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    wrap: np.ndarray,
+    dt: float,
+    exact: bool,
+    e: np.ndarray,
+    J: np.ndarray,
+    R: np.ndarray,
+    p: np.ndarray,
+    dq: np.ndarray,
+) -> tuple[float, int]:  # pragma: no cover - compiled
+    """One whole DLS tick: linearise, ``V = gain e (+ twist)``, :func:`dls_step`, :func:`integrate`.
+
+    Arguments as in :func:`linearize_chain` and :func:`dls_step`; ``q`` is updated in place and
+    ``e``, ``J``, ``R``, ``p`` describe the reference *before* the step.
+
+    Returns:
+        (velocity scale applied, number of joints clamped by the position band).
+
+    """
+    linearize_chain(placement, axis, kind, tip, index, q, p_d, R_d, exact, e, J, R, p)
+    V = np.empty(6)
+    for i in range(6):
+        V[i] = gain[i] * e[i]
+        if has_twist:
+            V[i] += twist[i]
+    scale, clamped = dls_step(J, V, rho, inv_vmax, lo, hi, q, dt, dq)
+    integrate(q, dq, dt, lo, hi, wrap)
+    return scale, clamped
+
+
+@njit(cache=True)
+def quaternion(R: np.ndarray) -> tuple[float, float, float, float]:  # pragma: no cover
+    """Unit quaternion ``(x, y, z, w)`` of a rotation matrix, ``w >= 0``."""
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    if tr > 0.0:
+        s = np.sqrt(tr + 1.0) * 2.0
+        w = 0.25 * s
+        x = (R[2, 1] - R[1, 2]) / s
+        y = (R[0, 2] - R[2, 0]) / s
+        z = (R[1, 0] - R[0, 1]) / s
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2]) * 2.0
+        w = (R[2, 1] - R[1, 2]) / s
+        x = 0.25 * s
+        y = (R[0, 1] + R[1, 0]) / s
+        z = (R[0, 2] + R[2, 0]) / s
+    elif R[1, 1] > R[2, 2]:
+        s = np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2]) * 2.0
+        w = (R[0, 2] - R[2, 0]) / s
+        x = (R[0, 1] + R[1, 0]) / s
+        y = 0.25 * s
+        z = (R[1, 2] + R[2, 1]) / s
+    else:
+        s = np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1]) * 2.0
+        w = (R[1, 0] - R[0, 1]) / s
+        x = (R[0, 2] + R[2, 0]) / s
+        y = (R[1, 2] + R[2, 1]) / s
+        z = 0.25 * s
+    if w < 0.0:
+        x, y, z, w = -x, -y, -z, -w
+    return x, y, z, w

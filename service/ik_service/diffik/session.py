@@ -22,18 +22,20 @@ import threading
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
-import pinocchio as pin
 
+from ik_service.diffik import _kernels
 from ik_service.diffik.params import SessionParams
 from ik_service.diffik.tick import DiffIK, StepInfo
 from ik_service.errors import IKError, InvalidOptions, InvalidSeed, InvalidTarget
 from ik_service.models.robot import RobotModel
-from ik_service.solver.types import make_pose
 
 Publish = Callable[[dict[str, Any]], None]
+
+COND_EVERY = 10
+"""The condition number in trace rows is refreshed every 10 ticks (an eigenvalue solve)."""
 
 STATUS_PERIOD_NS = 50_000_000
 """Status messages are published on every state change and at least every 50 ms (20 Hz)."""
@@ -55,7 +57,7 @@ class Target:
 
     Attributes:
         seq: sender's sequence number.
-        pose: desired tip pose.
+        pose: desired tip pose as ``(R (3, 3), p (3,))`` arrays.
         twist: feed-forward twist (6,) or None.
         arrival_ns: service clock (monotonic) at arrival [ns].
         position: the position as sent [m] (for traces).
@@ -64,7 +66,7 @@ class Target:
     """
 
     seq: int
-    pose: pin.SE3
+    pose: tuple[np.ndarray, np.ndarray]
     twist: np.ndarray | None
     arrival_ns: int
     position: list[float]
@@ -78,11 +80,6 @@ class Measured:
     seq: int
     values: np.ndarray
     arrival_ns: int
-
-
-class _Held(NamedTuple):
-    pose: pin.SE3
-    J: np.ndarray
 
 
 class Session:
@@ -167,6 +164,7 @@ class Session:
         self.last_lateness_ns = 0
         self.max_lateness_ns = 0
         self.last_error = ""
+        self._cond = math.nan
         self._pos_err: float | None = None
         self._rot_err: float | None = None
         self._set_params_derived(self.params)
@@ -198,7 +196,7 @@ class Session:
                 raise InvalidTarget(f"seq {seq} is not newer than the last accepted seq {last}")
             pose = msg["pose"]
             position, orientation = pose["position"], pose["orientation"]
-            se3 = make_pose(position, orientation, "target pose")
+            se3 = parse_pose(position, orientation, "target pose")
             twist = None
             raw = msg.get("twist")
             if raw is not None:
@@ -319,7 +317,7 @@ class Session:
         state: State = self.state
         core = self.core
         dt = self.dt
-        info: StepInfo | _Held | None = None
+        info: StepInfo | None = None
 
         if state is State.TRACKING and (self._closing or self._paused or not fresh):
             reason = self._closing or ("paused" if self._paused else "stale_target")
@@ -364,8 +362,8 @@ class Session:
                     core.resync(measured.values)
             e = None
             if target is not None:
-                pose, e, J = core.linearize(target.pose)
-                info = _Held(pose, J)
+                info = core.evaluate(target.pose)
+                e = info.e
         if e is not None:
             self._pos_err = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
             self._rot_err = math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5])
@@ -394,11 +392,14 @@ class Session:
         on_row = self.on_row
         if on_row is not None:
             if info is not None:
-                pose, J = info.pose, info.J
+                R, p, J = info.R, info.p, info.J
+                if self.ticks % COND_EVERY == 1 or self._cond != self._cond:
+                    self._cond = core.condition(J)
             else:
-                pose, J = core.pose(), None
-            quat = pin.Quaternion(pose.rotation).coeffs()
-            cond = core.condition(J) if J is not None else math.nan
+                pose = core.pose()
+                R, p = pose.rotation, pose.translation
+                self._cond = math.nan
+            qx, qy, qz, qw = _kernels.quaternion(R)
             on_row(
                 {
                     "session": self.sid,
@@ -414,14 +415,11 @@ class Session:
                     "joint_names": self.joint_names,
                     "lateness_s": self.last_lateness_ns / 1e9,
                     "target_age_s": age_s,
-                    "cond": cond,
+                    "cond": self._cond,
                     "target": None
                     if target is None
                     else {"position": target.position, "orientation": target.orientation},
-                    "achieved": {
-                        "position": pose.translation.tolist(),
-                        "orientation": quat.tolist(),
-                    },
+                    "achieved": {"position": p.tolist(), "orientation": [qx, qy, qz, qw]},
                     "tip": core.tip,
                 }
             )
@@ -491,6 +489,52 @@ class Session:
 
 def _replace(params: SessionParams, **changes: Any) -> SessionParams:
     return dataclasses.replace(params, **changes)
+
+
+def parse_pose(
+    position: Any, orientation: Any, what: str = "target"
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(R, p)`` arrays of a pose; the checks and messages of ``solver.types.make_pose``.
+
+    Plain Python on the 7 numbers (a few microseconds, against ~60 for the numpy version): it runs
+    in zenoh callback threads for every target.
+
+    Raises:
+        InvalidTarget: a value is not finite, the sizes are wrong, or the quaternion is zero or not
+            unit length (``| |q| - 1 | > 1e-3``; it is normalised within that band).
+
+    """
+    try:
+        p = [float(v) for v in position]
+        quat = [float(v) for v in orientation]
+    except (TypeError, ValueError) as exc:
+        raise InvalidTarget(f"{what}: position and orientation must be lists of numbers") from exc
+    if len(p) != 3:
+        raise InvalidTarget(f"{what}: position must have 3 values [x, y, z], got {len(p)}")
+    if len(quat) != 4:
+        raise InvalidTarget(
+            f"{what}: orientation must have 4 values [qx, qy, qz, qw], got {len(quat)}"
+        )
+    if not all(map(math.isfinite, p)) or not all(map(math.isfinite, quat)):
+        raise InvalidTarget(f"{what}: position and orientation must be finite (no NaN or inf)")
+    x, y, z, w = quat
+    norm = math.sqrt(x * x + y * y + z * z + w * w)
+    if norm < 1e-9:
+        raise InvalidTarget(f"{what}: orientation quaternion is zero; give a unit quaternion")
+    if abs(norm - 1.0) > 1e-3:
+        raise InvalidTarget(
+            f"{what}: orientation quaternion has norm {norm:.6g}; it must be unit length "
+            "(within 1e-3)"
+        )
+    x, y, z, w = x / norm, y / norm, z / norm, w / norm
+    R = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+    return R, np.array(p)
 
 
 def _describe(exc: BaseException, what: str) -> str:

@@ -28,7 +28,7 @@ error obeys ``de/dt = -K e`` to first order: it decays at the time constants ``t
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+from typing import NamedTuple, TypeAlias
 
 import numpy as np
 import pinocchio as pin
@@ -56,20 +56,41 @@ def warmup() -> None:
 class StepInfo(NamedTuple):
     """What one tracking step computed (at the reference before the step).
 
+    The arrays are the core's buffers: valid until its next step.
+
     Attributes:
-        pose: tip pose at the reference before the step.
+        R: tip rotation (3, 3) before the step.
+        p: tip position (3,) [m] before the step.
         e: world-aligned split error (6,) [m, rad] before the step.
         J: its matching Jacobian (6, n).
         scale: velocity-limit scale applied (1.0 when no limit was active).
-        clamped: number of joints whose velocity was clamped by a position limit.
+        clamped: number of joints whose velocity was clamped by a position limit (or, for the QP,
+            whose bound is active).
 
     """
 
-    pose: pin.SE3
+    R: np.ndarray
+    p: np.ndarray
     e: np.ndarray
     J: np.ndarray
     scale: float
     clamped: int
+
+    @property
+    def pose(self) -> pin.SE3:
+        """Tip pose before the step (a copy)."""
+        return pin.SE3(self.R.copy(), self.p.copy())
+
+
+Target: TypeAlias = pin.SE3 | tuple[np.ndarray, np.ndarray]
+"""A desired tip pose: a ``pin.SE3`` or ``(R (3, 3), p (3,))`` contiguous float arrays."""
+
+
+def target_arrays(target: Target) -> tuple[np.ndarray, np.ndarray]:
+    """``(R, p)`` of a target as contiguous float arrays."""
+    if isinstance(target, pin.SE3):
+        return np.ascontiguousarray(target.rotation), np.ascontiguousarray(target.translation)
+    return target
 
 
 class DiffIK:
@@ -100,6 +121,12 @@ class DiffIK:
         self._data = self.robot.data
         self._e = np.zeros(6)
         self._V = np.zeros(6)
+        self._J = np.zeros((6, self.n))
+        self._R = np.eye(3)
+        self._p = np.zeros(3)
+        self._no_twist = np.zeros(6)
+        chain = robot.chain(self.tip)
+        self._chain = (chain.placement, chain.axis, chain.kind, chain.tip_placement, chain.index)
         self._eye6 = np.eye(6)
         self._qp_failures = 0
         self.params = params
@@ -136,9 +163,9 @@ class DiffIK:
     def linearize(self, target: pin.SE3) -> tuple[pin.SE3, np.ndarray, np.ndarray]:
         """Tip pose, world-aligned split error and matching Jacobian at :attr:`q`.
 
-        The same quantities as :func:`ik_service.solver.pose_error.linearize_world` (the unit tests
-        check it), computed on this session's own ``pin.Data`` with fewer temporaries. The returned
-        error array is reused by the next call.
+        Pinocchio version, on this session's own ``pin.Data``: the reference that the unit tests
+        hold the compiled :meth:`evaluate` (used by the ticks) and
+        :func:`ik_service.solver.pose_error.linearize_world` to. The error array is reused.
         """
         model, data, fid = self._model, self._data, self.frame_id
         q = self.q if self._values_are_q else self.robot.to_q(self.q)
@@ -147,14 +174,21 @@ class DiffIK:
         J = pin.getFrameJacobian(model, data, fid, _WORLD)
         R = pose.rotation
         R_err = target.rotation @ R.T
-        e = self._e
+        e = np.empty(6)
         e[:3] = target.translation - pose.translation
         e[3:] = pin.log3(R_err)
         if self.exact:
             J[3:] = pin.Jlog3(R_err) @ J[3:]
         return pose, e, J
 
-    def track(self, target: pin.SE3, twist: np.ndarray | None, dt: float) -> StepInfo:
+    def evaluate(self, target: Target) -> StepInfo:
+        """Tip pose, error and Jacobian at :attr:`q` (compiled; no step)."""
+        R_d, p_d = target_arrays(target)
+        e, J, R, p = self._e, self._J, self._R, self._p
+        _kernels.linearize_chain(*self._chain, self.q, p_d, R_d, self.exact, e, J, R, p)
+        return StepInfo(R, p, e, J, 1.0, 0)
+
+    def track(self, target: Target, twist: np.ndarray | None, dt: float) -> StepInfo:
         """One tracking step toward ``target``: updates :attr:`q` and :attr:`dq`.
 
         Args:
@@ -167,21 +201,41 @@ class DiffIK:
             The pose, error and Jacobian *before* the step (the error the step reduces).
 
         """
-        pose, e, J = self.linearize(target)
-        V = self._V
-        np.multiply(self.gain, e, out=V)
-        if twist is not None:
-            V += twist
-        scale = 1.0
+        R_d, p_d = target_arrays(target)
+        e, J, R, p = self._e, self._J, self._R, self._p
         if self.use_qp:
+            _kernels.linearize_chain(*self._chain, self.q, p_d, R_d, self.exact, e, J, R, p)
+            V = self._V
+            np.multiply(self.gain, e, out=V)
+            if twist is not None:
+                V += twist
             dq, clamped = self._qp(J, V, dt)
             self.dq[:] = dq
-        else:
-            scale, clamped = _kernels.dls_step(
-                J, V, self.rho, self.inv_vmax, self.lo, self.hi, self.q, dt, self.dq
-            )
-        _kernels.integrate(self.q, self.dq, dt, self.lo, self.hi, self._wrap)
-        return StepInfo(pose, e, J, scale, clamped)
+            _kernels.integrate(self.q, self.dq, dt, self.lo, self.hi, self._wrap)
+            return StepInfo(R, p, e, J, 1.0, clamped)
+        has_twist = twist is not None
+        scale, clamped = _kernels.track(
+            *self._chain,
+            self.q,
+            p_d,
+            R_d,
+            twist if twist is not None else self._no_twist,
+            has_twist,
+            self.gain,
+            self.rho,
+            self.inv_vmax,
+            self.lo,
+            self.hi,
+            self._wrap,
+            dt,
+            self.exact,
+            e,
+            J,
+            R,
+            p,
+            self.dq,
+        )
+        return StepInfo(R, p, e, J, scale, clamped)
 
     def halt(self, dt: float) -> bool:
         """One step of the smooth halt: a linear ramp of :attr:`dq` to zero, direction kept.
@@ -212,10 +266,10 @@ class DiffIK:
         self.q[:] = values
         self.dq[:] = 0.0
 
-    def error(self, target: pin.SE3) -> tuple[pin.SE3, np.ndarray]:
-        """Tip pose at :attr:`q` and its world-aligned split error to ``target``."""
-        pose, e, _ = self.linearize(target)
-        return pose.copy(), e.copy()
+    def error(self, target: Target) -> tuple[pin.SE3, np.ndarray]:
+        """Tip pose at :attr:`q` and its world-aligned split error to ``target`` (copies)."""
+        info = self.evaluate(target)
+        return info.pose, info.e.copy()
 
     def pose(self) -> pin.SE3:
         """Tip pose at :attr:`q`."""
