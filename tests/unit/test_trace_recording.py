@@ -14,6 +14,8 @@ import numpy as np
 import pinocchio as pin
 import pytest
 import rerun as rr
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from ik_service.models import Registry, model_from_urdf
 from ik_service.models.robot import RobotModel
@@ -37,6 +39,9 @@ TWO_LINK = """<?xml version="1.0"?>
     <origin xyz="0.2 0 0"/></joint>
 </robot>
 """
+
+
+_PANDA = Registry.with_presets(["panda"]).get("panda")
 
 
 @pytest.fixture(scope="module")
@@ -166,14 +171,18 @@ def test_session_rows_and_solves_round_trip_through_an_rrd(
 
     chunks = chunks_of(path)
     ticks, pos = column(chunks, "/sessions/s1/error/position", "Scalars:scalars", "tick")
+    assert len(ticks) == len(rows)
     assert ticks == [r["tick"] for r in rows]
     np.testing.assert_allclose([p[0] for p in pos], [r["pos_err"] for r in rows], equal_nan=True)
     _, rot = column(chunks, "/sessions/s1/error/rotation", "Scalars:scalars", "tick")
     np.testing.assert_allclose([p[0] for p in rot], [r["rot_err"] for r in rows], equal_nan=True)
     _, q = column(chunks, "/sessions/s1/joints/q", "Scalars:scalars", "tick")
     np.testing.assert_allclose(q, [r["q"] for r in rows])
-    age_ticks, _ = column(chunks, "/sessions/s1/timing/target_age", "Scalars:scalars", "tick")
-    assert age_ticks == [r["tick"] for r in rows if r["target_age_s"] is not None]
+    age_ticks, age = column(chunks, "/sessions/s1/timing/target_age", "Scalars:scalars", "tick")
+    logged = [(t, a[0]) for t, a in zip(age_ticks, age, strict=True) if a is not None]
+    expected = [(r["tick"], r["target_age_s"]) for r in rows if r["target_age_s"] is not None]
+    assert [t for t, _ in logged] == [t for t, _ in expected]
+    np.testing.assert_allclose([a for _, a in logged], [a for _, a in expected])
     _, states = column(chunks, "/sessions/s1/state", "TextLog:text", "tick")
     assert [s[0].split(": ")[1] for s in states] == ["idle", "tracking", "halting"]
 
@@ -184,16 +193,18 @@ def test_session_rows_and_solves_round_trip_through_an_rrd(
     assert any(
         "Asset3D:blob" in c.to_record_batch().schema.names for e in visual for c in chunks[e]
     )
-    for i, name in enumerate(panda.joint_names):
-        jt, _ = column(chunks, f"/sessions/s1/joint_tf/{name}", "Transform3D:quaternion", "tick")
-        assert jt == ticks, name
-        _, child = column(
-            chunks, f"/sessions/s1/joint_tf/{name}", "Transform3D:child_frame", "tick"
-        )
-        assert child[0] == [f"s1/panda_link{i + 1}"]
+    # 3D at robot_rate_hz (50 Hz): the first row of every 20 ms slot of session time.
+    slots = [int(np.floor(r["t"] * 50.0)) for r in rows]
+    ticks_3d = [r["tick"] for i, r in enumerate(rows) if i == 0 or slots[i] != slots[i - 1]]
+    tf_ticks, child = column(chunks, "/sessions/s1/joint_tf", "Transform3D:child_frame", "tick")
+    n_j = len(panda.joint_names)
+    assert tf_ticks == [t for t in ticks_3d for _ in range(n_j)]
+    assert [c[0] for c in child[:n_j]] == [f"s1/panda_link{i + 1}" for i in range(n_j)]
     _, achieved = column(chunks, "/sessions/s1/achieved", "Transform3D:translation", "tick")
+    achieved = [a for a in achieved if a is not None]
+    by_tick = {r["tick"]: r for r in rows}
     np.testing.assert_allclose(
-        [a[0] for a in achieved], [r["achieved"]["position"] for r in rows], atol=1e-6
+        [a[0] for a in achieved], [by_tick[t]["achieved"]["position"] for t in ticks_3d], atol=1e-6
     )
 
     # Solves: the convergence trace per iteration, the summary per request.
@@ -225,11 +236,11 @@ def test_uploaded_model_gets_a_skeleton_and_per_session_files(
     assert tracer.stats().files == [tmp_path / "run.rrd", session_file]
     chunks = chunks_of(session_file)
     ticks, strips = column(chunks, "/sessions/u1/robot/skeleton", "LineStrips3D:strips", "tick")
-    assert ticks == [r["tick"] for r in rows]
+    assert ticks == [r["tick"] for r in rows][::10]  # 3D at 50 Hz of 500 Hz ticks
     # base, joint a, joint b, tool: the last point is the tip, equal to the row's achieved pose.
     last = np.asarray(strips[-1][0])
     assert last.shape == (4, 3)
-    np.testing.assert_allclose(last[-1], rows[-1]["achieved"]["position"], atol=1e-6)
+    np.testing.assert_allclose(last[-1], rows[::10][-1]["achieved"]["position"], atol=1e-6)
     assert "/sessions/u1/error/position" not in chunks_of(tmp_path / "run.rrd")
 
 
@@ -254,3 +265,38 @@ def test_malformed_rows_are_counted_not_fatal(registry: Registry, tmp_path: Path
 def test_tracer_needs_a_sink() -> None:
     with pytest.raises(ValueError, match="sink"):
         Tracer(TraceConfig())
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_joint_transforms_match_rerun_urdf_joint_model(seed: int) -> None:
+    """The vectorised joint transforms equal the SDK's own ``UrdfJoint.compute_transform``."""
+    import rerun.urdf as rru
+
+    from ik_service.trace import adapter
+    from ik_service.trace.tracer import urdf_file_of
+
+    panda = _PANDA
+    urdf = urdf_file_of(panda)
+    assert urdf is not None
+    rec = rr.RecordingStream("test", recording_id="x")  # buffered, never sent anywhere
+    view = adapter.RobotView(rec, "t", "p/", panda, urdf)
+    tree = rru.UrdfTree.from_file_path(urdf, frame_prefix="p/")
+    q = np.stack([panda.random_values(np.random.default_rng(seed + k)) for k in range(3)])
+    trans, quat = view.joint_transforms(q)
+    n_j = len(view.joints)
+    for k in range(q.shape[0]):
+        for j, spec in enumerate(view.joints):
+            ref = tree.get_joint_by_name(spec.name).compute_transform(
+                float(q[k, spec.column]), clamp=False
+            )
+            t_ref = np.asarray(ref.translation.as_arrow_array().to_pylist()[0])
+            q_ref = np.asarray(ref.quaternion.as_arrow_array().to_pylist()[0])
+            np.testing.assert_allclose(trans[k * n_j + j], t_ref, atol=1e-6)
+            # q and -q are the same rotation
+            assert (
+                min(
+                    np.abs(quat[k * n_j + j] - q_ref).max(), np.abs(quat[k * n_j + j] + q_ref).max()
+                )
+                < 1e-6
+            )

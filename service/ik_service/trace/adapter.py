@@ -31,13 +31,16 @@ convergence traces of successive requests plot side by side).
 from __future__ import annotations
 
 import logging
+import math
 import os
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pinocchio as pin
+import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 import rerun.urdf as rru
@@ -139,13 +142,237 @@ class NoRobot:
         """Draw nothing."""
 
 
+class _Index:
+    """A prebuilt index (time) column: what ``send_columns`` needs from a ``TimeColumn``."""
+
+    def __init__(self, timeline: str, times: pa.Array) -> None:
+        self.timeline = timeline
+        self.times = times
+
+    def timeline_name(self) -> str:
+        return self.timeline
+
+    def as_arrow_array(self) -> pa.Array:
+        return self.times
+
+
+def _repeat(index: Any, n: int) -> _Index:
+    """Repeat every value of an index column ``n`` times (for n rows per time point)."""
+    times = index.as_arrow_array()
+    take = np.repeat(np.arange(len(times)), n)
+    return _Index(index.timeline_name(), times.take(pa.array(take)))
+
+
+def _subset(index: Any, rows: np.ndarray) -> _Index:
+    times = index.as_arrow_array()
+    return _Index(index.timeline_name(), times.take(pa.array(rows)))
+
+
+def _descriptors(columns: Any) -> dict[str, tuple[Any, pa.DataType]]:
+    """Component name -> (descriptor, arrow type) of an archetype's sample columns."""
+    out = {}
+    for col in columns:
+        desc = col.component_descriptor()
+        out[desc.component] = (desc, col.as_arrow_array().type)
+    return out
+
+
+_SCALAR = _descriptors(rr.Scalars.columns(scalars=[0.0]))["Scalars:scalars"]
+_POSE = _descriptors(
+    rr.Transform3D.columns(
+        translation=np.zeros((1, 3)),
+        quaternion=[[0.0, 0.0, 0.0, 1.0]],
+        parent_frame=["a"],
+        child_frame=["b"],
+    )
+)
+
+
+_FIELDS: dict[tuple[str, str], pa.Field] = {}
+"""Arrow fields by (entity, component): their metadata is the same at every flush."""
+
+
+class RowBatch:
+    """Many entities' columns over ONE set of index columns, sent in one ``send_record_batch``.
+
+    One ``send_columns`` call per entity costs about 0.1-0.2 ms of interpreter time (descriptor
+    and array conversions), most of a flush; building the Arrow arrays directly from numpy and
+    sending every per-tick entity at once divides that cost by the number of entities. The
+    descriptors and Arrow types are taken from the SDK's own ``columns()`` output, so the data is
+    exactly what ``send_columns`` would have produced. A row where an entity has no value (no
+    target yet) is a null entry: nothing is logged for that entity at that row.
+
+    Args:
+        index: name -> Arrow array of each index column (``int64`` sequence, ``duration[ns]``,
+            ``timestamp[ns]``), all of length N.
+
+    """
+
+    def __init__(self, index: dict[str, pa.Array]) -> None:
+        self._fields = [pa.field(name, arr.type) for name, arr in index.items()]
+        self._arrays = list(index.values())
+        self._index = list(index)
+        self.n = len(self._arrays[0])
+
+    def add(
+        self,
+        entity: str,
+        spec: tuple[Any, pa.DataType],
+        values: pa.Array,
+        offsets: np.ndarray,
+        mask: np.ndarray | None = None,
+    ) -> None:
+        """Add one component column: row ``i`` holds ``values[offsets[i]:offsets[i + 1]]``."""
+        desc, arrow_type = spec
+        arr = pa.ListArray.from_arrays(
+            pa.array(offsets.astype(np.int32)),
+            values,
+            type=arrow_type,
+            mask=None if mask is None else pa.array(mask),
+        )
+        key = (entity, desc.component)
+        field = _FIELDS.get(key)
+        if field is None:
+            meta = {
+                "rerun:kind": "data",
+                "rerun:entity_path": entity,
+                "rerun:archetype": desc.archetype or "",
+                "rerun:component": desc.component,
+                "rerun:component_type": desc.component_type or "",
+            }
+            field = _FIELDS[key] = pa.field(f"{entity}:{desc.component}", arrow_type, metadata=meta)
+        self._fields.append(field)
+        self._arrays.append(arr)
+
+    def vectors(
+        self,
+        entity: str,
+        spec: tuple[Any, pa.DataType],
+        values: np.ndarray,
+        offsets: np.ndarray,
+        mask: np.ndarray | None = None,
+    ) -> None:
+        """Add a column of fixed-size float vectors (translations, quaternions)."""
+        inner_type = spec[1].value_type
+        flat = pa.array(np.ascontiguousarray(values, dtype=np.float32).ravel())
+        self.add(
+            entity, spec, pa.FixedSizeListArray.from_arrays(flat, type=inner_type), offsets, mask
+        )
+
+    def scalars(self, entity: str, values: np.ndarray, mask: np.ndarray | None = None) -> None:
+        """Add a Scalars column: ``values`` (N,) or (N, k); ``mask`` marks the absent rows."""
+        vals = np.asarray(values, dtype=np.float64).reshape(self.n, -1)
+        k = vals.shape[1]
+        if mask is None:
+            self.add(entity, _SCALAR, pa.array(vals.ravel()), np.arange(0, k * self.n + 1, k))
+            return
+        present = ~mask
+        offsets = np.concatenate([[0], np.cumsum(present * k)])
+        self.add(entity, _SCALAR, pa.array(vals[present].ravel()), offsets, mask)
+
+    def poses(
+        self,
+        entity: str,
+        parent: str,
+        child: str,
+        rows: np.ndarray,
+        pos: np.ndarray,
+        quat: np.ndarray,
+    ) -> None:
+        """Add Transform3D columns ``parent -> child`` at the given rows (others: nothing)."""
+        present = np.zeros(self.n, dtype=bool)
+        present[rows] = True
+        mask = ~present
+        offsets = np.concatenate([[0], np.cumsum(present)])
+        k = int(present.sum())
+        self.vectors(entity, _POSE["Transform3D:translation"], pos, offsets, mask)
+        self.vectors(entity, _POSE["Transform3D:quaternion"], quat, offsets, mask)
+        self.add(entity, _POSE["Transform3D:parent_frame"], pa.array([parent] * k), offsets, mask)
+        self.add(entity, _POSE["Transform3D:child_frame"], pa.array([child] * k), offsets, mask)
+
+    def send(self, rec: rr.RecordingStream) -> None:
+        """Send every column added (one chunk per entity)."""
+        if len(self._arrays) > len(self._index):
+            batch = pa.RecordBatch.from_arrays(self._arrays, schema=pa.schema(self._fields))
+            rr.send_record_batch(batch, recording=rec, index=self._index)
+
+
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of quaternions x, y, z, w (broadcasting over leading axes)."""
+    ax, ay, az, aw = np.moveaxis(a, -1, 0)
+    bx, by, bz, bw = np.moveaxis(b, -1, 0)
+    return np.stack(
+        [
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+            aw * bw - ax * bx - ay * by - az * bz,
+        ],
+        axis=-1,
+    )
+
+
+def _rotate(quat: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate vector ``v`` by the quaternion x, y, z, w."""
+    rot = pin.Quaternion(float(quat[3]), float(quat[0]), float(quat[1]), float(quat[2]))
+    return np.asarray(rot.toRotationMatrix() @ v)
+
+
+def _rpy_quat(rpy: Sequence[float]) -> np.ndarray:
+    """URDF ``rpy`` (fixed axes: ``R = Rz(yaw) Ry(pitch) Rx(roll)``) as a quaternion x, y, z, w."""
+    r, p, y = (0.5 * float(v) for v in rpy)
+    qx = np.array([math.sin(r), 0.0, 0.0, math.cos(r)])
+    qy = np.array([0.0, math.sin(p), 0.0, math.cos(p)])
+    qz = np.array([0.0, 0.0, math.sin(y), math.cos(y)])
+    return _quat_mul(qz, _quat_mul(qy, qx))
+
+
+@dataclass(frozen=True)
+class JointSpec:
+    """One moving URDF joint: ``T(value) = T_origin * motion(axis, value)``.
+
+    Attributes:
+        column: index of the joint in the joint-value vector.
+        name: URDF joint name.
+        parent_frame: named frame of the parent link.
+        child_frame: named frame of the child link.
+        xyz: origin translation [m].
+        quat: origin rotation, quaternion x, y, z, w.
+        axis: unit joint axis in the joint frame.
+        prismatic: True for a prismatic joint (else revolute or continuous).
+    """
+
+    column: int
+    name: str
+    parent_frame: str
+    child_frame: str
+    xyz: np.ndarray
+    quat: np.ndarray
+    axis: np.ndarray
+    prismatic: bool
+
+    def transforms(self, values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return translations (N, 3) and quaternions (N, 4) of the joint at N values."""
+        n = values.shape[0]
+        if self.prismatic:
+            rot = pin.Quaternion(self.quat[3], *self.quat[:3]).toRotationMatrix()
+            trans = self.xyz[None, :] + values[:, None] * (rot @ self.axis)[None, :]
+            return trans, np.broadcast_to(self.quat, (n, 4))
+        half = 0.5 * values
+        motion = np.concatenate(
+            [np.sin(half)[:, None] * self.axis[None, :], np.cos(half)[:, None]], axis=1
+        )
+        return np.broadcast_to(self.xyz, (n, 3)), _quat_mul(self.quat[None, :], motion)
+
+
 class RobotView:
     """The robot of one session (or of one model's solves) in 3D.
 
     With a URDF file, Rerun's URDF loader logs the geometry (meshes where the package has them)
-    and the named frames ``<frame_prefix><link>``; the moving joints are then driven by one
-    Transform3D per joint entity, computed by the loader's joint model from the joint values.
-    Without one (an uploaded model), a skeleton through the joint origins, computed with
+    and the named frames ``<frame_prefix><link>``; the moving joints are then driven by
+    Transform3Ds between those frames, all on one entity ``<root>/joint_tf`` (one row per joint
+    per update, computed here with numpy from the URDF joint model, in one ``send_columns``).
+    Without a URDF (an uploaded model), a skeleton through the joint origins, computed with
     Pinocchio from ``robot.model``, is logged instead.
 
     Args:
@@ -170,7 +397,7 @@ class RobotView:
         self.joint_names = robot.joint_names
         self.hidden: list[str] = []
         self._tree: rru.UrdfTree | None = None
-        self._joints: list[tuple[int, Any]] = []
+        self.joints: list[JointSpec] = []
         self._robot = robot
         self._data = robot.model.createData() if urdf is None else None
         if urdf is not None:
@@ -184,19 +411,43 @@ class RobotView:
             tree = self._tree
             self._log_geometry(tree, root)
             self.root_frame = f"{frame_prefix}{tree.root_link().name}"
-            chain = set(self.joint_names)
-            for i, name in enumerate(self.joint_names):
-                joint = tree.get_joint_by_name(name)
-                if joint is not None:
-                    self._joints.append((i, joint))
+            chain = {name: i for i, name in enumerate(self.joint_names)}
+            locked = []
             for joint in tree.joints():
-                if joint.name in chain or joint.joint_type == "fixed":
+                if joint.joint_type == "fixed":
                     continue
+                if joint.name not in chain:
+                    locked.append(joint)
+                    continue
+                axis = np.asarray(joint.axis, dtype=np.float64)
+                self.joints.append(
+                    JointSpec(
+                        column=chain[joint.name],
+                        name=joint.name,
+                        parent_frame=f"{frame_prefix}{joint.parent_link}",
+                        child_frame=f"{frame_prefix}{joint.child_link}",
+                        xyz=np.asarray(joint.origin_xyz, dtype=np.float64),
+                        quat=_rpy_quat(joint.origin_rpy),
+                        axis=axis / np.linalg.norm(axis),
+                        prismatic=joint.joint_type == "prismatic",
+                    )
+                )
+            self._parents = [j.parent_frame for j in self.joints]
+            self._children = [j.child_frame for j in self.joints]
+            self._columns = np.array([j.column for j in self.joints], dtype=np.int64)
+            self._prismatic = np.array([j.prismatic for j in self.joints], dtype=bool)
+            self._axes = np.array([j.axis for j in self.joints]).reshape(-1, 3)
+            self._quats = np.array([j.quat for j in self.joints]).reshape(-1, 4)
+            self._xyz = np.array([j.xyz for j in self.joints]).reshape(-1, 3)
+            self._slide_dirs = np.array([_rotate(j.quat, j.axis) for j in self.joints]).reshape(
+                -1, 3
+            )
+            for joint in locked:
                 # A locked joint: the reduced model holds it at its neutral value within limits.
                 lo, hi = joint.limit_lower, joint.limit_upper
                 value = float(np.clip(0.0, lo, hi)) if lo <= hi else 0.0
                 rec.log(
-                    f"{root}/joint_tf/{joint.name}",
+                    f"{root}/locked_tf/{joint.name}",
                     joint.compute_transform(value, clamp=False),
                     static=True,
                 )
@@ -221,14 +472,44 @@ class RobotView:
             chunks.append(chunk.with_entity_path(new))
         self._rec.send_chunks(chunks)
 
+    def joint_transforms(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return the moving joints' transforms at N configurations, tick-major.
+
+        Returns:
+            translations (N * J, 3) and quaternions (N * J, 4); row ``k * J + j`` is joint ``j``
+            (in :attr:`joints` order) at configuration ``k``.
+
+        """
+        n, n_j = q.shape[0], len(self.joints)
+        values = q[:, self._columns]  # (N, J)
+        half = 0.5 * np.where(self._prismatic, 0.0, values)
+        motion = np.concatenate(
+            [np.sin(half)[..., None] * self._axes[None], np.cos(half)[..., None]], axis=-1
+        )
+        quat = _quat_mul(np.broadcast_to(self._quats, (n, n_j, 4)), motion)
+        slide = np.where(self._prismatic, values, 0.0)[..., None] * self._slide_dirs[None]
+        trans = self._xyz[None] + slide
+        return trans.reshape(n * n_j, 3), quat.reshape(n * n_j, 4)
+
     def send(self, q: np.ndarray, indexes: Sequence[Any]) -> None:
         """Move the robot to the joint values ``q`` (N, n) at the N index values."""
         if self._tree is not None:
-            for i, joint in self._joints:
-                cols = joint.compute_transform_columns(q[:, i], clamp=False)
-                self._rec.send_columns(
-                    f"{self._root}/joint_tf/{joint.name}", indexes=indexes, columns=cols
-                )
+            n, n_j = q.shape[0], len(self.joints)
+            if not n_j:
+                return
+            trans, quat = self.joint_transforms(q)
+            batch = RowBatch({ix.timeline_name(): _repeat(ix, n_j).times for ix in indexes})
+            offsets = np.arange(n * n_j + 1)
+            entity = f"/{self._root}/joint_tf"
+            batch.vectors(entity, _POSE["Transform3D:translation"], trans, offsets)
+            batch.vectors(entity, _POSE["Transform3D:quaternion"], quat, offsets)
+            batch.add(
+                entity, _POSE["Transform3D:parent_frame"], pa.array(self._parents * n), offsets
+            )
+            batch.add(
+                entity, _POSE["Transform3D:child_frame"], pa.array(self._children * n), offsets
+            )
+            batch.send(self._rec)
             return
         strips = [self._skeleton(q_row) for q_row in q]
         self._rec.send_columns(
@@ -286,11 +567,9 @@ def _scalars(
 # -- sessions --------------------------------------------------------------------------------------
 
 
-def session_indexes(cols: SessionColumns, rows: np.ndarray | None = None) -> list[rr.TimeColumn]:
-    """Return the ``tick``, ``session_time`` and ``time`` index columns of (some of) the rows."""
+def session_indexes(cols: SessionColumns) -> list[rr.TimeColumn]:
+    """Return the ``tick``, ``session_time`` and ``time`` index columns of the rows."""
     tick, t, stamp = cols.tick, cols.t, cols.stamp_ns
-    if rows is not None:
-        tick, t, stamp = tick[rows], t[rows], stamp[rows]
     return [
         rr.TimeColumn("tick", sequence=tick),
         rr.TimeColumn("session_time", duration=t),
@@ -307,6 +586,7 @@ class SessionView:
         robot: the model the session runs on.
         urdf: its URDF file (None for uploaded models: a skeleton is drawn).
         joint_names: joint names of the rows.
+        robot_rate_hz: rate of the 3D updates [Hz].
 
     """
 
@@ -317,8 +597,11 @@ class SessionView:
         robot: RobotModel | None,
         urdf: Path | None,
         joint_names: list[str],
+        robot_rate_hz: float = 50.0,
     ) -> None:
         self._rec = rec
+        self._robot_rate = robot_rate_hz
+        self._last_slot = -(2**62)
         self.session = session
         self.root = f"sessions/{session}"
         self.robot: RobotView | NoRobot = (
@@ -350,49 +633,78 @@ class SessionView:
         )
         rec.log(f"{self.root}/cond", rr.SeriesLines(names="Jacobian condition number"), static=True)
 
+    def rows_3d(self, t: np.ndarray) -> np.ndarray:
+        """Indices of the rows drawn in 3D: the first row of each ``1 / robot_rate_hz`` slot."""
+        slot = np.floor(t * self._robot_rate).astype(np.int64)
+        prev = np.concatenate([[self._last_slot], slot[:-1]])
+        if slot.size:
+            self._last_slot = int(slot[-1])
+        return np.flatnonzero(slot != prev)
+
     def send(self, cols: SessionColumns) -> None:
-        """Send one batch of rows as columns."""
+        """Send one batch of rows (plots: every row; 3D: at ``robot_rate_hz``).
+
+        Two Rerun calls per flush: one record batch with every per-tick entity, one
+        ``send_columns`` with the joint transforms (several rows per tick); a third one when the
+        state changed.
+        """
         rec, root = self._rec, self.root
-        idx = session_indexes(cols)
-        _scalars(rec, f"{root}/error/position", cols.pos_err, idx)
-        _scalars(rec, f"{root}/error/rotation", cols.rot_err, idx)
-        _scalars(rec, f"{root}/timing/lateness", cols.lateness_s, idx)
-        _scalars(rec, f"{root}/cond", cols.cond, idx)
-        _scalars(rec, f"{root}/joints/q", cols.q, idx)
-        _scalars(rec, f"{root}/joints/dq", cols.dq, idx)
-        if cols.age_rows.size:
-            _scalars(
-                rec,
-                f"{root}/timing/target_age",
-                cols.target_age_s,
-                session_indexes(cols, cols.age_rows),
-            )
-        self.robot.send(cols.q, idx)
-        frame = self.robot.root_frame
-        _send_pose(
-            rec,
-            f"{root}/achieved",
-            frame,
-            self._achieved_frame,
-            cols.achieved_pos,
-            cols.achieved_quat,
-            idx,
+        n = len(cols)
+        batch = RowBatch(
+            {
+                "tick": pa.array(cols.tick, pa.int64()),
+                "session_time": pa.array(np.round(cols.t * 1e9).astype(np.int64)).cast(
+                    pa.duration("ns")
+                ),
+                "time": pa.array(cols.stamp_ns, pa.int64()).cast(pa.timestamp("ns")),
+            }
         )
-        if cols.target_rows.size:
-            _send_pose(
-                rec,
-                f"{root}/target",
+        batch.scalars(f"/{root}/error/position", cols.pos_err)
+        batch.scalars(f"/{root}/error/rotation", cols.rot_err)
+        batch.scalars(f"/{root}/timing/lateness", cols.lateness_s)
+        batch.scalars(f"/{root}/cond", cols.cond)
+        batch.scalars(f"/{root}/joints/q", cols.q)
+        batch.scalars(f"/{root}/joints/dq", cols.dq)
+        if cols.age_rows.size:
+            age = np.zeros(n)
+            age[cols.age_rows] = cols.target_age_s
+            absent = np.ones(n, dtype=bool)
+            absent[cols.age_rows] = False
+            batch.scalars(f"/{root}/timing/target_age", age, absent)
+        rows3d = self.rows_3d(cols.t)
+        frame = self.robot.root_frame
+        if rows3d.size:
+            batch.poses(
+                f"/{root}/achieved",
                 frame,
-                self._target_frame,
-                cols.target_pos,
-                cols.target_quat,
-                session_indexes(cols, cols.target_rows),
+                self._achieved_frame,
+                rows3d,
+                cols.achieved_pos[rows3d],
+                cols.achieved_quat[rows3d],
             )
+            keep = np.isin(cols.target_rows, rows3d)
+            if keep.any():
+                batch.poses(
+                    f"/{root}/target",
+                    frame,
+                    self._target_frame,
+                    cols.target_rows[keep],
+                    cols.target_pos[keep],
+                    cols.target_quat[keep],
+                )
+        batch.send(rec)
+        idx = session_indexes(cols)
+
+        def sub(rows: np.ndarray) -> list[_Index]:
+            return [_subset(ix, rows) for ix in idx]
+
+        if rows3d.size:
+            self.robot.send(cols.q[rows3d], sub(rows3d))
         if cols.state_rows:
             rows = np.asarray(cols.state_rows, dtype=np.int64)
             rec.send_columns(
                 f"{root}/state",
-                indexes=session_indexes(cols, rows),
+                indexes=sub(rows),
                 columns=rr.TextLog.columns(
                     text=[
                         f"tick {int(cols.tick[i])}: {s}"

@@ -38,6 +38,9 @@ class TraceConfig:
         serve_grpc_port: port of the hosted gRPC server.
         serve_web_port: port of the hosted web viewer (HTTP).
         flush_interval_s: period of the logger thread [s]; the issue asks for 0.05 to 0.1 s.
+        robot_rate_hz: rate of the 3D updates (robot joints, target and tip axes) [Hz]; the
+            plots get every tick. A viewer draws at most 60 frames per second, and the joint
+            transforms are most of the logging cost, so 500 Hz ticks are shown at 50 Hz.
         buffer_rows: rows buffered per session between two flushes; further rows are dropped
             (and counted) rather than blocking the control loop.
         run_name: base name of the run file (default ``ik-service-<utc time>-<pid>``).
@@ -52,6 +55,7 @@ class TraceConfig:
     serve_grpc_port: int = 9876
     serve_web_port: int = 9090
     flush_interval_s: float = 0.08
+    robot_rate_hz: float = 50.0
     buffer_rows: int = 4096
     run_name: str | None = None
     application_id: str = "ik-service"
@@ -60,6 +64,10 @@ class TraceConfig:
         if not (math.isfinite(self.flush_interval_s) and 0.005 <= self.flush_interval_s <= 5.0):
             raise InvalidOptions(
                 f"flush_interval_s must be in [0.005, 5] s, got {self.flush_interval_s!r}"
+            )
+        if not (math.isfinite(self.robot_rate_hz) and 1.0 <= self.robot_rate_hz <= 1000.0):
+            raise InvalidOptions(
+                f"robot_rate_hz must be in [1, 1000] Hz, got {self.robot_rate_hz!r}"
             )
         if not (isinstance(self.buffer_rows, int) and 16 <= self.buffer_rows <= 10_000_000):
             raise InvalidOptions(f"buffer_rows must be in [16, 10000000], got {self.buffer_rows!r}")

@@ -206,6 +206,14 @@ class Tracer:
         """
         self._rows.append(row)
 
+    def row_factory(self, model_id: str, session_id: str) -> Callable[[dict[str, Any]], None]:
+        """Return the per-tick hook of a new session (``SessionManager(row_factory=...)``).
+
+        Every session shares :meth:`on_row`; rows carry their session id.
+        """
+        del model_id, session_id
+        return self.on_row
+
     def log_solve(
         self,
         model_id: str,
@@ -338,7 +346,12 @@ class Tracer:
             )
             robot = None
         view = adapter.SessionView(
-            rec.rec, cols.session, robot, urdf_file_of(robot) if robot else None, cols.joint_names
+            rec.rec,
+            cols.session,
+            robot,
+            urdf_file_of(robot) if robot else None,
+            cols.joint_names,
+            robot_rate_hz=cfg.robot_rate_hz,
         )
         state = _Session(view, rec, own)
         self._sessions[cols.session] = state
