@@ -1,8 +1,9 @@
-"""Streaming sessions end to end: a session service process, client processes, real zenoh.
+"""Streaming sessions end to end: the service process, client processes, real zenoh.
 
-The service runs as its own process (``python -m ik_service.wire.sessions``, the sessions part of
-the service) on a free loopback port with multicast scouting off; clients are this test process
-or further subprocesses (a killed client, the sample clients).
+The service (``python -m ik_service.wire.main``, i.e. ``ik-service``) runs as its own process on a
+free loopback port with multicast scouting off; clients are this test process or further
+subprocesses (a killed client, the sample clients). The session-limit test uses the sessions-only
+runner (``python -m ik_service.wire.sessions --max-sessions N``).
 """
 
 from __future__ import annotations
@@ -59,24 +60,59 @@ def poll(cond, timeout: float, what: str):
         ev.wait(0.01)
 
 
-@pytest.fixture(scope="module")
-def endpoint():
-    port = free_port()
-    ep = f"tcp/127.0.0.1:{port}"
-    proc = subprocess.Popen(
-        [PY, "-m", "ik_service.wire.sessions", "--listen", ep, "--models", "panda,ur5",
-         "--max-sessions", "6"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
-    )  # fmt: skip
-    assert proc.stdout is not None
-    line = proc.stdout.readline()  # the service prints one line when ready (bounded by its start)
-    assert "sessions ready" in line, line
-    yield ep
+def wait_service(ep: str, proc: subprocess.Popen, timeout: float = 60.0) -> None:
+    """Poll the service's liveliness token (declared after its queryables)."""
+    with zenoh.open(zconf(ep)) as z:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            assert proc.poll() is None, "service exited"
+            if list(z.liveliness().get("ik/v1/alive/service/*", timeout=0.5)):
+                return
+            threading.Event().wait(0.1)
+    raise AssertionError("service did not come up")
+
+
+def start_service(cmd: list[str]):
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            cwd=ROOT)  # fmt: skip
+    return proc
+
+
+def stop_service(proc: subprocess.Popen) -> None:
     proc.send_signal(signal.SIGTERM)
     try:
-        proc.wait(10)
+        proc.wait(15)
     except subprocess.TimeoutExpired:
         proc.kill()
+        proc.wait(5)
+
+
+@pytest.fixture(scope="module")
+def endpoint():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    proc = start_service(
+        [PY, "-m", "ik_service.wire.main", "--listen", ep, "--models", "panda,ur5",
+         "--workers", "1", "--no-multicast-scouting"]
+    )  # fmt: skip
+    try:
+        wait_service(ep, proc)
+        yield ep
+    finally:
+        stop_service(proc)
+
+
+@pytest.fixture(scope="module")
+def small_endpoint():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    proc = start_service(
+        [PY, "-m", "ik_service.wire.sessions", "--listen", ep, "--models", "ur5",
+         "--max-sessions", "3"]
+    )  # fmt: skip
+    try:
+        wait_service(ep, proc)
+        yield ep
+    finally:
+        stop_service(proc)
 
 
 @pytest.fixture()
@@ -376,17 +412,18 @@ def test_update_pause_resume_and_errors(z, panda):
     assert err.value.name == "INVALID_GROUP_NAME" and "panda" in err.value.message
 
 
-def test_session_limit(z):
+def test_session_limit(small_endpoint):
     opened = []
-    try:
-        with pytest.raises(SessionError) as err:
-            for _ in range(10):
-                opened.append(open_session(z, "ur5", rate_hz=50))
-        assert err.value.name == "SESSION_LIMIT"
-        assert len(opened) <= 6
-    finally:
-        for s in opened:
-            s.close()
+    with zenoh.open(zconf(small_endpoint)) as z:
+        try:
+            with pytest.raises(SessionError) as err:
+                for _ in range(10):
+                    opened.append(open_session(z, "ur5", rate_hz=50))
+            assert err.value.name == "SESSION_LIMIT" and "3" in err.value.message
+            assert len(opened) == 3
+        finally:
+            for s in opened:
+                s.close()
 
 
 def test_sample_clients_figure_eight_and_standin(endpoint):

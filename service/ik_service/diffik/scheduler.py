@@ -11,6 +11,7 @@ by one period per tick actually run, never in a burst).
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -60,6 +61,7 @@ class Scheduler:
         name: str = "diffik-ticks",
         clock: Callable[[], int] = time.monotonic_ns,
         on_tick: TickHook | None = None,
+        realtime_priority: int | None = None,
     ) -> None:
         """Create a stopped scheduler.
 
@@ -67,9 +69,15 @@ class Scheduler:
             name: thread name.
             clock: monotonic clock [ns].
             on_tick: optional hook called after each tick with the lateness and compute time [ns].
+            realtime_priority: run the thread under ``SCHED_FIFO`` at this priority (1-99) when
+                the OS allows it (Linux, root or ``CAP_SYS_NICE``); None keeps the normal policy.
+                The thread never spins (it sleeps until each deadline), so this only makes its
+                wake-ups punctual on a loaded machine.
 
         """
         self._name = name
+        self._rt = realtime_priority
+        self.realtime = False
         self._clock = clock
         self.on_tick = on_tick
         self._entries: list[_Entry] = []
@@ -111,6 +119,12 @@ class Scheduler:
             self._thread = None
 
     def _run(self) -> None:
+        if self._rt is not None:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self._rt))
+                self.realtime = True
+            except (AttributeError, OSError) as exc:
+                log.warning("SCHED_FIFO not available for %s (%s); normal policy", self._name, exc)
         clock, wake = self._clock, self._wake
         while not self._stop:
             entries = self._entries

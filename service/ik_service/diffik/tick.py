@@ -51,6 +51,17 @@ def warmup() -> None:
     _kernels.dls_step(J, np.zeros(6), 1e-4, ones, -ones, ones, z7, 1e-3, np.zeros(7))
     _kernels.integrate(z7.copy(), z7, 1e-3, -ones, ones, np.zeros(7, dtype=np.bool_))
     _kernels.condition(J)
+    _kernels.quaternion(np.eye(3))
+    _kernels.quaternion(np.asfortranarray(np.eye(3)))
+    robot_free = np.zeros((1, 4, 4))
+    robot_free[0] = np.eye(4)
+    args = (robot_free, np.array([[0.0, 0.0, 1.0]]), np.zeros(1, dtype=np.int64), np.eye(4))
+    index = np.zeros(1, dtype=np.int64)
+    e, J6, R, p = np.zeros(6), np.zeros((6, 7)), np.eye(3), np.zeros(3)
+    _kernels.linearize_chain(*args, index, z7, np.zeros(3), np.eye(3), True, e, J6, R, p)
+    _kernels.track(*args, index, z7.copy(), np.zeros(3), np.eye(3), np.zeros(6), False,
+                   np.ones(6), 1e-4, ones, -ones, ones, np.zeros(7, dtype=np.bool_), 1e-3, True,
+                   e, J6, R, p, np.zeros(7))  # fmt: skip
 
 
 class StepInfo(NamedTuple):

@@ -22,6 +22,7 @@ Run standalone (sessions only, for tests and benchmarks when the full service is
 from __future__ import annotations
 
 import argparse
+import gc
 import itertools
 import logging
 import math
@@ -67,6 +68,9 @@ OPEN_PARAM_FIELDS = (
 )
 """Top-level fields of an open request that are session parameters (see ``SessionParams``)."""
 
+DEFAULT_REALTIME_PRIORITY = 10
+"""``SCHED_FIFO`` priority of the tick threads unless configured (0 = normal policy)."""
+
 RowSink = Callable[[dict[str, Any]], None]
 RowFactory = Callable[[str, str], RowSink | None]
 """``factory(model, sid) -> on_row`` callable or None: how a tracer attaches to new sessions."""
@@ -106,7 +110,9 @@ class SessionManager:
         max_sessions: int | None = None,
         scheduler_threads: int | None = None,
         row_factory: RowFactory | None = None,
+        on_session_closed: Callable[[str], None] | None = None,
         switch_interval: float | None = None,
+        realtime_priority: int | None = None,
     ) -> None:
         """Create the manager (no zenoh entity is declared until a session opens).
 
@@ -119,10 +125,19 @@ class SessionManager:
             codes: exception -> wire code (``ik_service.wire.codes.code_of``).
             max_sessions: limit of open sessions in this process (default 64).
             scheduler_threads: tick threads; sessions are spread over them (default 1).
-            row_factory: tracer hook factory, called for each new session.
+            row_factory: tracer hook factory, called for each new session
+                (``Tracer.row_factory``).
+            on_session_closed: called with the session id after a session closed
+                (``Tracer.end_session``).
             switch_interval: ``sys.setswitchinterval`` for this process [s] (default 0.001;
                 None in config and here keeps the default); shorter makes tick wake-ups less
                 late when other Python threads compute.
+            realtime_priority: ``SCHED_FIFO`` priority of the tick threads, 1-99; 0 keeps the
+                normal policy; None reads ``config.session_realtime_priority`` and defaults to
+                :data:`DEFAULT_REALTIME_PRIORITY`. Where the OS refuses (no root or
+                ``CAP_SYS_NICE``) the threads log a warning and run normally. The tick threads
+                sleep until each deadline, so this only makes their wake-ups punctual on a busy
+                machine (bench/RESULTS.md: 1 kHz overruns 7 % -> 0.05 % with other load).
 
         """
         self.zsession = session
@@ -131,10 +146,21 @@ class SessionManager:
         self.max_sessions = int(max_sessions or getattr(config, "max_sessions", None) or 64)
         threads = int(scheduler_threads or getattr(config, "session_threads", None) or 1)
         self.row_factory = row_factory
+        self.on_session_closed = on_session_closed
         interval = switch_interval or getattr(config, "switch_interval", None) or 0.001
         sys.setswitchinterval(interval)
         warmup()
-        self._schedulers = [Scheduler(name=f"diffik-ticks-{i}") for i in range(threads)]
+        gc.freeze()  # objects alive now (models, zenoh, numba) leave the collector's scans
+        rt = realtime_priority
+        if rt is None:
+            rt = getattr(config, "session_realtime_priority", None)
+        if rt is None:
+            rt = DEFAULT_REALTIME_PRIORITY
+        self.realtime_priority = int(rt) or None
+        self._schedulers = [
+            Scheduler(name=f"diffik-ticks-{i}", realtime_priority=self.realtime_priority)
+            for i in range(threads)
+        ]
         self._rr = itertools.cycle(range(threads))
         self._live: dict[str, _Live] = {}
         self._lock = threading.Lock()
@@ -404,6 +430,11 @@ class SessionManager:
                 return
             grace.wait(0.05)  # let the final status leave before its publisher goes
             self._undeclare(live)
+            if self.on_session_closed is not None:
+                try:
+                    self.on_session_closed(live.session.sid)
+                except Exception:
+                    log.exception("on_session_closed hook failed")
 
     @staticmethod
     def _undeclare(live: _Live) -> None:
@@ -469,6 +500,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--models", default="panda", help="comma-separated preset names")
     ap.add_argument("--threads", type=int, default=1, help="tick scheduler threads")
     ap.add_argument("--max-sessions", type=int, default=64)
+    ap.add_argument(
+        "--realtime",
+        type=int,
+        default=None,
+        metavar="PRIO",
+        help=f"SCHED_FIFO tick threads at PRIO (default {DEFAULT_REALTIME_PRIORITY}; 0: off)",
+    )
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     registry = Registry.with_presets(args.models.split(","))
@@ -478,7 +516,11 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     with zenoh.open(zenoh_config(listen, args.connect)) as z:
         manager = SessionManager(
-            z, registry, max_sessions=args.max_sessions, scheduler_threads=args.threads
+            z,
+            registry,
+            max_sessions=args.max_sessions,
+            scheduler_threads=args.threads,
+            realtime_priority=args.realtime,
         )
         manager.declare_queryables()
         token = z.liveliness().declare_token(f"ik/v1/alive/service/{z.zid()}")
