@@ -26,27 +26,24 @@ from typing import Any
 import msgpack
 import zenoh
 
+from ik_client.errors import (
+    ProtocolError,
+    ServiceError,
+    ServiceTimeoutError,
+    UnknownSessionError,
+    error_for,
+)
+
 ENCODING = zenoh.Encoding("application/msgpack")
 Pose = Mapping[str, Sequence[float]] | tuple[Sequence[float], Sequence[float]]
 """``{"position": [x, y, z], "orientation": [qx, qy, qz, qw]}`` or ``(position, orientation)``."""
 RefCallback = Callable[[dict[str, Any]], None]
 
 
-class SessionError(Exception):
-    """A session request answered with an error (or not answered).
-
-    Attributes:
-        code: wire error code (``error_code``), 0 when there was no reply.
-        name: its name (``error_name``).
-        message: what went wrong.
-
-    """
-
-    def __init__(self, code: int, name: str, message: str) -> None:
-        super().__init__(f"{name} ({code}): {message}")
-        self.code = code
-        self.name = name
-        self.message = message
+SessionError = ServiceError
+"""The service answered a session request with an error code (a typed subclass of
+:class:`ik_client.errors.ServiceError`: ``UnknownSessionError``, ``SessionLimitError``,
+``InvalidOptionsError``, ...; attributes ``code``, ``name``, ``message``, ``reply``)."""
 
 
 def _zenoh_session(client: Any) -> zenoh.Session:
@@ -62,20 +59,28 @@ def _zenoh_session(client: Any) -> zenoh.Session:
 def request(
     z: zenoh.Session, key: str, body: Mapping[str, Any], timeout: float = 5.0
 ) -> dict[str, Any]:
-    """Send one query and return its reply map (``SessionError`` unless SUCCESS)."""
+    """Send one query and return its reply map.
+
+    Raises:
+        ServiceError: (a typed subclass) unless the reply is SUCCESS.
+        ServiceTimeoutError: no reply within ``timeout`` [s].
+        ProtocolError: undecodable reply, or the service rejected the bytes.
+
+    """
     replies = z.get(key, payload=msgpack.packb(dict(body)), encoding=ENCODING, timeout=timeout)
     for reply in replies:
         if reply.ok is None:
             err = reply.err
             text = err.payload.to_bytes() if err is not None else b""
-            raise SessionError(0, "REPLY_ERROR", f"{key}: {text!r}")
-        out: dict[str, Any] = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
+            raise ProtocolError(f"{key}: the service rejected the request bytes: {text!r}")
+        try:
+            out: dict[str, Any] = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
+        except Exception as exc:
+            raise ProtocolError(f"{key}: undecodable reply: {exc}") from exc
         if out.get("error_code") != 1:
-            raise SessionError(
-                int(out.get("error_code", 0)), str(out.get("error_name")), str(out.get("message"))
-            )
+            raise error_for(out)
         return out
-    raise SessionError(0, "NO_REPLY", f"no reply on {key} within {timeout} s: is the service up?")
+    raise ServiceTimeoutError(f"no reply on {key} within {timeout} s: is the service up?")
 
 
 def _pose_map(pose: Pose) -> dict[str, list[float]]:
@@ -113,8 +118,9 @@ def open_session(
             ``idle_timeout``, ``liveliness_grace``, ``solver``, ``exact_jacobian``).
 
     Raises:
-        SessionError: the service refused (unknown model, bad parameter, session limit...) or
-            did not answer.
+        ServiceError: (a typed subclass) the service refused: unknown model, bad parameter,
+            session limit...
+        ServiceTimeoutError: no answer within ``timeout``.
 
     """
     z = _zenoh_session(client)
@@ -297,9 +303,8 @@ class Session:
                 {"v": 1, "session": self.sid},
                 self._timeout,
             )
-        except SessionError as exc:
-            if exc.name != "UNKNOWN_SESSION":
-                raise
+        except UnknownSessionError:
+            pass  # already closed by the service (idle timeout, ...)
         finally:
             self._release()
 

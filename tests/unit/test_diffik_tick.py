@@ -326,3 +326,18 @@ def test_parse_pose_matches_make_pose(pos, quat):
     R, p = parse_pose(pos, quat)
     np.testing.assert_allclose(R, expect.rotation, atol=1e-12)
     np.testing.assert_allclose(p, expect.translation, atol=0)
+
+
+def test_target_with_twist_is_advanced_by_its_age(panda):
+    params = SessionParams(rate_hz=500, damping=1e-8)
+    q0 = panda.mid_values()
+    q0[3] = -1.6
+    core = DiffIK(panda, params, q0)
+    p0 = panda.fk(q0)
+    twist = np.array([0.05, -0.02, 0.0, 0.0, 0.0, 0.3])
+    info = core.track(p0, twist, params.dt, advance=0.02)
+    np.testing.assert_allclose(info.e[:3], 0.02 * twist[:3], atol=1e-12)
+    np.testing.assert_allclose(info.e[3:], 0.02 * twist[3:], atol=1e-9)
+    core2 = DiffIK(panda, params, q0)
+    info = core2.track(p0, None, params.dt, advance=0.02)  # no twist: nothing to advance
+    assert np.linalg.norm(info.e) < 1e-12

@@ -340,7 +340,7 @@ class Session:
 
         if state is State.TRACKING:
             assert target is not None
-            info = core.track(target.pose, target.twist, dt)
+            info = core.track(target.pose, target.twist, dt, age_ns / 1e9 if age_ns else 0.0)
             e = info.e
         else:
             if state is State.HALTING:

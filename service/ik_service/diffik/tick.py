@@ -199,7 +199,9 @@ class DiffIK:
         _kernels.linearize_chain(*self._chain, self.q, p_d, R_d, self.exact, e, J, R, p)
         return StepInfo(R, p, e, J, 1.0, 0)
 
-    def track(self, target: Target, twist: np.ndarray | None, dt: float) -> StepInfo:
+    def track(
+        self, target: Target, twist: np.ndarray | None, dt: float, advance: float = 0.0
+    ) -> StepInfo:
         """One tracking step toward ``target``: updates :attr:`q` and :attr:`dq`.
 
         Args:
@@ -207,12 +209,18 @@ class DiffIK:
             twist: optional feed-forward twist ``[vx, vy, vz, wx, wy, wz]``, world-aligned
                 [m/s, rad/s].
             dt: tick period [s].
+            advance: with a twist, the target is first moved along it for this long [s]
+                (``p_d + v t``, ``exp(w t) R_d``): a target that carries its velocity is where
+                it was sent plus its motion since (the session passes the target's age).
 
         Returns:
             The pose, error and Jacobian *before* the step (the error the step reduces).
 
         """
         R_d, p_d = target_arrays(target)
+        if twist is not None and advance > 0.0:
+            p_d = p_d + advance * twist[:3]
+            R_d = np.ascontiguousarray(pin.exp3(advance * twist[3:]) @ R_d)
         e, J, R, p = self._e, self._J, self._R, self._p
         if self.use_qp:
             _kernels.linearize_chain(*self._chain, self.q, p_d, R_d, self.exact, e, J, R, p)
