@@ -27,5 +27,30 @@ bench: $(STAMP)
 	$(BIN)/python -m pip install --quiet -e ".[dev,bench]"
 	$(BIN)/python bench/ik_bench.py $(ARGS)
 
+# make demo: ik-service with tracing to a file, a figure eight streamed to panda for 10 s, then an
+# .rrd to open with `rerun FILE` (issue 5). DEMO_ENDPOINT keeps it off `make run`'s port.
+DEMO_DIR ?= bench/out/demo
+DEMO_ENDPOINT ?= tcp/127.0.0.1:7448
+demo: $(STAMP)
+	@rm -rf $(DEMO_DIR) && mkdir -p $(DEMO_DIR)
+	@set -e; \
+	$(BIN)/ik-service --models panda --workers 1 --listen $(DEMO_ENDPOINT) \
+	  --rerun-save $(DEMO_DIR) 2> $(DEMO_DIR)/service.log & pid=$$!; \
+	trap 'kill $$pid 2>/dev/null || true' EXIT; \
+	for i in $$(seq 600); do \
+	  grep -q '"ready"' $(DEMO_DIR)/service.log && break; \
+	  kill -0 $$pid 2>/dev/null || { cat $(DEMO_DIR)/service.log; exit 1; }; \
+	  sleep 0.2; \
+	done; \
+	grep -q '"ready"' $(DEMO_DIR)/service.log || { echo "ik-service did not start"; exit 1; }; \
+	$(BIN)/python clients/examples/stream_figure_eight.py --connect $(DEMO_ENDPOINT) \
+	  --model panda --duration 10; \
+	kill -TERM $$pid; \
+	for i in $$(seq 300); do kill -0 $$pid 2>/dev/null || break; sleep 0.1; done; \
+	trap - EXIT; \
+	mv $(DEMO_DIR)/ik-service-*.rrd $(DEMO_DIR)/figure_eight.rrd; \
+	$(BIN)/rerun rrd verify $(DEMO_DIR)/figure_eight.rrd; \
+	echo "trace: $(DEMO_DIR)/figure_eight.rrd  (open it with: $(BIN)/rerun $(DEMO_DIR)/figure_eight.rrd)"
+
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -192,6 +192,12 @@ _FIELDS: dict[tuple[str, str], pa.Field] = {}
 """Arrow fields by (entity, component): their metadata is the same at every flush."""
 
 
+_STRIPS = _descriptors(rr.LineStrips3D.columns(strips=[np.zeros((2, 3))]))["LineStrips3D:strips"]
+
+TRAIL_S = 4.0
+"""Length of the target and tip trails drawn in 3D [s] (one figure eight of the demo)."""
+
+
 class RowBatch:
     """Many entities' columns over ONE set of index columns, sent in one ``send_record_batch``.
 
@@ -289,6 +295,22 @@ class RowBatch:
         self.vectors(entity, _POSE["Transform3D:quaternion"], quat, offsets, mask)
         self.add(entity, _POSE["Transform3D:parent_frame"], pa.array([parent] * k), offsets, mask)
         self.add(entity, _POSE["Transform3D:child_frame"], pa.array([child] * k), offsets, mask)
+
+    def strips(self, entity: str, rows: np.ndarray, strips: list[np.ndarray]) -> None:
+        """Add a LineStrips3D column: one strip (k_i, 3) at each of the given rows."""
+        _desc, arrow_type = _STRIPS
+        strip_type = arrow_type.value_type
+        points = (
+            np.concatenate(strips).astype(np.float32) if strips else np.empty((0, 3), np.float32)
+        )
+        flat = pa.FixedSizeListArray.from_arrays(
+            pa.array(points.ravel()), type=strip_type.value_type
+        )
+        inner_offsets = np.concatenate([[0], np.cumsum([len(x) for x in strips])]).astype(np.int32)
+        inner = pa.ListArray.from_arrays(pa.array(inner_offsets), flat, type=strip_type)
+        present = np.zeros(self.n, dtype=bool)
+        present[rows] = True
+        self.add(entity, _STRIPS, inner, np.concatenate([[0], np.cumsum(present)]), ~present)
 
     def send(self, rec: rr.RecordingStream) -> None:
         """Send every column added (one chunk per entity)."""
@@ -613,6 +635,17 @@ class SessionView:
         self._achieved_frame = f"{session}/ik_achieved"
         _axes_static(rec, f"{self.root}/target", self._target_frame, _TARGET_COLOR)
         _axes_static(rec, f"{self.root}/achieved", self._achieved_frame, None)
+        self.look_target: np.ndarray | None = None
+        self.eye: np.ndarray | None = None
+        self._trail_len = max(2, int(TRAIL_S * robot_rate_hz))
+        self._trails: dict[str, list[np.ndarray]] = {"target": [], "achieved": []}
+        for name, color in (("target", (255, 90, 60)), ("achieved", (60, 160, 255))):
+            rec.log(
+                f"{self.root}/trail/{name}",
+                rr.CoordinateFrame(self.robot.root_frame),
+                rr.LineStrips3D.from_fields(colors=[color], radii=[0.002]),
+                static=True,
+            )
         kinds = {j.name: j.type for j in robot.joints} if robot is not None else {}
         names = [f"{n} [{'m' if kinds.get(n) == 'prismatic' else 'rad'}]" for n in joint_names]
         rec.log(f"{self.root}/joints/q", rr.SeriesLines(names=names), static=True)
@@ -632,6 +665,12 @@ class SessionView:
             f"{self.root}/timing/target_age", rr.SeriesLines(names="target age [s]"), static=True
         )
         rec.log(f"{self.root}/cond", rr.SeriesLines(names="Jacobian condition number"), static=True)
+
+    def _push(self, name: str, point: np.ndarray) -> None:
+        trail = self._trails[name]
+        trail.append(np.asarray(point, dtype=np.float64))
+        if len(trail) > self._trail_len:
+            del trail[0]
 
     def rows_3d(self, t: np.ndarray) -> np.ndarray:
         """Indices of the rows drawn in 3D: the first row of each ``1 / robot_rate_hz`` slot."""
@@ -673,6 +712,10 @@ class SessionView:
             batch.scalars(f"/{root}/timing/target_age", age, absent)
         rows3d = self.rows_3d(cols.t)
         frame = self.robot.root_frame
+        if self.look_target is None and n:
+            self.look_target = 0.5 * cols.achieved_pos[0]
+            reach = max(float(np.linalg.norm(cols.achieved_pos[0])), 0.3)
+            self.eye = self.look_target + 2.2 * reach * np.array([0.75, -0.55, 0.37])
         if rows3d.size:
             batch.poses(
                 f"/{root}/achieved",
@@ -692,6 +735,16 @@ class SessionView:
                     cols.target_pos[keep],
                     cols.target_quat[keep],
                 )
+            target_at = dict(zip(cols.target_rows.tolist(), cols.target_pos, strict=True))
+            trails: dict[str, list[np.ndarray]] = {"target": [], "achieved": []}
+            for r in rows3d.tolist():
+                self._push("achieved", cols.achieved_pos[r])
+                if r in target_at:
+                    self._push("target", target_at[r])
+                for name in trails:
+                    trails[name].append(np.asarray(self._trails[name]).reshape(-1, 3))
+            for name, strips in trails.items():
+                batch.strips(f"/{root}/trail/{name}", rows3d, strips)
         batch.send(rec)
         idx = session_indexes(cols)
 
@@ -720,7 +773,14 @@ class SessionView:
         contents = [f"+ {root}/**", *[f"- {p}" for p in self.robot.hidden]]
         return rrb.Horizontal(
             rrb.Spatial3DView(
-                name=f"{self.session}: robot, target and tip", origin="/", contents=contents
+                name=f"{self.session}: robot, target and tip (trails: last {TRAIL_S:g} s)",
+                origin="/",
+                contents=contents,
+                eye_controls=rrb.EyeControls3D(
+                    position=self.eye.tolist(), look_target=self.look_target.tolist()
+                )
+                if self.eye is not None and self.look_target is not None
+                else None,
             ),
             rrb.Vertical(
                 rrb.TimeSeriesView(name="position error [m]", origin=f"{root}/error/position"),
