@@ -104,6 +104,7 @@ def main(argv: list[str] | None = None) -> int:
         "pos_err_max_m": max(errs) if errs else None,
         "overruns": status.get("overruns"),
         "rejected": status.get("rejected"),
+        "halts": status.get("halts"),
     }
     print(json.dumps(summary), flush=True)
     return 0

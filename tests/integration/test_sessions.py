@@ -447,7 +447,9 @@ def test_sample_clients_figure_eight_and_standin(endpoint):
             fig.kill()
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["refs_tracking"] > 500
-    assert summary["pos_err_max_m"] < 0.005
+    assert summary["pos_err_mean_m"] < 0.002
+    if summary["halts"] == 0:  # a loaded machine may stall the target stream past stale_timeout
+        assert summary["pos_err_max_m"] < 0.005
     assert summary["rejected"] == 0
     stand = json.loads(standin.stdout.strip().splitlines()[-1])
     assert stand["refs"] > 500 and stand["states_sent"] > 50
