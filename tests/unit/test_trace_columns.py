@@ -148,3 +148,34 @@ def test_buffer_loses_nothing_under_a_concurrent_drain() -> None:
     assert not th.is_alive()
     assert got == list(range(total))
     assert buf.dropped == 0
+
+
+def test_lazy_values_are_converted_by_the_logger_side() -> None:
+    """cond may be the Jacobian, poses may be pin.SE3: same columns as the processed forms."""
+    import pinocchio as pin
+
+    rng = np.random.default_rng(5)
+    eager, lazy = [], []
+    for i in range(20):
+        J = rng.normal(size=(6, 7))
+        pose = pin.SE3.Random()
+        quat = pin.Quaternion(pose.rotation).coeffs().tolist()
+        row = make_row(i, 7)
+        row["cond"] = float(np.linalg.cond(J))
+        row["achieved"] = {"position": pose.translation.tolist(), "orientation": quat}
+        row["target"] = row["achieved"] if i % 3 else None
+        eager.append(row)
+        lazy.append(dict(row, cond=J, achieved=pose.copy(), target=pose.copy() if i % 3 else None))
+    lazy[4]["cond"] = None
+    eager[4]["cond"] = math.nan
+    lazy[5]["cond"] = np.float32(7.0)
+    eager[5]["cond"] = 7.0
+    a, b = columns_from_rows(eager), columns_from_rows(lazy)
+    np.testing.assert_allclose(b.cond, a.cond, rtol=1e-9, equal_nan=True)
+    np.testing.assert_allclose(b.achieved_pos, a.achieved_pos)
+    np.testing.assert_allclose(b.achieved_quat, a.achieved_quat, atol=1e-12)
+    np.testing.assert_array_equal(b.target_rows, a.target_rows)
+    np.testing.assert_allclose(b.target_quat, a.target_quat, atol=1e-12)
+    bad = dict(lazy[0], cond=np.zeros(3))
+    with pytest.raises(ValueError, match="cond"):
+        columns_from_rows([bad])

@@ -8,15 +8,22 @@ session into numpy columns with :func:`columns_from_rows`, which the Rerun adapt
 
 A row is a dict with exactly the keys of :data:`ROW_KEYS` (see the session loop); the buffer takes
 ownership of it, so the caller must not mutate a row after handing it over.
+
+To keep the tick cheap, two values may be handed over unprocessed (the logger thread converts
+them): ``cond`` may be the Jacobian itself (a (6, n) array: the condition number
+``sigma_max / sigma_min`` is computed in a batched SVD), and ``target`` / ``achieved`` may be
+``pin.SE3`` copies instead of ``{"position", "orientation"}`` dicts.
 """
 
 from __future__ import annotations
 
+import math
 import threading
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import pinocchio as pin
 
 ROW_KEYS = (
     "session",
@@ -140,12 +147,44 @@ class SessionColumns:
         return self.states[-1] if self.states else None
 
 
-def _pose_arrays(poses: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray]:
+def _pose_arrays(poses: list[Any]) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (K, 3) and quaternions x, y, z, w (K, 4) of pose dicts or ``pin.SE3`` objects."""
     if not poses:
         return np.empty((0, 3)), np.empty((0, 4))
-    pos = np.array([p["position"] for p in poses], dtype=np.float64).reshape(len(poses), 3)
-    quat = np.array([p["orientation"] for p in poses], dtype=np.float64).reshape(len(poses), 4)
+    if all(isinstance(p, dict) for p in poses):
+        pos = np.array([p["position"] for p in poses], dtype=np.float64).reshape(len(poses), 3)
+        quat = np.array([p["orientation"] for p in poses], dtype=np.float64).reshape(len(poses), 4)
+        return pos, quat
+    pos = np.empty((len(poses), 3))
+    quat = np.empty((len(poses), 4))
+    for i, p in enumerate(poses):
+        if isinstance(p, dict):
+            pos[i], quat[i] = p["position"], p["orientation"]
+        else:  # a pinocchio SE3 (or anything with .translation and a 3x3 .rotation)
+            pos[i] = np.asarray(p.translation)
+            quat[i] = pin.Quaternion(np.asarray(p.rotation)).coeffs()
     return pos, quat
+
+
+def _conditions(values: list[Any]) -> np.ndarray:
+    """Condition numbers from numbers, or from Jacobians (sigma_max / sigma_min, batched SVD)."""
+    out = np.empty(len(values))
+    mats: list[int] = []
+    for i, v in enumerate(values):
+        if v is None:
+            out[i] = math.nan
+        elif np.ndim(v) == 0:
+            out[i] = float(v)
+        else:
+            mats.append(i)
+    if mats:
+        stack = np.asarray([values[i] for i in mats], dtype=np.float64)
+        if stack.ndim != 3:
+            raise ValueError("trace rows: 'cond' must be a number or a Jacobian (6, n)")
+        sv = np.linalg.svd(stack, compute_uv=False)
+        with np.errstate(divide="ignore"):
+            out[mats] = sv[:, 0] / sv[:, -1]
+    return out
 
 
 def columns_from_rows(
@@ -226,7 +265,7 @@ def columns_from_rows(
         pos_err=scalars("pos_err"),
         rot_err=scalars("rot_err"),
         lateness_s=scalars("lateness_s"),
-        cond=scalars("cond"),
+        cond=_conditions([r["cond"] for r in rows]),
         q=joints("q"),
         dq=joints("dq"),
         achieved_pos=achieved_pos,
