@@ -33,6 +33,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,6 +58,15 @@ STATUS_CODE = {"solved": 0, "no_solution": 1, "timed_out": 2}
 """Scalar code of a solve status in ``/solves/<model>/result/status``."""
 
 _TARGET_COLOR = (255, 80, 80)
+
+
+def yield_gil() -> None:
+    """Let a waiting thread (a tick) take the interpreter now rather than at the switch interval.
+
+    The logger thread calls this between the steps of a flush, so a tick that wakes up while a
+    flush runs waits for one step (a fraction of a millisecond), not for the whole flush.
+    """
+    time.sleep(0)
 
 
 def ensure_package_path(share_dir: Path) -> None:
@@ -745,7 +755,9 @@ class SessionView:
                     trails[name].append(np.asarray(self._trails[name]).reshape(-1, 3))
             for name, strips in trails.items():
                 batch.strips(f"/{root}/trail/{name}", rows3d, strips)
+        yield_gil()
         batch.send(rec)
+        yield_gil()
         idx = session_indexes(cols)
 
         def sub(rows: np.ndarray) -> list[_Index]:
@@ -753,6 +765,7 @@ class SessionView:
 
         if rows3d.size:
             self.robot.send(cols.q[rows3d], sub(rows3d))
+            yield_gil()
         if cols.state_rows:
             rows = np.asarray(cols.state_rows, dtype=np.int64)
             rec.send_columns(

@@ -314,6 +314,7 @@ class Tracer:
     ) -> None:
         state = self._sessions.get(sid)
         cols: SessionColumns = columns_from_rows(rows, state.last_state if state else None)
+        adapter.yield_gil()
         if state is None:
             state = self._open_session(cols)
             new_tabs.add(state.recording)
