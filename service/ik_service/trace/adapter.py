@@ -33,6 +33,8 @@ from __future__ import annotations
 import logging
 import math
 import os
+import socket
+import subprocess
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -81,6 +83,50 @@ def ensure_package_path(share_dir: Path) -> None:
         os.environ["ROS_PACKAGE_PATH"] = os.pathsep.join([str(share_dir), *parts])
 
 
+def _start_web_viewer(
+    grpc_port: int, web_port: int, timeout_s: float = 20.0
+) -> subprocess.Popen[bytes]:
+    """Start the rerun CLI as a gRPC proxy plus web viewer on 127.0.0.1; wait until it listens.
+
+    Raises:
+        RuntimeError: if the CLI is missing, exits, or does not listen within ``timeout_s``.
+    """
+    import rerun_cli
+
+    exe = Path(rerun_cli.__file__).with_name("rerun")
+    if not exe.is_file():
+        raise RuntimeError(f"the rerun CLI is not installed at {exe} (it ships with rerun-sdk)")
+    for port in (grpc_port, web_port):
+        with socket.socket() as probe:
+            try:
+                probe.bind(("127.0.0.1", port))
+            except OSError as exc:
+                raise RuntimeError(
+                    f"cannot serve the web viewer: port {port} on 127.0.0.1 is not free ({exc}); "
+                    "choose free ports with --rerun-grpc-port and --rerun-web-port"
+                ) from exc
+    cmd = [str(exe), "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc_port),
+           "--web-viewer-port", str(web_port), "--hide-welcome-screen"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(
+                f"the rerun web viewer exited with code {proc.returncode}; are ports "
+                f"{grpc_port} and {web_port} free?"
+            )
+        try:
+            with socket.create_connection(("127.0.0.1", grpc_port), timeout=0.2):
+                return proc
+        except OSError:
+            time.sleep(0.05)
+    proc.kill()
+    proc.wait(timeout=5.0)
+    raise RuntimeError(
+        f"the rerun web viewer did not listen on 127.0.0.1:{grpc_port} in {timeout_s} s"
+    )
+
+
 class Recording:
     """One Rerun recording stream with its sinks.
 
@@ -89,8 +135,8 @@ class Recording:
         recording_id: id of the recording (also the run or session name).
         file: write the recording to this ``.rrd`` file.
         connect_url: stream to a viewer at this URL.
-        serve_ports: ``(grpc_port, web_port)`` to host a gRPC server and the web viewer on
-            127.0.0.1.
+        serve_ports: ``(grpc_port, web_port)``: start a gRPC proxy and the web viewer on
+            127.0.0.1 (the rerun CLI, stopped by :meth:`close`) and stream to it.
 
     """
 
@@ -113,17 +159,16 @@ class Recording:
             sinks.append(rr.FileSink(file))
         if connect_url is not None:
             sinks.append(rr.GrpcSink(connect_url))
-        server = None
+        self._viewer: subprocess.Popen[bytes] | None = None
         if serve_ports is not None:
-            server = rr.GrpcServerSink(bind_ip="127.0.0.1", port=serve_ports[0])
-            sinks.append(server)
+            # The SDK's own web-viewer server binds every interface; the rerun CLI shipped with
+            # the SDK binds where it is told: a gRPC proxy and the web viewer on 127.0.0.1.
+            grpc_port, web_port = serve_ports
+            self._viewer = _start_web_viewer(grpc_port, web_port)
+            self.serve_uri = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
+            self.web_url = f"http://127.0.0.1:{web_port}/?url={self.serve_uri}"
+            sinks.append(rr.GrpcSink(self.serve_uri))
         self.rec.set_sinks(*sinks)
-        if server is not None and serve_ports is not None:
-            self.serve_uri = server.uri
-            rr.serve_web_viewer(
-                web_port=serve_ports[1], open_browser=False, connect_to=self.serve_uri
-            )
-            self.web_url = f"http://127.0.0.1:{serve_ports[1]}/?url={self.serve_uri}"
         self.rec.send_recording_name(recording_id)
 
     def send_blueprint(self, blueprint: rrb.Blueprint) -> None:
@@ -136,6 +181,14 @@ class Recording:
             self.rec.flush(timeout_sec=timeout_s)
         finally:
             self.rec.disconnect()
+            if self._viewer is not None:
+                self._viewer.terminate()
+                try:
+                    self._viewer.wait(timeout=5.0)
+                except subprocess.TimeoutExpired:
+                    self._viewer.kill()
+                    self._viewer.wait(timeout=5.0)
+                self._viewer = None
 
 
 # -- robots ----------------------------------------------------------------------------------------
