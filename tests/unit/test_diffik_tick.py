@@ -341,3 +341,22 @@ def test_target_with_twist_is_advanced_by_its_age(panda):
     core2 = DiffIK(panda, params, q0)
     info = core2.track(p0, None, params.dt, advance=0.02)  # no twist: nothing to advance
     assert np.linalg.norm(info.e) < 1e-12
+
+
+def test_qp_step_matches_qpsolvers(panda):
+    from qpsolvers import solve_qp
+
+    rng = np.random.default_rng(5)
+    params = SessionParams(rate_hz=200, tau_position=0.02, solver="qp", velocity_scale=0.3)
+    for _ in range(20):
+        core = DiffIK(panda, params, panda.random_values(rng))
+        target = panda.fk(panda.random_values(rng))
+        q_before = core.q.copy()
+        _, e, J = core.linearize(target)
+        V = core.gain * e
+        lb = np.maximum(-core.vmax, np.minimum((core.lo - q_before) / params.dt, 0))
+        ub = np.minimum(core.vmax, np.maximum((core.hi - q_before) / params.dt, 0))
+        P = J.T @ J + params.damping * np.eye(7)
+        expect = solve_qp(P, -(J.T @ V), lb=lb, ub=ub, solver="proxqp")
+        core.track(target, None, params.dt)
+        np.testing.assert_allclose(core.dq, expect, atol=1e-5)

@@ -290,3 +290,64 @@ def quaternion(R: np.ndarray) -> tuple[float, float, float, float]:  # pragma: n
     if w < 0.0:
         x, y, z, w = -x, -y, -z, -w
     return x, y, z, w
+
+
+@njit(cache=True)
+def qp_problem(
+    J: np.ndarray,
+    V: np.ndarray,
+    rho: float,
+    vmax: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    q: np.ndarray,
+    dt: float,
+    P: np.ndarray,
+    c: np.ndarray,
+    lb: np.ndarray,
+    ub: np.ndarray,
+) -> None:  # pragma: no cover - compiled
+    """The velocity-level QP ``min 1/2 dq^T P dq + c^T dq``, ``lb <= dq <= ub``.
+
+    ``P = J^T J + rho I``, ``c = -J^T V`` (i.e. ``|J dq - V|^2 + rho |dq|^2``, halved); the bounds
+    are the velocity limits intersected with the position band of the next step (as in
+    :func:`dls_step`).
+    """
+    n = J.shape[1]
+    r = rho if rho > 1e-9 else 1e-9
+    for i in range(n):
+        for j in range(n):
+            s = 0.0
+            for k in range(6):
+                s += J[k, i] * J[k, j]
+            P[i, j] = s
+        P[i, i] += r
+        s = 0.0
+        for k in range(6):
+            s += J[k, i] * V[k]
+        c[i] = -s
+        lo_rate = (lo[i] - q[i]) / dt
+        if lo_rate > 0.0:
+            lo_rate = 0.0
+        hi_rate = (hi[i] - q[i]) / dt
+        if hi_rate < 0.0:
+            hi_rate = 0.0
+        lb[i] = lo_rate if lo_rate > -vmax[i] else -vmax[i]
+        ub[i] = hi_rate if hi_rate < vmax[i] else vmax[i]
+
+
+@njit(cache=True)
+def clip_active(dq: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> int:  # pragma: no cover
+    """Clip ``dq`` into ``[lb, ub]`` in place; the number of active bounds, or -1 if not finite."""
+    active = 0
+    for i in range(dq.shape[0]):
+        v = dq[i]
+        if not np.isfinite(v):
+            return -1
+        if v <= lb[i] + 1e-12:
+            dq[i] = lb[i]
+            active += 1
+        elif v >= ub[i] - 1e-12:
+            dq[i] = ub[i]
+            active += 1
+    return active

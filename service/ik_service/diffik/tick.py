@@ -18,8 +18,9 @@ Per tick (seed, "Numerical IK versus Differential IK"), with the world-aligned s
 
 With ``solver="qp"`` steps 2-4 are one velocity-level QP:
 ``min_dq |J dq - V_cmd|^2 + rho |dq|^2`` subject to the velocity and position bounds of 3-4 as
-box constraints (``qpsolvers`` with ``daqp``); its solution need not keep the direction of the
-unconstrained step (that is the point: it is the best feasible step).
+box constraints, solved by ``daqp`` (called directly: the ``qpsolvers`` wrapper cost ~100 us
+per tick; the tests check it against ``qpsolvers.solve_qp``); its solution need not keep the
+direction of the unconstrained step (that is the point: it is the best feasible step).
 
 With the exact Jacobian (``Jlog3`` in the rotation rows, the default) and no active limit, the
 error obeys ``de/dt = -K e`` to first order: it decays at the time constants ``tau``.
@@ -51,6 +52,9 @@ def warmup() -> None:
     _kernels.dls_step(J, np.zeros(6), 1e-4, ones, -ones, ones, z7, 1e-3, np.zeros(7))
     _kernels.integrate(z7.copy(), z7, 1e-3, -ones, ones, np.zeros(7, dtype=np.bool_))
     _kernels.condition(J)
+    _kernels.clip_active(np.zeros(7), -ones, ones)
+    _kernels.qp_problem(J, np.zeros(6), 1e-4, ones, -ones, ones, z7, 1e-3, np.eye(7), z7.copy(),
+                        z7.copy(), z7.copy())  # fmt: skip
     _kernels.quaternion(np.eye(3))
     _kernels.quaternion(np.asfortranarray(np.eye(3)))
     robot_free = np.zeros((1, 4, 4))
@@ -136,6 +140,9 @@ class DiffIK:
         self._R = np.eye(3)
         self._p = np.zeros(3)
         self._no_twist = np.zeros(6)
+        n = self.n
+        self._qp_buf = (np.zeros((n, n)), np.zeros(n), np.zeros(n), np.zeros(n))
+        self._qp_A = np.zeros((0, n))
         chain = robot.chain(self.tip)
         self._chain = (chain.placement, chain.axis, chain.kind, chain.tip_placement, chain.index)
         self._eye6 = np.eye(6)
@@ -318,20 +325,17 @@ class DiffIK:
         return 0
 
     def _qp(self, J: np.ndarray, V: np.ndarray, dt: float) -> tuple[np.ndarray, int]:
-        from qpsolvers import solve_qp  # imported lazily: only QP sessions pay for it
+        import daqp  # imported lazily: only QP sessions pay for it
 
-        lb = np.maximum(-self.vmax, np.minimum((self.lo - self.q) / dt, 0.0))
-        ub = np.minimum(self.vmax, np.maximum((self.hi - self.q) / dt, 0.0))
-        P = J.T @ J + max(self.rho, 1e-9) * np.eye(self.n)
-        c = -(J.T @ V)
-        dq = solve_qp(P, c, lb=lb, ub=ub, solver="daqp")
-        if dq is None or not np.all(np.isfinite(dq)):
+        P, c, lb, ub = self._qp_buf
+        _kernels.qp_problem(J, V, self.rho, self.vmax, self.lo, self.hi, self.q, dt, P, c, lb, ub)
+        dq, _, flag, _ = daqp.solve(P, c, self._qp_A, ub, lb)
+        active = _kernels.clip_active(dq, lb, ub) if flag >= 1 else -1
+        if active < 0:
             self._qp_failures += 1
             dq = J.T @ np.linalg.solve(J @ J.T + max(self.rho, 1e-9) * self._eye6, V)
             ratio = float(np.max(np.abs(dq) * self.inv_vmax))
             if ratio > 1.0:
                 dq /= ratio
             return dq, self._clamp_position(dq, dt)
-        dq = np.clip(dq, lb, ub)  # the solver's tolerance must not leak past the limits
-        active = int(np.count_nonzero((dq <= lb + 1e-12) | (dq >= ub - 1e-12)))
-        return dq, active
+        return dq, active  # clipped: the solver's tolerance must not leak past the limits

@@ -186,7 +186,8 @@ class SessionManager:
     @property
     def session_ids(self) -> list[str]:
         """Ids of the open sessions."""
-        return list(self._live)
+        with self._lock:
+            return list(self._live)
 
     def get(self, sid: str) -> Session:
         """Return an open session by id.
@@ -197,7 +198,7 @@ class SessionManager:
         """
         live = self._live.get(sid)
         if live is None:
-            raise errors.UnknownSession(sid, self._live)
+            raise errors.UnknownSession(sid, self.session_ids)
         return live.session
 
     def handle(self, kind: str, model: str, request: Mapping[str, Any]) -> dict[str, Any]:
@@ -388,7 +389,8 @@ class SessionManager:
     def _find(self, model: str, sid: str) -> Session:
         live = self._live.get(sid)
         if live is None or live.model != model:
-            mine = [s for s, lv in self._live.items() if lv.model == model]
+            with self._lock:
+                mine = [s for s, lv in self._live.items() if lv.model == model]
             raise errors.UnknownSession(sid, mine)
         return live.session
 
