@@ -58,7 +58,7 @@ def run_one(
     on_row = None
     if mode == "on":
         tracer = Tracer(TraceConfig(save_dir=out_dir, run_name=tag), registry.get).start()
-        on_row = tracer.on_row
+        on_row = tracer.row_factory("panda", tag)  # what the service attaches to a session
     elif mode == "rows":
         on_row = _discard
     compute: list[int] = []

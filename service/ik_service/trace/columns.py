@@ -17,8 +17,8 @@ them): ``cond`` may be the Jacobian itself (a (6, n) array: the condition number
 
 from __future__ import annotations
 
+import collections
 import math
-import threading
 from dataclasses import dataclass
 from typing import Any
 
@@ -48,7 +48,10 @@ ROW_KEYS = (
 
 
 class RowBuffer:
-    """A bounded, thread-safe list of pending rows (one producer per session, one consumer).
+    """A bounded, thread-safe queue of pending rows (any number of producers, one consumer).
+
+    ``append`` is one length check and one ``deque.append`` (atomic in CPython), no lock and
+    no Python-level frame beyond the call itself; ``drain`` pops what was there when it started.
 
     Args:
         capacity: rows kept between two drains; further rows are counted in :attr:`dropped`
@@ -58,27 +61,30 @@ class RowBuffer:
 
     def __init__(self, capacity: int) -> None:
         self._capacity = capacity
-        self._lock = threading.Lock()
-        self._rows: list[Any] = []
-        self.received = 0
-        """Rows offered so far."""
+        self._rows: collections.deque[Any] = collections.deque()
+        self._drained = 0
         self.dropped = 0
-        """Rows discarded because the buffer was full."""
+        """Rows discarded because the buffer was full (producers race on it: a lower bound)."""
 
     def append(self, row: Any) -> None:
-        """Store one row (O(1): a reference append under an uncontended lock)."""
-        with self._lock:
-            self.received += 1
-            if len(self._rows) >= self._capacity:
-                self.dropped += 1
-                return
-            self._rows.append(row)
+        """Store one row (O(1), lock-free)."""
+        rows = self._rows
+        if len(rows) < self._capacity:
+            rows.append(row)
+        else:
+            self.dropped += 1
 
     def drain(self) -> list[Any]:
         """Take every pending row, oldest first."""
-        with self._lock:
-            rows, self._rows = self._rows, []
-        return rows
+        rows = self._rows
+        out = [rows.popleft() for _ in range(len(rows))]
+        self._drained += len(out)
+        return out
+
+    @property
+    def received(self) -> int:
+        """Rows offered so far (drained + pending + dropped)."""
+        return self._drained + len(self._rows) + self.dropped
 
     def __len__(self) -> int:
         return len(self._rows)

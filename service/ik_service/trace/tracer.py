@@ -209,10 +209,11 @@ class Tracer:
     def row_factory(self, model_id: str, session_id: str) -> Callable[[dict[str, Any]], None]:
         """Return the per-tick hook of a new session (``SessionManager(row_factory=...)``).
 
-        Every session shares :meth:`on_row`; rows carry their session id.
+        Every session shares one buffer (rows carry their session id); the hook is the buffer's
+        own ``append``, which saves a call level per tick over :meth:`on_row`.
         """
         del model_id, session_id
-        return self.on_row
+        return self._rows.append
 
     def log_solve(
         self,
