@@ -18,6 +18,7 @@ Depends on zenoh, msgpack and the schemas only (never on the service's code).
 from __future__ import annotations
 
 import collections
+import math
 import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -351,3 +352,88 @@ class Session:
         with self._status_cond:
             self._status = status
             self._status_cond.notify_all()
+
+
+def figure_eight(
+    center: Sequence[float], size: float, period: float, t: float
+) -> tuple[list[float], list[float]]:
+    """Point of a figure eight in the y-z plane around ``center`` at time ``t``, and its velocity.
+
+    Args:
+        center: ``[x, y, z]`` [m].
+        size: half-width [m] (the height is half of it).
+        period: one eight [s].
+        t: time [s].
+
+    Returns:
+        (position [m], linear velocity [m/s]).
+
+    """
+    w = 2.0 * math.pi / period
+    c = center
+    position = [c[0], c[1] + size * math.sin(w * t), c[2] + 0.5 * size * math.sin(2 * w * t)]
+    velocity = [0.0, size * w * math.cos(w * t), size * w * math.cos(2 * w * t)]
+    return position, velocity
+
+
+def stream_figure_eight(
+    session: Session,
+    *,
+    duration: float = 10.0,
+    size: float = 0.1,
+    period: float = 4.0,
+    target_rate: float = 100.0,
+    feed_forward: bool = True,
+    report: Callable[[str], None] | None = print,
+) -> dict[str, Any]:
+    """Stream a figure eight around the initial tip position, reporting the error each second.
+
+    Returns:
+        A summary: targets sent, tracking references seen, mean and max ``pos_err`` [m], the
+        session's overruns, rejected messages and halts.
+
+    """
+    assert session.pose is not None, "the open reply carries the initial tip pose"
+    center, quat = session.pose["position"], session.pose["orientation"]
+    errors: list[float] = []
+    lock = threading.Lock()
+
+    def on_ref(ref: dict[str, Any]) -> None:
+        if ref.get("state") == "tracking" and ref.get("pos_err") is not None:
+            with lock:
+                errors.append(ref["pos_err"])
+
+    session.on_ref(on_ref)
+    rate = float(session.params.get("rate_hz", 500.0))
+    pause = threading.Event()
+    t0 = time.monotonic()
+    next_t, last_report, sent = t0, t0, 0
+    while (now := time.monotonic()) - t0 < duration:
+        position, velocity = figure_eight(center, size, period, now - t0)
+        twist = [*velocity, 0.0, 0.0, 0.0] if feed_forward else None
+        session.send_target({"position": position, "orientation": quat}, twist)
+        sent += 1
+        if report is not None and now - last_report >= 1.0:
+            last_report = now
+            with lock:
+                recent = errors[-int(rate) :]
+            if recent:
+                report(
+                    f"t={now - t0:5.1f} s  pos_err mean {1e3 * sum(recent) / len(recent):6.2f} mm"
+                    f"  max {1e3 * max(recent):6.2f} mm"
+                )
+        next_t += 1.0 / target_rate
+        pause.wait(max(0.0, next_t - time.monotonic()))
+    status = session.status or {}
+    with lock:
+        errs = list(errors)
+    return {
+        "session": session.sid,
+        "targets_sent": sent,
+        "refs_tracking": len(errs),
+        "pos_err_mean_m": sum(errs) / len(errs) if errs else None,
+        "pos_err_max_m": max(errs) if errs else None,
+        "overruns": status.get("overruns"),
+        "rejected": status.get("rejected"),
+        "halts": status.get("halts"),
+    }

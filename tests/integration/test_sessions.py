@@ -257,9 +257,10 @@ def test_stale_target_halts_within_timeout_plus_halt_time(z, panda):
         t_halted = time.monotonic()
         assert halted is not None and halted["reason"] == "halted"
         assert t_halted - last <= stale + halt + 0.1
+        poll(lambda: s.last_ref["state"] == "halted", 2, "a halted reference")
         refs = s.drain()
         assert any(r["state"] == "halting" for r in refs)
-        assert refs[-1]["velocity"] == [0.0] * 7 or s.last_ref["velocity"] == [0.0] * 7
+        assert s.last_ref["velocity"] == [0.0] * 7
         q_hold = s.last_ref["position"]
         n = s.last_ref["seq"]
         poll(lambda: s.last_ref["seq"] > n + 20, 2, "more refs")
@@ -454,3 +455,17 @@ def test_sample_clients_figure_eight_and_standin(endpoint):
     stand = json.loads(standin.stdout.strip().splitlines()[-1])
     assert stand["refs"] > 500 and stand["states_sent"] > 50
     assert stand["session_closed"] is True
+
+
+def test_measured_joints_resync_the_idle_reference(z, panda):
+    q0, _ = start_pose(panda)
+    measured = q0 + np.array([0.1, -0.05, 0.05, 0.1, 0.0, 0.05, -0.1])
+    with open_session(z, "panda", rate_hz=200, initial=initial(panda, q0)) as s:
+        poll(lambda: s.last_ref is not None, 3, "first ref")
+        s.send_state(panda.joint_names, measured.tolist())
+        poll(lambda: np.allclose(s.last_ref["position"], measured), 3, "resync to measured")
+        assert s.last_ref["state"] == "idle"
+        s.send_state(["nope"], [0.0])  # bad state message: counted, ignored
+        poll(lambda: (s.status or {}).get("rejected") == 1, 3, "rejected state")
+        assert np.allclose(s.last_ref["position"], measured)
+        assert s.status["states"] == 1
