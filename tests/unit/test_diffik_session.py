@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from ik_service.diffik import Session, SessionParams, State
 from ik_service.diffik.tick import warmup
@@ -295,3 +297,64 @@ def test_bad_initial_or_tip_rejected(panda):
     with pytest.raises(FrameNotFound):
         Session("x", "panda", panda, SessionParams(tip="nope"),
                 publish_ref=print, publish_status=print)  # fmt: skip
+
+
+EVENTS = st.lists(
+    st.one_of(
+        st.tuples(st.just("target"), st.floats(-0.4, 0.4), st.floats(-0.4, 0.4)),
+        st.tuples(st.just("bad"), st.just(0.0), st.just(0.0)),
+        st.tuples(st.just("gap"), st.floats(0.0, 0.5), st.just(0.0)),
+        st.tuples(st.sampled_from(["pause", "resume", "state"]), st.just(0.0), st.just(0.0)),
+    ),
+    min_size=1,
+    max_size=40,
+)
+
+
+@settings(
+    max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(events=EVENTS, rate=st.sampled_from([100.0, 500.0]), close=st.booleans())
+def test_any_event_sequence_keeps_the_reference_legal(panda, events, rate, close):
+    """Random targets, bad messages, gaps, pauses, measured joints: the reference stays legal."""
+    h = Harness(panda, rate_hz=rate, tau_position=0.02, halt_time=0.05, velocity_scale=0.5)
+    vmax = panda.velocity * 0.5
+    lo, hi = h.s.core.lo, h.s.core.hi
+    for kind, a, b in events:
+        if kind == "target":
+            h.target((a, b, 0.0))
+            h.tick(3)
+        elif kind == "bad":
+            h.s.offer_target({"seq": -1})
+            h.tick()
+        elif kind == "gap":
+            h.tick(max(1, round(a / h.s.dt)))
+        elif kind == "pause":
+            h.s.pause()
+            h.tick()
+        elif kind == "resume":
+            h.s.resume()
+            h.tick()
+        else:
+            joints = {"name": panda.joint_names, "position": h.q0.tolist()}
+            h.s.offer_state({"seq": h.s.states + 1, "joints": joints})
+            h.tick()
+    if close:
+        h.s.request_close("closed_by_client")
+        h.tick(round(0.1 / h.s.dt) + 2)
+        assert h.s.state is State.CLOSED
+        assert h.refs[-1]["velocity"] == [0.0] * 7
+    prev = None
+    for ref in h.refs:
+        q, dq = np.array(ref["position"]), np.array(ref["velocity"])
+        assert np.all(np.abs(dq) <= vmax * (1 + 1e-9))
+        assert np.all(q >= lo - 1e-12) and np.all(q <= hi + 1e-12)
+        if prev is not None and ref["state"] != "idle" and prev["state"] != "idle":
+            step = np.abs(q - np.array(prev["position"]))  # no jump, except a resync while idle
+            assert np.all(step <= vmax * h.s.dt * (1 + 1e-9) + 1e-15)
+        if ref["state"] in ("idle", "halted"):
+            assert ref["velocity"] == [0.0] * 7
+        prev = ref
+    assert h.s.rejected == sum(1 for e in events if e[0] == "bad")
+    seqs = [r["seq"] for r in h.refs]
+    assert seqs == list(range(1, len(seqs) + 1))  # one reference per tick, none skipped
