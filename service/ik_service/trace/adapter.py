@@ -311,6 +311,7 @@ class RowBatch:
             }
             field = _FIELDS[key] = pa.field(f"{entity}:{desc.component}", arrow_type, metadata=meta)
         self._fields.append(field)
+        yield_gil()
         self._arrays.append(arr)
 
     def vectors(
