@@ -307,6 +307,7 @@ def test_killed_client_closes_its_session_within_2s(z, endpoint):
         closed = next(m for m in statuses if m["state"] == "closed")
         assert closed["reason"] == "client_lost"
         assert elapsed < 2.0
+        print(f"killed client -> session closed in {elapsed:.3f} s")
         with pytest.raises(SessionError) as err:
             from ik_client.session import request
 
