@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 
@@ -89,3 +90,14 @@ def test_failing_tick_aborts_only_its_session():
     assert "boom" in (bad.aborted or "")
     assert len(bad.ticks) == 3 and len(sch) == 1
     assert lat and min(lat) >= 0
+
+
+def test_sessions_with_one_period_get_spread_phases():
+    sch = Scheduler()
+    fakes = [Fake(500) for _ in range(8)]
+    for f in fakes:
+        sch.add(f)
+    period = fakes[0].period_ns
+    phases = sorted(e.deadline % period for e in sch._entries)
+    gaps = [b - a for a, b in itertools.pairwise(phases)] + [period - phases[-1] + phases[0]]
+    assert min(gaps) >= period // 16  # 8 sessions spread over 16 slots: none share a phase

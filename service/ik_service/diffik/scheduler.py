@@ -90,10 +90,20 @@ class Scheduler:
         return len(self._entries)
 
     def add(self, session: Tickable) -> None:
-        """Schedule a session; its first tick is one period from now."""
-        entry = _Entry(session, self._clock() + session.period_ns)
+        """Schedule a session; its first tick comes within one to two periods.
+
+        Its phase (deadline modulo period) is chosen as far as possible from the phases of the
+        sessions already scheduled with the same period, so that their ticks do not queue up
+        behind each other (which would add up to ``(k - 1)`` tick durations of lateness).
+        """
+        period = session.period_ns
+        now = self._clock()
         with self._lock:
-            self._entries = [*self._entries, entry]
+            phases = [e.deadline % period for e in self._entries if e.session.period_ns == period]
+            phase = _free_phase(phases, period)
+            first = now + period
+            first += (phase - first) % period
+            self._entries = [*self._entries, _Entry(session, first)]
         self._wake.set()
 
     def remove(self, session: Tickable) -> None:
@@ -167,6 +177,19 @@ class Scheduler:
             session.overruns += missed
             nxt = deadline + (missed + 1) * period
         entry.deadline = nxt
+
+
+def _free_phase(phases: list[int], period: int, slots: int = 16) -> int:
+    """A phase in ``[0, period)`` farthest (circularly) from every phase in ``phases``."""
+    if not phases:
+        return 0
+    best, best_gap = 0, -1
+    for i in range(slots):
+        cand = i * period // slots
+        gap = min(min((cand - p) % period, (p - cand) % period) for p in phases)
+        if gap > best_gap:
+            best, best_gap = cand, gap
+    return best
 
 
 def _deadline(entry: _Entry) -> int:
