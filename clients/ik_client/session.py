@@ -437,3 +437,55 @@ def stream_figure_eight(
         "rejected": status.get("rejected"),
         "halts": status.get("halts"),
     }
+
+
+# -- `ik stream MODEL` (the ik CLI adds these two to its parser and command table) ---------------
+
+
+def add_stream_parser(subparsers: Any) -> Any:
+    """Add the ``stream`` sub-command to the ``ik`` parser's subparsers."""
+    s = subparsers.add_parser(
+        "stream", help="stream a figure-eight target to a session and print the tracking error"
+    )
+    s.add_argument("model")
+    s.add_argument("--rate", type=float, default=500.0, help="session tick rate [Hz]")
+    s.add_argument("--tau", type=float, default=0.05, help="error time constant [s]")
+    s.add_argument("--duration", type=float, default=10.0, help="[s]")
+    s.add_argument("--size", type=float, default=0.1, help="half-width of the eight [m]")
+    s.add_argument("--period", type=float, default=4.0, help="one eight [s]")
+    s.add_argument("--target-rate", type=float, default=100.0, help="targets per second")
+    s.add_argument("--tip")
+    s.add_argument("--no-feed-forward", action="store_true")
+    s.add_argument("--json", action="store_true", help="print the summary as JSON")
+    return s
+
+
+def cmd_stream(client: Any, args: Any) -> int:
+    """``ik stream MODEL``: open a session, stream a figure eight, print the error, close."""
+    import json
+
+    params: dict[str, Any] = {"rate_hz": args.rate, "tau": args.tau}
+    if args.tip:
+        params["tip"] = args.tip
+    with open_session(client, args.model, queue_size=1, **params) as s:
+        print(f"session {s.sid} on {args.model} at {args.rate:g} Hz", flush=True)
+        summary = stream_figure_eight(
+            s,
+            duration=args.duration,
+            size=args.size,
+            period=args.period,
+            target_rate=args.target_rate,
+            feed_forward=not args.no_feed_forward,
+            report=lambda line: print(line, flush=True),
+        )
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        mean, peak = summary["pos_err_mean_m"], summary["pos_err_max_m"]
+        if mean is not None:
+            print(f"tracking error: mean {1e3 * mean:.2f} mm, max {1e3 * peak:.2f} mm")
+        print(
+            f"targets sent {summary['targets_sent']}, overruns {summary['overruns']}, "
+            f"rejected {summary['rejected']}, halts {summary['halts']}"
+        )
+    return 0
