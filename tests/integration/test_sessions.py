@@ -470,3 +470,33 @@ def test_measured_joints_resync_the_idle_reference(z, panda):
         poll(lambda: (s.status or {}).get("rejected") == 1, 3, "rejected state")
         assert np.allclose(s.last_ref["position"], measured)
         assert s.status["states"] == 1
+
+
+def test_malformed_session_requests_get_clear_errors(z):
+    from ik_client.session import request
+
+    cases = [
+        ("open", {"v": 2}, "UNSUPPORTED_VERSION"),
+        ("open", {"v": 1, "rate_hz": "fast"}, "MALFORMED_REQUEST"),
+        ("open", {"v": 1, "tau": {"position": -1}}, "MALFORMED_REQUEST"),
+        ("open", {"v": 1, "tau": {"speed": 1}}, "MALFORMED_REQUEST"),
+        ("open", {"v": 1, "initial": {"name": ["a"], "position": ["x"]}}, "MALFORMED_REQUEST"),
+        ("open", {"v": 1, "initial": {"name": [], "position": []}}, "INVALID_ROBOT_STATE"),
+        ("close", {"v": 1}, "MALFORMED_REQUEST"),
+        ("close", {"v": 1, "session": "nosuch"}, "UNKNOWN_SESSION"),
+        ("close", {"v": 1, "session": "BAD ID"}, "MALFORMED_REQUEST"),
+        ("update", {"v": 1, "session": "nosuch", "params": {}}, "UNKNOWN_SESSION"),
+        ("update", {"v": 1, "session": "x", "params": "fast"}, "MALFORMED_REQUEST"),
+        ("update", {"v": 1, "session": "x", "action": "jump"}, "MALFORMED_REQUEST"),
+    ]
+    for kind, body, name in cases:
+        with pytest.raises(SessionError) as err:
+            request(z, f"ik/v1/panda/svc/session/{kind}", body)
+        assert err.value.name == name, (kind, body, err.value)
+        assert err.value.message
+    # a non-map payload and undecodable bytes: answered, and the service still works
+    for payload in (msgpack.packb([1, 2, 3]), b"\xc1\xff"):
+        replies = list(z.get("ik/v1/panda/svc/session/open", payload=payload, timeout=5))
+        assert len(replies) == 1
+    with open_session(z, "panda") as s:
+        assert list(s.refs(timeout=2.0, max_count=1))
