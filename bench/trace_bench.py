@@ -208,6 +208,11 @@ def main() -> int:
     summary["overhead_cpu_per_tick_pct"] = 100 * (
         on["cpu_us_per_tick"] / off["cpu_us_per_tick"] - 1
     )
+    rows = summary["rows"]
+    # The tracer's own share: on versus rows (the session builds the rows in both).
+    summary["tracer_compute_p50_pct"] = 100 * (on["compute_us_p50"] / rows["compute_us_p50"] - 1)
+    summary["tracer_compute_mean_pct"] = 100 * (on["compute_us_mean"] / rows["compute_us_mean"] - 1)
+    summary["rows_compute_p50_pct"] = 100 * (rows["compute_us_p50"] / off["compute_us_p50"] - 1)
     summary["on_row_ns"] = on_row_cost()
     summary["config"] = {
         "rounds": args.rounds,
@@ -231,7 +236,14 @@ def main() -> int:
             f" {s['lateness_us_p99']:8.1f}u {s['cpu_us_per_tick']:8.1f}u {s['overruns']:8.0f}"
         )
     print(
-        f"overhead: tick compute p50 {summary['overhead_compute_p50_pct']:+.1f} %, mean "
+        f"session row building (rows vs off): tick compute p50"
+        f" {summary['rows_compute_p50_pct']:+.1f} %;"
+        f" tracer (on vs rows): p50 {summary['tracer_compute_p50_pct']:+.1f} %, mean"
+        f" {summary['tracer_compute_mean_pct']:+.1f} %"
+    )
+    print(
+        f"overhead (on vs off): tick compute p50 {summary['overhead_compute_p50_pct']:+.1f} %,"
+        " mean "
         f"{summary['overhead_compute_mean_pct']:+.1f} %; process CPU per tick "
         f"{summary['overhead_cpu_per_tick_pct']:+.1f} %; on_row {summary['on_row_ns']:.0f} ns; "
         f"flush {on['flush_ms_mean']:.2f} ms every 80 ms; rows dropped {on['rows_dropped']:.0f}"
