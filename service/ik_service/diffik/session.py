@@ -72,6 +72,11 @@ class Target:
     position: list[float]
     orientation: list[float]
 
+    @property
+    def trace(self) -> dict[str, list[float]]:
+        """``{"position", "orientation"}`` as sent (for trace rows)."""
+        return {"position": self.position, "orientation": self.orientation}
+
 
 @dataclass(frozen=True)
 class Measured:
@@ -132,6 +137,7 @@ class Session:
         self.core = DiffIK(robot, self.params, values)
         self.joint_names = robot.joint_names
         self.state = State.IDLE
+        self._state_str = State.IDLE.value
         self.reason = "opened"
         self._publish_ref = publish_ref
         self._publish_status = publish_status
@@ -374,17 +380,20 @@ class Session:
     def _publish(self, now: int, target: Target | None, age_ns: int | None, info: Any) -> None:
         core = self.core
         age_s = age_ns / 1e9 if age_ns is not None else None
+        stamp = self._wall()
+        q, dq = core.q.tolist(), core.dq.tolist()  # fresh lists: the tracer may keep them
+        state = self._state_str
         self._publish_ref(
             {
                 "session": self.sid,
                 "seq": self.ticks,
-                "stamp_ns": self._wall(),
+                "stamp_ns": stamp,
                 "name": self.joint_names,
-                "position": core.q.tolist(),
-                "velocity": core.dq.tolist(),
+                "position": q,
+                "velocity": dq,
                 "pos_err": self._pos_err,
                 "rot_err": self._rot_err,
-                "state": self.state.value,
+                "state": state,
                 "target_seq": target.seq if target is not None else None,
                 "target_age_s": age_s,
             }
@@ -406,19 +415,17 @@ class Session:
                     "model": self.model_id,
                     "tick": self.ticks,
                     "t": (now - self.opened_ns) / 1e9,
-                    "stamp_ns": self._wall(),
-                    "state": self.state.value,
+                    "stamp_ns": stamp,
+                    "state": state,
                     "pos_err": self._pos_err if self._pos_err is not None else math.nan,
                     "rot_err": self._rot_err if self._rot_err is not None else math.nan,
-                    "q": core.q.tolist(),
-                    "dq": core.dq.tolist(),
+                    "q": q,
+                    "dq": dq,
                     "joint_names": self.joint_names,
                     "lateness_s": self.last_lateness_ns / 1e9,
                     "target_age_s": age_s,
                     "cond": self._cond,
-                    "target": None
-                    if target is None
-                    else {"position": target.position, "orientation": target.orientation},
+                    "target": target.trace if target is not None else None,
                     "achieved": {"position": p.tolist(), "orientation": [qx, qy, qz, qw]},
                     "tip": core.tip,
                 }
@@ -444,6 +451,7 @@ class Session:
 
     def _change(self, state: State, reason: str, now: int) -> State:
         self.state = state
+        self._state_str = state.value
         self.reason = reason
         self._send_status(now)
         return state
@@ -451,6 +459,7 @@ class Session:
     def _close(self, now: int) -> None:
         self.core.hold()
         self.state = State.CLOSED
+        self._state_str = State.CLOSED.value
         self.reason = self._closing or "closed"
         self._send_status(now)
         if self._on_closed is not None:
