@@ -34,7 +34,7 @@ PY = sys.executable
 RERUN = str(Path(PY).with_name("rerun"))
 
 pytest.importorskip("ik_service.wire.main")
-from ik_client.session import open_session  # noqa: E402
+from ik_client.session import open_session, request  # noqa: E402
 
 
 def free_port() -> int:
@@ -140,6 +140,16 @@ def test_traced_session_matches_what_was_published(tmp_path: Path) -> None:
                 published[msg["seq"]] = msg
 
         with zenoh.open(zconf(ep)) as z:
+            solves = [
+                request(
+                    z,
+                    "ik/v1/panda/svc/solve",
+                    {"v": 1, "request_id": f"t-{i}", "target": {"position": [0.4, 0.1 * i, 0.5],
+                     "orientation": [1, 0, 0, 0]}, "rng_seed": i},
+                    timeout=30,
+                )
+                for i in range(3)
+            ]  # fmt: skip
             sub = z.declare_subscriber("ik/v1/panda/sess/*/ref", on_ref)
             with open_session(z, "panda", rate_hz=500, tau=0.05) as s:
                 sid = s.sid
@@ -224,6 +234,25 @@ def test_traced_session_matches_what_was_published(tmp_path: Path) -> None:
     assert {f"panda_link{i}" for i in range(8)} | {"panda_hand"} <= visual
     assert column(rrd, f"/sessions/{sid}/joint_tf", "Transform3D:child_frame", "tick")
     assert column(rrd, f"/sessions/{sid}/target", "Transform3D:translation", "tick")
+
+    # Solves: a convergence trace per request, the summary on the request timeline.
+    texts = column(rrd, "/solves/panda/result/log", "TextLog:text", "request")
+    assert len(texts) == len(solves) == 3
+    assert all(": solved in " in t[0] for t in texts.values())
+    conv = column(
+        rrd, "/solves/panda/convergence/position_error", "Scalars:scalars", "solver_iteration"
+    )
+    iters = column(rrd, "/solves/panda/result/iterations", "Scalars:scalars", "request")
+    restarts = column(rrd, "/solves/panda/result/restarts", "Scalars:scalars", "request")
+    n_iter = sum(int(v[0]) for v in iters.values())
+    attempts = sum(int(v[0]) + 1 for v in restarts.values())
+    # One record per iteration, plus at most the starting point of each attempt.
+    assert 0 < n_iter <= len(conv) <= n_iter + attempts
+    assert [r["iterations"] for r in solves] == [int(iters[k][0]) for k in sorted(iters)]
+    residual = column(rrd, "/solves/panda/result/position_residual", "Scalars:scalars", "request")
+    np.testing.assert_allclose(
+        [residual[k][0] for k in sorted(residual)], [r["residual"]["position"] for r in solves]
+    )
 
     # ik trace: what another process saw equals what this process saw.
     assert summary["sessions"] == [sid] and summary["undecodable"] == 0
