@@ -1,0 +1,74 @@
+"""Python client of the IK service over zenoh + msgpack (depends on zenoh and the schemas only).
+
+::
+
+    from ik_client import IKClient
+
+    with IKClient() as ik:
+        result = ik.solve("panda", [0.4, 0.1, 0.5], [1, 0, 0, 0])
+"""
+
+from ik_client.client import IKClient
+from ik_client.errors import (
+    CODES,
+    BusyError,
+    FailureError,
+    IKClientError,
+    InvalidJointError,
+    InvalidLinkError,
+    InvalidModelError,
+    InvalidOptionsError,
+    InvalidSeedError,
+    InvalidTargetError,
+    MalformedRequestError,
+    ModelExistsError,
+    ModelNotFoundError,
+    NoServiceError,
+    NoSolutionError,
+    ProtocolError,
+    ServiceError,
+    ServiceTimeoutError,
+    SessionLimitError,
+    SolveTimedOutError,
+    TooLargeError,
+    TransportError,
+    UnknownSessionError,
+    UnsupportedVersionError,
+)
+from ik_client.types import FKResult, JointSpec, ModelInfo, Pose, SolveResult
+from ik_client.zconfig import DEFAULT_ENDPOINT, ZenohOptions
+
+__all__ = [
+    "CODES",
+    "DEFAULT_ENDPOINT",
+    "BusyError",
+    "FKResult",
+    "FailureError",
+    "IKClient",
+    "IKClientError",
+    "InvalidJointError",
+    "InvalidLinkError",
+    "InvalidModelError",
+    "InvalidOptionsError",
+    "InvalidSeedError",
+    "InvalidTargetError",
+    "JointSpec",
+    "MalformedRequestError",
+    "ModelExistsError",
+    "ModelInfo",
+    "ModelNotFoundError",
+    "NoServiceError",
+    "NoSolutionError",
+    "Pose",
+    "ProtocolError",
+    "ServiceError",
+    "ServiceTimeoutError",
+    "SessionLimitError",
+    "SolveResult",
+    "SolveTimedOutError",
+    "TooLargeError",
+    "TransportError",
+    "UnknownSessionError",
+    "UnsupportedVersionError",
+    "ZenohOptions",
+]

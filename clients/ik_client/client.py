@@ -1,0 +1,421 @@
+"""``IKClient``: the Python client of the IK service (zenoh + msgpack; no service code).
+
+::
+
+    from ik_client import IKClient
+
+    with IKClient() as ik:                      # connects to tcp/127.0.0.1:7447
+        print([m.model for m in ik.models()])
+        r = ik.solve("panda", [0.4, 0.1, 0.5], [1, 0, 0, 0])
+        print(r.success, r.solution)
+
+Each query goes with zenoh's default target (BEST_MATCHING): when several service instances serve
+a model, their queryables are declared ``complete`` and exactly one instance gets the query; the
+client takes the first reply in any case, so a query yields exactly one answer.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import time
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import msgpack
+import zenoh
+
+from ik_client.errors import (
+    CODES,
+    NoServiceError,
+    ProtocolError,
+    ServiceTimeoutError,
+    error_for,
+)
+from ik_client.types import FKResult, ModelInfo, Pose, SolveResult, as_joints, as_pose
+from ik_client.zconfig import DEFAULT_ENDPOINT, ZenohOptions
+
+PREFIX = "ik/v1"
+ALIVE = f"{PREFIX}/alive/service/*"
+ENCODING = zenoh.Encoding("application/msgpack")
+VERSION = 1
+
+
+class IKClient:
+    """A zenoh session talking to IK service instances (a context manager).
+
+    Args:
+        connect: endpoints to connect to (default ``tcp/127.0.0.1:7447`` unless a config file is
+            given).
+        mode: zenoh mode (``peer`` default, or ``client`` to go through a router).
+        listen: endpoints to listen on (none by default).
+        config: zenoh json5 configuration file.
+        cfg: ``KEY:VALUE`` zenoh config overrides.
+        multicast_scouting: enable multicast scouting (off by default).
+        options: a ready :class:`~ik_client.zconfig.ZenohOptions` (overrides the above).
+        timeout: default query timeout [s] for info/fk/register; solves add their time budget.
+    """
+
+    def __init__(
+        self,
+        connect: Sequence[str] | str | None = None,
+        *,
+        mode: str = "peer",
+        listen: Sequence[str] = (),
+        config: str | None = None,
+        cfg: Sequence[str] = (),
+        multicast_scouting: bool = False,
+        options: ZenohOptions | None = None,
+        timeout: float = 5.0,
+    ) -> None:
+        if options is None:
+            if isinstance(connect, str):
+                connect = [connect]
+            endpoints = (
+                list(connect) if connect is not None else ([] if config else [DEFAULT_ENDPOINT])
+            )
+            options = ZenohOptions(
+                config, mode, endpoints, list(listen), multicast_scouting, list(cfg)
+            )
+        self.options = options
+        self.timeout = timeout
+        self.session: zenoh.Session | None = None
+        self._ids = itertools.count(1)
+        self._prefix = f"{os.getpid()}-"
+        self._queriers: dict[tuple[str, float], Any] = {}
+        self._info: dict[str, ModelInfo] = {}
+
+    # -- life cycle ------------------------------------------------------------------------------
+
+    def open(self, wait_s: float = 2.0) -> IKClient:
+        """Open the zenoh session and wait (up to ``wait_s``) until a service is visible."""
+        if self.session is None:
+            self.session = zenoh.open(self.options.to_config())
+            deadline = time.monotonic() + wait_s
+            while time.monotonic() < deadline and not self.services(timeout=0.2):
+                time.sleep(0.02)
+        return self
+
+    def close(self) -> None:
+        """Close the zenoh session."""
+        for q in self._queriers.values():
+            q.undeclare()
+        self._queriers.clear()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+
+    def __enter__(self) -> IKClient:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- low level -------------------------------------------------------------------------------
+
+    def _z(self) -> zenoh.Session:
+        if self.session is None:
+            self.open()
+        assert self.session is not None
+        return self.session
+
+    def services(self, timeout: float = 1.0) -> list[str]:
+        """Zenoh ids of the service instances alive (their liveliness tokens)."""
+        replies = self._z().liveliness().get(ALIVE, timeout=timeout)
+        return sorted({str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None})
+
+    def _querier(self, key: str, timeout: float) -> Any:
+        q = self._queriers.get((key, timeout))
+        if q is None:
+            if len(self._queriers) > 256:
+                for old in self._queriers.values():
+                    old.undeclare()
+                self._queriers.clear()
+            q = self._z().declare_querier(
+                key,
+                target=zenoh.QueryTarget.BEST_MATCHING,
+                consolidation=zenoh.ConsolidationMode.NONE,
+                timeout=timeout,
+                express=True,
+            )
+            self._queriers[(key, timeout)] = q
+        return q
+
+    def request(
+        self, key: str, body: dict[str, Any], timeout: float | None = None
+    ) -> dict[str, Any]:
+        """Send one request and return the first reply map (raises the typed error unless SUCCESS).
+
+        Args:
+            key: full key expression, e.g. ``ik/v1/panda/svc/solve``.
+            body: request fields (``v`` and ``request_id`` are added when missing).
+            timeout: [s] (default: the client's).
+
+        Raises:
+            NoServiceError: nothing serves the key (no queryable, or no service at all).
+            ServiceTimeoutError: a service is there but did not answer within the timeout.
+            ProtocolError: the reply could not be decoded or was a ``reply_err``.
+            ServiceError: (a subclass per code) the service answered with an error code.
+        """
+        reply = self.request_raw(key, body, timeout)
+        if reply.get("error_code") != CODES["SUCCESS"]:
+            raise error_for(reply)
+        return reply
+
+    def request_raw(
+        self, key: str, body: dict[str, Any], timeout: float | None = None
+    ) -> dict[str, Any]:
+        """As :meth:`request`, but return the reply map whatever its code."""
+        timeout = float(self.timeout if timeout is None else timeout)
+        msg = {"v": VERSION, "request_id": f"{self._prefix}{next(self._ids)}", **body}
+        payload = msgpack.packb(msg, use_bin_type=True)
+        querier = self._querier(key, round(timeout, 3))
+        t0 = time.monotonic()
+        for reply in querier.get(payload=payload, encoding=ENCODING):
+            return self._decode(key, reply)
+        elapsed = time.monotonic() - t0
+        raise self._no_reply(key, querier, elapsed, timeout)
+
+    def _no_reply(self, key: str, querier: Any, elapsed: float, timeout: float) -> Exception:
+        if elapsed < 0.9 * timeout or not querier.matching_status:
+            alive = self.services(timeout=min(1.0, timeout))
+            if not alive:
+                return NoServiceError(
+                    f"no IK service is reachable at {self.options.connect or 'the configured'}"
+                    " endpoints; start ik-service"
+                )
+            return NoServiceError(f"no service instance answers {key} (services alive: {alive})")
+        return ServiceTimeoutError(
+            f"{key}: a service is up but gave no answer within {timeout:g} s"
+        )
+
+    @staticmethod
+    def _decode(key: str, reply: Any) -> dict[str, Any]:
+        if reply.ok is None:
+            text = reply.err.payload.to_bytes() if reply.err is not None else b""
+            try:
+                detail = msgpack.unpackb(text, raw=False).get("message", text)
+            except Exception:
+                detail = text
+            raise ProtocolError(f"{key}: service rejected the request bytes: {detail}")
+        try:
+            out: dict[str, Any] = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
+        except Exception as exc:
+            raise ProtocolError(f"{key}: reply is not msgpack: {exc}") from exc
+        if not isinstance(out, dict) or "error_code" not in out:
+            raise ProtocolError(f"{key}: reply is not a v1 reply map")
+        return out
+
+    # -- API -------------------------------------------------------------------------------------
+
+    def models(self, timeout: float = 2.0) -> list[ModelInfo]:
+        """Every model served (one entry per model id, even when several instances serve it)."""
+        replies = self._z().get(
+            f"{PREFIX}/*/svc/info",
+            payload=msgpack.packb({"v": VERSION}),
+            encoding=ENCODING,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=timeout,
+        )
+        found: dict[str, ModelInfo] = {}
+        for reply in replies:
+            if reply.ok is None:
+                continue
+            try:
+                r = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
+            except Exception:
+                continue
+            if (
+                isinstance(r, dict)
+                and r.get("error_code") == CODES["SUCCESS"]
+                and r.get("model") not in found
+            ):
+                found[r["model"]] = ModelInfo.from_wire(r)
+        if not found and not self.services(timeout=min(1.0, timeout)):
+            raise NoServiceError("no IK service is reachable; start ik-service")
+        self._info.update(found)
+        return [found[k] for k in sorted(found)]
+
+    def describe(self, model: str, timeout: float | None = None) -> ModelInfo:
+        """A model's joints, limits, tips and frames."""
+        info = ModelInfo.from_wire(self.request(f"{PREFIX}/{model}/svc/info", {}, timeout))
+        self._info[model] = info
+        return info
+
+    def _names(self, model: str) -> list[str]:
+        if model not in self._info:
+            self.describe(model)
+        return self._info[model].joint_names
+
+    def fk(
+        self, model: str, joints: Any, tip: str | None = None, timeout: float | None = None
+    ) -> FKResult:
+        """World pose of a tip.
+
+        Args:
+            model: model id.
+            joints: ``{name: value}``, a wire ``{name, position}`` map, or values in model order.
+            tip: tip frame (default: the model's default tip).
+            timeout: [s].
+        """
+        names = None if isinstance(joints, dict) else self._names(model)
+        body: dict[str, Any] = {"joints": as_joints(joints, names)}
+        if tip is not None:
+            body["tip"] = tip
+        r = self.request(f"{PREFIX}/{model}/svc/fk", body, timeout)
+        return FKResult(Pose.from_wire(r["pose"]), r["tip"])
+
+    def _solve_body(self, model: str, seed: Any, options: dict[str, Any]) -> dict[str, Any]:
+        body: dict[str, Any] = {}
+        if seed is not None:
+            names = None if isinstance(seed, dict) else self._names(model)
+            body["seed"] = as_joints(seed, names)
+        tol = options.pop("tolerance", None)
+        if tol is not None:
+            body["tolerance"] = (
+                dict(tol) if isinstance(tol, dict) else {"position": tol[0], "rotation": tol[1]}
+            )
+        weights = options.pop("weights", None)
+        if weights is not None:
+            body["weights"] = (
+                dict(weights)
+                if isinstance(weights, dict)
+                else {"position": weights[0], "orientation": weights[1]}
+            )
+        body.update({k: v for k, v in options.items() if v is not None})
+        return body
+
+    def solve(
+        self,
+        model: str,
+        position: Sequence[float] | Pose,
+        orientation: Sequence[float] | None = None,
+        *,
+        seed: Any = None,
+        tip: str | None = None,
+        timeout_ms: float | None = None,
+        tolerance: Any = None,
+        weights: Any = None,
+        mode: str | None = None,
+        rng_seed: int | None = None,
+        max_iterations: int | None = None,
+        timeout: float | None = None,
+    ) -> SolveResult:
+        """Solve IK for one target.
+
+        Args:
+            model: model id.
+            position: ``[x, y, z]`` [m] (or a :class:`Pose`, then leave ``orientation`` out).
+            orientation: unit quaternion ``[qx, qy, qz, qw]``.
+            seed: start configuration (``{name: value}`` or values in model order).
+            tip: tip frame.
+            timeout_ms: solver time budget [ms].
+            tolerance: ``(position [m], rotation [rad])`` or ``{"position", "rotation"}``.
+            weights: ``(position, orientation)`` or ``{"position", "orientation"}``.
+            mode: ``speed`` or ``distance``.
+            rng_seed: seed of the random restarts.
+            max_iterations: iterations per attempt.
+            timeout: transport timeout [s] (default: client timeout + the time budget).
+
+        Returns:
+            The result; ``success`` is False (with the best approximation) for NO_IK_SOLUTION and
+            TIMED_OUT. Request errors raise the typed :class:`~ik_client.errors.ServiceError`.
+        """
+        target = as_pose(position if orientation is None else (position, orientation))
+        body = self._solve_body(
+            model,
+            seed,
+            {
+                "tolerance": tolerance,
+                "weights": weights,
+                "tip": tip,
+                "timeout_ms": timeout_ms,
+                "mode": mode,
+                "rng_seed": rng_seed,
+                "max_iterations": max_iterations,
+            },
+        )
+        body["target"] = target
+        if timeout is None:
+            timeout = self.timeout + (timeout_ms or 5.0) / 1000.0
+        r = self.request_raw(f"{PREFIX}/{model}/svc/solve", body, timeout)
+        if r["error_code"] in (CODES["SUCCESS"], CODES["NO_IK_SOLUTION"], CODES["TIMED_OUT"]):
+            return SolveResult.from_wire(r)
+        raise error_for(r)
+
+    def solve_batch(
+        self,
+        model: str,
+        targets: Iterable[Any],
+        *,
+        seed: Any = None,
+        tip: str | None = None,
+        timeout_ms: float | None = None,
+        tolerance: Any = None,
+        weights: Any = None,
+        mode: str | None = None,
+        rng_seed: int | None = None,
+        max_iterations: int | None = None,
+        timeout: float | None = None,
+    ) -> list[SolveResult]:
+        """Solve many targets in one request; results in the order of ``targets``.
+
+        Args:
+            model: model id.
+            targets: each a :class:`Pose`, ``(position, orientation)`` or a wire pose map.
+            seed, tip, timeout_ms, tolerance, weights, mode, rng_seed, max_iterations: as
+                :meth:`solve`, applied to every target.
+            timeout: transport timeout [s] (default scales with the batch and the time budget).
+
+        Returns:
+            One result per target; an invalid target gives a result with its error code.
+        """
+        wire = [as_pose(t) for t in targets]
+        body = self._solve_body(
+            model,
+            seed,
+            {
+                "tolerance": tolerance,
+                "weights": weights,
+                "tip": tip,
+                "timeout_ms": timeout_ms,
+                "mode": mode,
+                "rng_seed": rng_seed,
+                "max_iterations": max_iterations,
+            },
+        )
+        body["targets"] = wire
+        if timeout is None:
+            timeout = self.timeout + len(wire) * (timeout_ms or 5.0) / 1000.0
+        r = self.request(f"{PREFIX}/{model}/svc/solve", body, timeout)
+        return [SolveResult.from_wire(x) for x in r["results"]]
+
+    def register(
+        self,
+        model: str,
+        urdf: str,
+        tip: str,
+        lock: Sequence[str] = (),
+        *,
+        tips: Sequence[str] = (),
+        description: str = "",
+        timeout: float | None = None,
+    ) -> ModelInfo:
+        """Register a model from URDF text under a new id (on the instance that answers first)."""
+        body: dict[str, Any] = {"urdf": urdf, "tip": tip, "lock": list(lock)}
+        if tips:
+            body["tips"] = list(tips)
+        if description:
+            body["description"] = description
+        info = ModelInfo.from_wire(self.request(f"{PREFIX}/{model}/svc/register", body, timeout))
+        self._info[model] = info
+        return info
+
+    def open_session(self, model: str, **params: Any) -> Any:
+        """Open a streaming differential-IK session (see :mod:`ik_client.session`)."""
+        from ik_client.session import open_session
+
+        return open_session(self._z(), model, **params)
+
+
+__all__ = ["IKClient"]

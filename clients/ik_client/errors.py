@@ -1,0 +1,238 @@
+"""Typed exceptions of the client: one per wire error code, plus transport outcomes.
+
+The numbers are the wire contract's (``schemas/README.md``); the client does not import the
+service. ``NO_IK_SOLUTION`` and ``TIMED_OUT`` are not raised by ``solve``: they are results
+(``SolveResult.success`` is False and the best approximation is returned); call
+``result.raise_for_status()`` to turn them into :class:`NoSolutionError` or
+:class:`SolveTimedOutError`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+CODES: dict[str, int] = {
+    "SUCCESS": 1,
+    "FAILURE": 99999,
+    "TIMED_OUT": -6,
+    "INVALID_GROUP_NAME": -15,
+    "INVALID_GOAL_CONSTRAINTS": -16,
+    "INVALID_ROBOT_STATE": -17,
+    "INVALID_LINK_NAME": -18,
+    "NO_IK_SOLUTION": -31,
+    "MALFORMED_REQUEST": -1001,
+    "UNSUPPORTED_VERSION": -1002,
+    "BUSY": -1003,
+    "TOO_LARGE": -1004,
+    "UNKNOWN_SESSION": -1005,
+    "SESSION_LIMIT": -1006,
+    "INVALID_OPTIONS": -1007,
+    "INVALID_MODEL": -1008,
+    "MODEL_EXISTS": -1009,
+    "INVALID_JOINT_NAME": -1010,
+}
+"""Wire error names -> codes (contract v1)."""
+
+
+class IKClientError(Exception):
+    """Base of every error the client raises."""
+
+
+class TransportError(IKClientError):
+    """No usable answer came back over zenoh."""
+
+
+class NoServiceError(TransportError):
+    """No service answers this key: no matching queryable and no service liveliness token."""
+
+
+class ServiceTimeoutError(TransportError):
+    """A service is there but did not answer in time (too slow, or overloaded)."""
+
+
+class ProtocolError(TransportError):
+    """The answer could not be decoded, or the service rejected the bytes (``reply_err``)."""
+
+
+class ServiceError(IKClientError):
+    """The service answered with an error code.
+
+    Attributes:
+        code: the wire ``error_code``.
+        name: the wire ``error_name``.
+        message: the service's explanation.
+        reply: the whole decoded reply.
+    """
+
+    code = 99999
+
+    def __init__(
+        self, code: int, name: str, message: str, reply: dict[str, Any] | None = None
+    ) -> None:
+        super().__init__(f"{name} ({code}): {message}")
+        self.code = code
+        self.name = name
+        self.message = message
+        self.reply = reply or {}
+
+
+class FailureError(ServiceError):
+    """FAILURE: an unexpected service-side failure."""
+
+    code = CODES["FAILURE"]
+
+
+class SolveTimedOutError(ServiceError):
+    """TIMED_OUT: the solve's time budget ran out."""
+
+    code = CODES["TIMED_OUT"]
+
+
+class ModelNotFoundError(ServiceError):
+    """INVALID_GROUP_NAME: no such model."""
+
+    code = CODES["INVALID_GROUP_NAME"]
+
+
+class InvalidTargetError(ServiceError):
+    """INVALID_GOAL_CONSTRAINTS: the target pose is not finite or its quaternion is not unit."""
+
+    code = CODES["INVALID_GOAL_CONSTRAINTS"]
+
+
+class InvalidSeedError(ServiceError):
+    """INVALID_ROBOT_STATE: seed or joints of the wrong size, not finite, or out of limits."""
+
+    code = CODES["INVALID_ROBOT_STATE"]
+
+
+class InvalidLinkError(ServiceError):
+    """INVALID_LINK_NAME: no such tip frame."""
+
+    code = CODES["INVALID_LINK_NAME"]
+
+
+class NoSolutionError(ServiceError):
+    """NO_IK_SOLUTION: no configuration within tolerance was found."""
+
+    code = CODES["NO_IK_SOLUTION"]
+
+
+class MalformedRequestError(ServiceError):
+    """MALFORMED_REQUEST: the request does not match its schema."""
+
+    code = CODES["MALFORMED_REQUEST"]
+
+
+class UnsupportedVersionError(ServiceError):
+    """UNSUPPORTED_VERSION: the service does not speak this protocol version."""
+
+    code = CODES["UNSUPPORTED_VERSION"]
+
+
+class BusyError(ServiceError):
+    """BUSY: the service's queue is full; retry later."""
+
+    code = CODES["BUSY"]
+
+
+class TooLargeError(ServiceError):
+    """TOO_LARGE: a request over a size or count limit."""
+
+    code = CODES["TOO_LARGE"]
+
+
+class UnknownSessionError(ServiceError):
+    """UNKNOWN_SESSION: no such streaming session."""
+
+    code = CODES["UNKNOWN_SESSION"]
+
+
+class SessionLimitError(ServiceError):
+    """SESSION_LIMIT: no more sessions on this instance."""
+
+    code = CODES["SESSION_LIMIT"]
+
+
+class InvalidOptionsError(ServiceError):
+    """INVALID_OPTIONS: a solver option outside its range."""
+
+    code = CODES["INVALID_OPTIONS"]
+
+
+class InvalidModelError(ServiceError):
+    """INVALID_MODEL: a URDF that cannot be used."""
+
+    code = CODES["INVALID_MODEL"]
+
+
+class ModelExistsError(ServiceError):
+    """MODEL_EXISTS: the model id is taken."""
+
+    code = CODES["MODEL_EXISTS"]
+
+
+class InvalidJointError(ServiceError):
+    """INVALID_JOINT_NAME: a joint name the model does not have."""
+
+    code = CODES["INVALID_JOINT_NAME"]
+
+
+_BY_CODE: dict[int, type[ServiceError]] = {
+    cls.code: cls
+    for cls in (
+        FailureError,
+        SolveTimedOutError,
+        ModelNotFoundError,
+        InvalidTargetError,
+        InvalidSeedError,
+        InvalidLinkError,
+        NoSolutionError,
+        MalformedRequestError,
+        UnsupportedVersionError,
+        BusyError,
+        TooLargeError,
+        UnknownSessionError,
+        SessionLimitError,
+        InvalidOptionsError,
+        InvalidModelError,
+        ModelExistsError,
+        InvalidJointError,
+    )
+}
+
+
+def error_for(reply: dict[str, Any]) -> ServiceError:
+    """The typed exception for an error reply (FailureError for an unknown code)."""
+    code = int(reply.get("error_code", CODES["FAILURE"]))
+    cls = _BY_CODE.get(code, ServiceError)
+    return cls(code, str(reply.get("error_name", "UNKNOWN")), str(reply.get("message", "")), reply)
+
+
+__all__ = [
+    "CODES",
+    "BusyError",
+    "FailureError",
+    "IKClientError",
+    "InvalidJointError",
+    "InvalidLinkError",
+    "InvalidModelError",
+    "InvalidOptionsError",
+    "InvalidSeedError",
+    "InvalidTargetError",
+    "MalformedRequestError",
+    "ModelExistsError",
+    "ModelNotFoundError",
+    "NoServiceError",
+    "NoSolutionError",
+    "ProtocolError",
+    "ServiceError",
+    "ServiceTimeoutError",
+    "SessionLimitError",
+    "SolveTimedOutError",
+    "TooLargeError",
+    "TransportError",
+    "UnknownSessionError",
+    "UnsupportedVersionError",
+    "error_for",
+]

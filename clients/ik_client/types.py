@@ -1,0 +1,209 @@
+"""Typed results of the client (plain dataclasses built from the wire replies)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from ik_client.errors import CODES, error_for
+
+
+@dataclass(frozen=True)
+class Pose:
+    """A world pose: ``position`` [m] and unit quaternion ``orientation`` [qx, qy, qz, qw]."""
+
+    position: tuple[float, float, float]
+    orientation: tuple[float, float, float, float]
+
+    def to_wire(self) -> dict[str, list[float]]:
+        """The wire map ``{position, orientation}``."""
+        return {
+            "position": [float(x) for x in self.position],
+            "orientation": [float(x) for x in self.orientation],
+        }
+
+    @classmethod
+    def from_wire(cls, m: dict[str, Any]) -> Pose:
+        """From a wire pose map."""
+        p, q = m["position"], m["orientation"]
+        return cls(
+            (float(p[0]), float(p[1]), float(p[2])),
+            (float(q[0]), float(q[1]), float(q[2]), float(q[3])),
+        )
+
+
+@dataclass(frozen=True)
+class JointSpec:
+    """One joint: limits [rad] or [m] (``+-inf`` when unbounded), velocity [rad/s] or [m/s]."""
+
+    name: str
+    type: str
+    lower: float
+    upper: float
+    velocity: float
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """A model's description (the info reply)."""
+
+    model: str
+    joints: tuple[JointSpec, ...]
+    tips: tuple[str, ...]
+    default_tip: str
+    frames: tuple[str, ...]
+    description: str = ""
+    source: str = ""
+    service: str = ""
+
+    @property
+    def joint_names(self) -> list[str]:
+        """Joint names in model order."""
+        return [j.name for j in self.joints]
+
+    @property
+    def dof(self) -> int:
+        """Number of joints."""
+        return len(self.joints)
+
+    @classmethod
+    def from_wire(cls, r: dict[str, Any]) -> ModelInfo:
+        """From an info (or register) reply."""
+
+        def lim(x: Any, default: float) -> float:
+            return default if x is None else float(x)
+
+        return cls(
+            model=r["model"],
+            joints=tuple(
+                JointSpec(
+                    j["name"],
+                    j["type"],
+                    lim(j["lower"], -math.inf),
+                    lim(j["upper"], math.inf),
+                    float(j["velocity"]),
+                )
+                for j in r["joints"]
+            ),
+            tips=tuple(r["tips"]),
+            default_tip=r["default_tip"],
+            frames=tuple(r["frames"]),
+            description=r.get("description", ""),
+            source=r.get("source", ""),
+            service=r.get("service", ""),
+        )
+
+
+@dataclass(frozen=True)
+class FKResult:
+    """Forward kinematics: the tip's world pose."""
+
+    pose: Pose
+    tip: str
+
+
+@dataclass(frozen=True)
+class SolveResult:
+    """One solve's outcome.
+
+    Attributes:
+        code: wire error code (1 SUCCESS, -31 NO_IK_SOLUTION, -6 TIMED_OUT, or a request error in
+            a batch).
+        name: wire error name.
+        message: explanation ("" on success).
+        status: ``solved``, ``no_solution``, ``timed_out`` (None for a rejected batch item).
+        joint_names: names of ``positions``.
+        positions: the solution (or best approximation) [rad] or [m].
+        position_residual: position error norm [m].
+        rotation_residual: rotation error norm [rad].
+        iterations: solver iterations.
+        restarts: solver restarts.
+        solve_us: solver time [us].
+        tip: tip frame solved for.
+    """
+
+    code: int
+    name: str
+    message: str
+    status: str | None = None
+    joint_names: tuple[str, ...] = ()
+    positions: tuple[float, ...] = ()
+    position_residual: float = math.nan
+    rotation_residual: float = math.nan
+    iterations: int = 0
+    restarts: int = 0
+    solve_us: float = math.nan
+    tip: str = ""
+    raw: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
+
+    @property
+    def success(self) -> bool:
+        """True when solved within tolerance."""
+        return self.code == CODES["SUCCESS"]
+
+    @property
+    def solution(self) -> dict[str, float]:
+        """The solution as ``{joint name: value}``."""
+        return dict(zip(self.joint_names, self.positions, strict=True))
+
+    def raise_for_status(self) -> SolveResult:
+        """Return self when solved; raise the typed error (NoSolutionError, ...) otherwise."""
+        if not self.success:
+            raise error_for(
+                self.raw
+                or {"error_code": self.code, "error_name": self.name, "message": self.message}
+            )
+        return self
+
+    @classmethod
+    def from_wire(cls, r: dict[str, Any]) -> SolveResult:
+        """From one solve result map."""
+        sol = r.get("solution") or {}
+        res = r.get("residual") or {}
+        return cls(
+            code=int(r["error_code"]),
+            name=str(r["error_name"]),
+            message=str(r.get("message", "")),
+            status=r.get("status"),
+            joint_names=tuple(sol.get("name", ())),
+            positions=tuple(float(x) for x in sol.get("position", ())),
+            position_residual=float(res.get("position", math.nan)),
+            rotation_residual=float(res.get("rotation", math.nan)),
+            iterations=int(r.get("iterations", 0)),
+            restarts=int(r.get("restarts", 0)),
+            solve_us=float(r.get("solve_us", math.nan)),
+            tip=str(r.get("tip", "")),
+            raw=r,
+        )
+
+
+def as_pose(target: Any) -> dict[str, list[float]]:
+    """A target given as Pose, ``(position, orientation)`` or a wire map -> the wire map."""
+    if isinstance(target, Pose):
+        return target.to_wire()
+    if isinstance(target, dict):
+        return {"position": list(target["position"]), "orientation": list(target["orientation"])}
+    position, orientation = target
+    return {
+        "position": [float(x) for x in position],
+        "orientation": [float(x) for x in orientation],
+    }
+
+
+def as_joints(values: Any, names: Sequence[str] | None = None) -> dict[str, list[Any]]:
+    """Joint values given as ``{name: value}``, or a sequence (with ``names``) -> wire joints."""
+    if isinstance(values, dict):
+        if "name" in values and "position" in values:
+            return {
+                "name": list(values["name"]),
+                "position": [float(x) for x in values["position"]],
+            }
+        return {"name": list(values), "position": [float(x) for x in values.values()]}
+    if names is None:
+        raise ValueError("joint values as a list need the model's joint names")
+    return {"name": list(names), "position": [float(x) for x in values]}
+
+
+__all__ = ["FKResult", "JointSpec", "ModelInfo", "Pose", "SolveResult", "as_joints", "as_pose"]

@@ -1,0 +1,163 @@
+"""One helper builds the zenoh ``Config`` from the flags zenoh's own tools take.
+
+Used by the service (``ik-service``), the client library, the ``ik`` command line and the router
+helper, so the same flags mean the same thing everywhere:
+
+``--config FILE`` (json5), ``--mode {peer,client,router}``, ``--connect ENDPOINT`` (repeatable),
+``--listen ENDPOINT`` (repeatable), ``--no-multicast-scouting`` (the default here; the opposite is
+``--multicast-scouting``), ``--cfg KEY:VALUE`` (json5 value at a config path, repeatable).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+"""Where the service listens and clients connect by default."""
+
+
+@dataclass
+class ZenohOptions:
+    """Zenoh settings, as given by flags (None / empty: keep the config file's or zenoh's value).
+
+    Attributes:
+        config: path of a json5 zenoh configuration file.
+        mode: ``peer``, ``client`` or ``router``.
+        connect: endpoints to connect to, e.g. ``tcp/127.0.0.1:7447``.
+        listen: endpoints to listen on.
+        multicast_scouting: enable multicast scouting (off by default).
+        cfg: ``KEY:VALUE`` pairs; VALUE is json5 inserted at config path KEY.
+    """
+
+    config: str | None = None
+    mode: str | None = None
+    connect: list[str] = field(default_factory=list)
+    listen: list[str] = field(default_factory=list)
+    multicast_scouting: bool = False
+    cfg: list[str] = field(default_factory=list)
+
+    def to_config(self) -> zenoh.Config:
+        """Build the zenoh ``Config`` (see :func:`zenoh_config`)."""
+        return zenoh_config(self)
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the zenoh flags to a parser (defaults are applied by :func:`options_from_args`)."""
+    g = parser.add_argument_group("zenoh")
+    g.add_argument("--config", "-c", metavar="FILE", help="zenoh configuration file (json5)")
+    g.add_argument("--mode", "-m", choices=("peer", "client", "router"), help="zenoh session mode")
+    g.add_argument(
+        "--connect",
+        "-e",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="endpoint to connect to",
+    )
+    g.add_argument(
+        "--listen",
+        "-l",
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="endpoint to listen on",
+    )
+    g.add_argument(
+        "--no-multicast-scouting",
+        dest="multicast_scouting",
+        action="store_false",
+        default=None,
+        help="disable multicast scouting (the default)",
+    )
+    g.add_argument(
+        "--multicast-scouting",
+        dest="multicast_scouting",
+        action="store_true",
+        help="enable multicast scouting",
+    )
+    g.add_argument(
+        "--cfg",
+        action="append",
+        default=[],
+        metavar="KEY:VALUE",
+        help="set a zenoh config value (json5), e.g. --cfg 'transport/shared_memory/enabled:false'",
+    )
+
+
+def options_from_args(
+    args: argparse.Namespace,
+    *,
+    default_mode: str,
+    default_connect: Sequence[str] = (),
+    default_listen: Sequence[str] = (),
+    base: dict[str, Any] | None = None,
+) -> ZenohOptions:
+    """Zenoh options from parsed flags; defaults apply only when neither flags nor ``--config`` say.
+
+    Args:
+        args: parsed flags (see :func:`add_zenoh_arguments`).
+        default_mode: mode when no flag and no config file give one.
+        default_connect: connect endpoints when none are given and there is no config file.
+        default_listen: listen endpoints when none are given and there is no config file.
+        base: settings from another source (the service's TOML ``[zenoh]`` table), below flags.
+    """
+    base = dict(base or {})
+    config = args.config or base.get("config")
+    has_file = config is not None
+    mode = args.mode or base.get("mode") or (None if has_file else default_mode)
+    connect = (
+        list(args.connect)
+        or list(base.get("connect", ()))
+        or ([] if has_file else list(default_connect))
+    )
+    listen = (
+        list(args.listen)
+        or list(base.get("listen", ()))
+        or ([] if has_file else list(default_listen))
+    )
+    scouting = args.multicast_scouting
+    if scouting is None:
+        scouting = bool(base.get("multicast_scouting", False))
+    cfg = list(base.get("cfg", ())) + list(args.cfg)
+    return ZenohOptions(config, mode, connect, listen, scouting, cfg)
+
+
+def zenoh_config(opts: ZenohOptions) -> zenoh.Config:
+    """Build a zenoh ``Config``: file first, then mode, endpoints, scouting, then ``--cfg`` pairs.
+
+    Raises:
+        ValueError: on a ``--cfg`` value without ``:`` or a value zenoh rejects.
+    """
+    conf = zenoh.Config.from_file(opts.config) if opts.config else zenoh.Config()
+    if opts.mode:
+        conf.insert_json5("mode", json.dumps(opts.mode))
+    if opts.connect:
+        conf.insert_json5("connect/endpoints", json.dumps(opts.connect))
+    if opts.listen or not opts.config:
+        # Without a file, an empty list stops zenoh's default of listening on every interface.
+        conf.insert_json5("listen/endpoints", json.dumps(opts.listen))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(opts.multicast_scouting)))
+    for pair in opts.cfg:
+        key, sep, value = pair.partition(":")
+        if not sep or not key:
+            raise ValueError(f"--cfg takes KEY:VALUE (json5 value), got {pair!r}")
+        try:
+            conf.insert_json5(key, value)
+        except Exception as exc:  # zenoh raises ZError
+            raise ValueError(f"--cfg {pair!r}: {exc}") from exc
+    return conf
+
+
+__all__ = [
+    "DEFAULT_ENDPOINT",
+    "ZenohOptions",
+    "add_zenoh_arguments",
+    "options_from_args",
+    "zenoh_config",
+]

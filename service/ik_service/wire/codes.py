@@ -1,0 +1,74 @@
+"""The one table that maps each :mod:`ik_service.errors` class to a wire error code.
+
+Codes reuse MoveIt's ``moveit_msgs/MoveItErrorCodes`` numbers where the meanings overlap; the rest
+are in the project range (from -1001 down). ``schemas/README.md`` documents the same table; a unit
+test keeps both in step.
+"""
+
+from __future__ import annotations
+
+import enum
+
+from ik_service import errors
+from ik_service.solver.types import Status
+
+
+class Code(enum.IntEnum):
+    """Wire error codes (``error_code``; ``error_name`` is the member name)."""
+
+    SUCCESS = 1
+    FAILURE = 99999
+    TIMED_OUT = -6
+    INVALID_GROUP_NAME = -15
+    INVALID_GOAL_CONSTRAINTS = -16
+    INVALID_ROBOT_STATE = -17
+    INVALID_LINK_NAME = -18
+    NO_IK_SOLUTION = -31
+    MALFORMED_REQUEST = -1001
+    UNSUPPORTED_VERSION = -1002
+    BUSY = -1003
+    TOO_LARGE = -1004
+    UNKNOWN_SESSION = -1005
+    SESSION_LIMIT = -1006
+    INVALID_OPTIONS = -1007
+    INVALID_MODEL = -1008
+    MODEL_EXISTS = -1009
+    INVALID_JOINT_NAME = -1010
+
+
+ERROR_CODES: dict[type[errors.IKError], Code] = {
+    errors.ModelNotFound: Code.INVALID_GROUP_NAME,
+    errors.FrameNotFound: Code.INVALID_LINK_NAME,
+    errors.JointNotFound: Code.INVALID_JOINT_NAME,
+    errors.InvalidModel: Code.INVALID_MODEL,
+    errors.ModelExists: Code.MODEL_EXISTS,
+    errors.InvalidTarget: Code.INVALID_GOAL_CONSTRAINTS,
+    errors.InvalidSeed: Code.INVALID_ROBOT_STATE,
+    errors.InvalidOptions: Code.INVALID_OPTIONS,
+    errors.MalformedRequest: Code.MALFORMED_REQUEST,
+    errors.UnsupportedVersion: Code.UNSUPPORTED_VERSION,
+    errors.Busy: Code.BUSY,
+    errors.TooLarge: Code.TOO_LARGE,
+    errors.UnknownSession: Code.UNKNOWN_SESSION,
+    errors.SessionLimit: Code.SESSION_LIMIT,
+}
+"""Exception class -> code; a subclass resolves to its nearest listed base (:func:`code_of`)."""
+
+STATUS_CODES: dict[Status, Code] = {
+    Status.SOLVED: Code.SUCCESS,
+    Status.NO_SOLUTION: Code.NO_IK_SOLUTION,
+    Status.TIMED_OUT: Code.TIMED_OUT,
+}
+"""Solve outcome -> code (a solve that ends without a solution is a normal reply)."""
+
+
+def code_of(exc: BaseException) -> Code:
+    """The wire code of an exception: its class's entry (or nearest base's), else FAILURE."""
+    for cls in type(exc).__mro__:
+        code = ERROR_CODES.get(cls)
+        if code is not None:
+            return code
+    return Code.FAILURE
+
+
+__all__ = ["ERROR_CODES", "STATUS_CODES", "Code", "code_of"]

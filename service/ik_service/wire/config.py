@@ -1,0 +1,110 @@
+"""Service configuration: a TOML file, then command-line flags on top."""
+
+from __future__ import annotations
+
+import os
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from ik_service.errors import InvalidOptions
+
+
+@dataclass
+class Limits:
+    """Limits that keep one request from hurting the others.
+
+    Attributes:
+        queue_size: jobs waiting for a worker before new requests get BUSY.
+        max_payload_bytes: largest request payload [bytes].
+        max_batch: most targets in one solve request.
+        max_urdf_bytes: largest URDF text in a register request [bytes].
+        max_models: most models held (presets plus registered ones).
+        max_timeout_ms: largest ``timeout_ms`` of a solve [ms].
+        max_iterations: largest ``max_iterations`` of a solve.
+    """
+
+    queue_size: int = 256
+    max_payload_bytes: int = 16_000_000
+    max_batch: int = 10_000
+    max_urdf_bytes: int = 2_000_000
+    max_models: int = 64
+    max_timeout_ms: float = 10_000.0
+    max_iterations: int = 10_000
+
+
+@dataclass
+class ServiceConfig:
+    """Everything the service needs besides the zenoh settings.
+
+    Attributes:
+        models: preset models to load (None: every preset).
+        workers: solver worker processes.
+        log_level: ``debug``, ``info``, ``warning`` or ``error``.
+        limits: see :class:`Limits`.
+        zenoh: zenoh settings from the TOML ``[zenoh]`` table (``mode``, ``connect``, ``listen``,
+            ``config``, ``multicast_scouting``, ``cfg``); flags override them.
+    """
+
+    models: list[str] | None = None
+    workers: int = field(default_factory=lambda: max(1, os.cpu_count() or 1))
+    log_level: str = "info"
+    limits: Limits = field(default_factory=Limits)
+    zenoh: dict[str, Any] = field(default_factory=dict)
+
+    def validate(self) -> ServiceConfig:
+        """Check the values.
+
+        Raises:
+            InvalidOptions: naming the bad value and the valid range.
+        """
+        if not (isinstance(self.workers, int) and 1 <= self.workers <= 64):
+            raise InvalidOptions(f"workers must be an integer in [1, 64], got {self.workers!r}")
+        if self.log_level not in ("debug", "info", "warning", "error"):
+            raise InvalidOptions(
+                f"log_level must be one of debug, info, warning, error; got {self.log_level!r}"
+            )
+        for f in fields(Limits):
+            value = getattr(self.limits, f.name)
+            if not isinstance(value, int | float) or value <= 0:
+                raise InvalidOptions(f"limits.{f.name} must be a positive number, got {value!r}")
+        return self
+
+
+def load_toml(path: str | Path) -> ServiceConfig:
+    """Read a service configuration file.
+
+    The file has a ``[service]`` table (``models``, ``workers``, ``log_level``), a ``[limits]``
+    table (the fields of :class:`Limits`) and a ``[zenoh]`` table.
+
+    Raises:
+        InvalidOptions: on an unreadable file or an unknown key.
+    """
+    try:
+        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise InvalidOptions(f"cannot read config file {path}: {exc}") from exc
+    known = {"service", "limits", "zenoh"}
+    unknown = set(data) - known
+    if unknown:
+        raise InvalidOptions(f"unknown tables {sorted(unknown)} in {path}; valid: {sorted(known)}")
+    svc = dict(data.get("service", {}))
+    valid = {"models", "workers", "log_level"}
+    if set(svc) - valid:
+        raise InvalidOptions(
+            f"unknown [service] keys {sorted(set(svc) - valid)}; valid: {sorted(valid)}"
+        )
+    lim = dict(data.get("limits", {}))
+    lim_valid = {f.name for f in fields(Limits)}
+    if set(lim) - lim_valid:
+        raise InvalidOptions(
+            f"unknown [limits] keys {sorted(set(lim) - lim_valid)}; valid: {sorted(lim_valid)}"
+        )
+    cfg = ServiceConfig(limits=Limits(**lim), zenoh=dict(data.get("zenoh", {})))
+    for key, value in svc.items():
+        setattr(cfg, key, value)
+    return cfg.validate()
+
+
+__all__ = ["Limits", "ServiceConfig", "load_toml"]

@@ -1,0 +1,219 @@
+"""Thin handlers: a checked request dict -> core call -> reply fields. No zenoh, no math.
+
+They are shared by the service process (info, fk, register) and the worker processes (solve).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+
+from ik_service.errors import InvalidOptions
+from ik_service.models import Registry, RobotModel
+from ik_service.solver.types import SolveOptions, SolveResult, make_pose, pose_to_lists
+from ik_service.wire.codec import body
+from ik_service.wire.codes import STATUS_CODES, Code
+from ik_service.wire.config import Limits
+
+_STATUS_MESSAGES = {
+    Code.SUCCESS: "",
+    Code.NO_IK_SOLUTION: "no solution within tolerance; the best approximation is returned",
+    Code.TIMED_OUT: "time budget ran out; the best approximation is returned",
+}
+
+
+def info(robot: RobotModel, request_id: Any, service_id: str) -> dict[str, Any]:
+    """The info reply of a model."""
+    return body(request_id, **robot.describe(), service=service_id)
+
+
+def joints_of(robot: RobotModel, joints: dict[str, Any], what: str) -> np.ndarray:
+    """Joint values (model order) from a ``{name, position}`` map.
+
+    Raises:
+        InvalidSeed, JointNotFound: see :meth:`RobotModel.values_from_named`.
+    """
+    return robot.values_from_named(list(joints["name"]), list(joints["position"]), what)
+
+
+def fk(robot: RobotModel, request: dict[str, Any]) -> dict[str, Any]:
+    """The fk reply: the tip's world pose at the given joints."""
+    tip = robot.check_tip(request.get("tip"))
+    values = joints_of(robot, request["joints"], "joints")
+    position, orientation = pose_to_lists(robot.fk(values, tip))
+    return body(
+        request.get("request_id"),
+        pose={"position": position, "orientation": orientation},
+        tip=tip,
+    )
+
+
+OPTION_FIELDS = (
+    "tolerance",
+    "weights",
+    "timeout_ms",
+    "max_iterations",
+    "mode",
+    "rng_seed",
+    "max_restarts",
+)
+"""Request fields that map onto :class:`SolveOptions`."""
+
+_OPTIONS_CACHE: dict[Any, SolveOptions] = {}
+
+
+def options(request: dict[str, Any], limits: Limits, record: bool = False) -> SolveOptions:
+    """Map a solve request's fields onto :class:`SolveOptions` (cached: options are frozen).
+
+    Raises:
+        InvalidOptions: on a value outside its range (including the service's limits).
+    """
+    if not any(f in request for f in OPTION_FIELDS):
+        key: tuple[Any, ...] = (record,)
+    else:
+        key = (record, *(_freeze(request.get(f)) for f in OPTION_FIELDS))
+    cached = _OPTIONS_CACHE.get(key)
+    if cached is None:
+        cached = _options(request, limits, record)
+        if len(_OPTIONS_CACHE) > 1024:
+            _OPTIONS_CACHE.clear()
+        _OPTIONS_CACHE[key] = cached
+    return cached
+
+
+def _freeze(value: Any) -> Any:
+    if isinstance(value, dict):
+        return tuple(sorted(value.items()))
+    return value
+
+
+def _options(request: dict[str, Any], limits: Limits, record: bool) -> SolveOptions:
+    kw: dict[str, Any] = {"record": record}
+    tol = request.get("tolerance") or {}
+    if "position" in tol:
+        kw["position_tolerance"] = float(tol["position"])
+    if "rotation" in tol:
+        kw["rotation_tolerance"] = float(tol["rotation"])
+    weights = request.get("weights") or {}
+    if "position" in weights:
+        kw["position_weight"] = float(weights["position"])
+    if "orientation" in weights:
+        kw["orientation_weight"] = float(weights["orientation"])
+    if "timeout_ms" in request:
+        timeout = float(request["timeout_ms"])
+        if not (math.isfinite(timeout) and timeout <= limits.max_timeout_ms):
+            raise InvalidOptions(
+                f"timeout_ms must be in (0, {limits.max_timeout_ms:g}] ms, "
+                f"got {request['timeout_ms']!r}"
+            )
+        kw["timeout_ms"] = timeout
+    if "max_iterations" in request:
+        iters = int(request["max_iterations"])
+        if iters > limits.max_iterations:
+            raise InvalidOptions(
+                f"max_iterations must be in [1, {limits.max_iterations}], got {iters}"
+            )
+        kw["max_iterations"] = iters
+    for name in ("mode", "rng_seed", "max_restarts"):
+        if name in request:
+            kw[name] = request[name]
+    return SolveOptions(**kw)
+
+
+def seed(robot: RobotModel, request: dict[str, Any]) -> np.ndarray | None:
+    """The seed's joint values, or None when the request has none."""
+    s = request.get("seed")
+    return None if s is None else joints_of(robot, s, "seed")
+
+
+def result_fields(result: SolveResult) -> dict[str, Any]:
+    """The solve-result fields of a :class:`SolveResult` (code, solution, residuals, counts)."""
+    code = STATUS_CODES[result.status]
+    return {
+        "error_code": int(code),
+        "error_name": code.name,
+        "message": _STATUS_MESSAGES[code],
+        "status": result.status.value,
+        "solution": {
+            "name": list(result.joint_names),
+            "position": np.asarray(result.values, dtype=float).tolist(),
+        },
+        "residual": {
+            "position": float(result.position_residual),
+            "rotation": float(result.rotation_residual),
+        },
+        "iterations": int(result.iterations),
+        "restarts": int(result.restarts),
+        "solve_us": float(result.elapsed_s) * 1e6,
+        "tip": result.tip,
+    }
+
+
+def target_pose(target: dict[str, Any], what: str = "target") -> pin.SE3:
+    """A pose map -> ``pin.SE3``, with the checks and messages of :func:`make_pose`.
+
+    The schema already guarantees three and four numbers; this fast path (about 4x faster than
+    building a ``pin.Quaternion``) checks finiteness and the quaternion norm in plain Python and
+    falls back to :func:`make_pose` for every rejected input, so the error raised is the core's.
+
+    Raises:
+        InvalidTarget: on NaN, inf, or a zero or non-unit quaternion.
+    """
+    position, orientation = target["position"], target["orientation"]
+    try:
+        x, y, z, w = (float(v) for v in orientation)
+        px, py, pz = (float(v) for v in position)
+    except (TypeError, ValueError):
+        return make_pose(position, orientation, what)
+    n2 = x * x + y * y + z * z + w * w
+    if not (math.isfinite(n2) and math.isfinite(px + py + pz) and abs(math.sqrt(n2) - 1.0) <= 1e-3):
+        return make_pose(
+            position, orientation, what
+        )  # raises InvalidTarget with the core's message
+    s = 1.0 / math.sqrt(n2)
+    x, y, z, w = x * s, y * s, z * s, w * s
+    rot = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+    return pin.SE3(rot, np.array([px, py, pz]))
+
+
+def register(
+    registry: Registry, model_id: str, request: dict[str, Any], limits: Limits
+) -> RobotModel:
+    """Build and add a model from a register request (the caller checks the model-count limit)."""
+    from ik_service.models import model_from_urdf
+
+    if model_id in registry:
+        from ik_service.errors import ModelExists
+
+        raise ModelExists(model_id)
+    robot = model_from_urdf(
+        model_id,
+        request["urdf"],
+        request["tip"],
+        request.get("lock", ()),
+        tips=request.get("tips", ()),
+        max_bytes=limits.max_urdf_bytes,
+        description=request.get("description", ""),
+    )
+    return registry.add(robot)
+
+
+__all__ = [
+    "fk",
+    "info",
+    "joints_of",
+    "options",
+    "register",
+    "result_fields",
+    "seed",
+    "target_pose",
+]

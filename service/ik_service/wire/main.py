@@ -1,0 +1,167 @@
+"""``ik-service``: the command line of the zenoh IK service.
+
+With no arguments: zenoh peer listening on ``tcp/127.0.0.1:7447``, multicast scouting off, every
+preset loaded, one worker process per core. Logs are JSON lines on stderr. SIGINT and SIGTERM stop
+it cleanly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from typing import Any
+
+from ik_client.zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, options_from_args
+from ik_service.errors import IKError
+from ik_service.wire.config import ServiceConfig, load_toml
+
+_STD_ATTRS = set(vars(logging.makeLogRecord({})).keys()) | {"message", "asctime"}
+
+
+class JsonFormatter(logging.Formatter):
+    """One JSON object per line: time, level, logger, message and any ``extra`` fields."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        """Format a record as a JSON line."""
+        out: dict[str, Any] = {
+            "ts": round(record.created, 6),
+            "level": record.levelname.lower(),
+            "logger": record.name,
+            "msg": record.getMessage(),
+        }
+        for k, v in vars(record).items():
+            if k not in _STD_ATTRS and not k.startswith("_"):
+                out[k] = v
+        if record.exc_info:
+            out["exc"] = self.formatException(record.exc_info)
+        return json.dumps(out, default=str)
+
+
+def setup_logging(level: str) -> None:
+    """Send structured (JSON-lines) logs to stderr at the given level."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(JsonFormatter())
+    root = logging.getLogger()
+    root.handlers[:] = [handler]
+    root.setLevel(level.upper())
+
+
+def parser() -> argparse.ArgumentParser:
+    """The ``ik-service`` argument parser."""
+    p = argparse.ArgumentParser(
+        prog="ik-service",
+        description="Inverse-kinematics service over zenoh (wire contract v1: schemas/README.md).",
+    )
+    p.add_argument("--service-config", metavar="FILE", help="service configuration (TOML)")
+    p.add_argument(
+        "--models",
+        metavar="ID[,ID...]",
+        help="preset models to load, comma separated (default: every preset)",
+    )
+    p.add_argument("--workers", type=int, help="solver worker processes (default: one per core)")
+    p.add_argument("--queue-size", type=int, help="jobs waiting for a worker before BUSY")
+    p.add_argument("--max-batch", type=int, help="most targets in one solve request")
+    p.add_argument("--max-models", type=int, help="most models held (presets + registered)")
+    p.add_argument("--max-urdf-bytes", type=int, help="largest URDF text accepted [bytes]")
+    p.add_argument("--max-timeout-ms", type=float, help="largest timeout_ms of a solve [ms]")
+    p.add_argument("--log-level", choices=("debug", "info", "warning", "error"))
+    try:
+        from ik_service.trace import add_trace_arguments
+    except ImportError:  # tracing is optional
+        pass
+    else:
+        add_trace_arguments(p)
+    add_zenoh_arguments(p)
+    return p
+
+
+def build(args: argparse.Namespace) -> tuple[ServiceConfig, Any]:
+    """Service config and zenoh Config from parsed flags (TOML file first, flags on top)."""
+    cfg = load_toml(args.service_config) if args.service_config else ServiceConfig()
+    if args.models:
+        cfg.models = [m.strip() for m in args.models.split(",") if m.strip()]
+    if args.workers is not None:
+        cfg.workers = args.workers
+    if args.log_level:
+        cfg.log_level = args.log_level
+    for name in ("queue_size", "max_batch", "max_models", "max_urdf_bytes", "max_timeout_ms"):
+        value = getattr(args, name)
+        if value is not None:
+            setattr(cfg.limits, name, value)
+    cfg.validate()
+    zopts = options_from_args(
+        args, default_mode="peer", default_listen=[DEFAULT_ENDPOINT], base=cfg.zenoh
+    )
+    return cfg, zopts.to_config()
+
+
+def attach_tracer(args: argparse.Namespace, service: Any) -> Any:
+    """Connect the ``--rerun-*`` tracer (``ik_service.trace``) to the service's hooks, if asked."""
+    if not any(getattr(args, a, None) for a in ("rerun_save", "rerun_connect", "rerun_serve")):
+        return None
+    from ik_service.trace import tracer_from_args
+
+    tracer = tracer_from_args(args, service.registry.get)
+    if tracer is None:
+        return None
+    service.tracer = lambda ev: tracer.log_solve(ev.model, None, ev.to_result(), ev.target_pose())
+    service.row_factory = tracer.row_factory
+    service.on_session_closed = tracer.end_session
+    return tracer
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the service until SIGINT or SIGTERM."""
+    args = parser().parse_args(argv)
+    try:
+        cfg, zconf = build(args)
+    except (IKError, ValueError) as exc:
+        print(f"ik-service: {getattr(exc, 'message', exc)}", file=sys.stderr)
+        return 2
+    setup_logging(cfg.log_level)
+    log = logging.getLogger("ik_service")
+    from ik_service.wire.service import IKService
+
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        log.info("signal received; stopping", extra={"signal": signal.Signals(signum).name})
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    t0 = time.monotonic()
+    try:
+        service = IKService(cfg, zconf)
+    except IKError as exc:
+        log.error("cannot start: %s", exc.message)
+        return 2
+    tracer = None
+    try:
+        tracer = attach_tracer(args, service)
+        service.start()
+    except Exception as exc:
+        log.error("cannot start: %s", exc)
+        service.close()
+        if tracer is not None:
+            tracer.close()
+        return 1
+    log.info("ready", extra={"startup_s": round(time.monotonic() - t0, 3)})
+    try:
+        while not stop.wait(0.5):
+            pass
+    finally:
+        service.close()
+        if tracer is not None:
+            tracer.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

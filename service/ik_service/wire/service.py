@@ -1,0 +1,504 @@
+"""The zenoh service: queryables per model, edge validation, dispatch to the worker pool.
+
+Keys (DESIGN.md, wire contract v1):
+
+- ``ik/v1/<model>/svc/{info,fk,solve}``: one queryable each per model, declared ``complete`` so a
+  query with the default target (BEST_MATCHING) reaches exactly one instance when several serve
+  the model;
+- ``ik/v1/<model>/svc/session/{open,close}``: routed to ``ik_service.wire.sessions.SessionManager``
+  when that module exists (see :class:`IKService`);
+- ``ik/v1/*/svc/**`` (not complete): answers registrations and unknown models; silent for models it
+  serves and for wildcard queries, so it never doubles an answer;
+- ``ik/v1/alive/service/<zid>``: liveliness token.
+
+Info and fk are answered in the zenoh callback (microseconds); solves go to the worker processes;
+a batch is split into chunks across the workers and reassembled in request order.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+import numpy as np
+import pinocchio as pin
+import zenoh
+
+from ik_service.errors import IKError, MalformedRequest, ModelNotFound, TooLarge
+from ik_service.models import Registry, RobotModel
+from ik_service.solver.types import IterationRecord, SolveResult, Status, make_pose
+from ik_service.wire import codec, codes, handlers
+from ik_service.wire.codes import Code
+from ik_service.wire.config import ServiceConfig
+from ik_service.wire.worker import Job, WorkerPool
+
+log = logging.getLogger("ik_service.wire.service")
+
+PREFIX = "ik/v1"
+ALIVE_PREFIX = f"{PREFIX}/alive/service"
+ENDPOINTS = ("info", "fk", "solve")
+SESSION_KINDS = ("open", "close", "update")
+_ENCODING = zenoh.Encoding(codec.ENCODING)
+
+
+@dataclass
+class SolveTrace:
+    """One solve with its per-iteration trace, handed to :attr:`IKService.tracer`.
+
+    Attributes:
+        model: model id.
+        request_id: the request's id (None if it had none).
+        index: index of the target in its request (0 for a single target).
+        target: the target pose map (``position`` [m], ``orientation`` [qx, qy, qz, qw]).
+        seed: seed joint values [rad or m] or None.
+        result: ``SolveResult.to_dict()`` of the solve.
+        trace: one ``[attempt, position_error [m], rotation_error [rad], damping]`` per iteration.
+    """
+
+    model: str
+    request_id: Any
+    index: int
+    target: dict[str, Any]
+    seed: list[float] | None
+    result: dict[str, Any]
+    trace: list[list[float]]
+
+    def to_result(self) -> SolveResult:
+        """The :class:`SolveResult` (with its trace) rebuilt from the worker's plain data."""
+        r = self.result
+        return SolveResult(
+            joint_names=list(r["joint_names"]),
+            values=np.asarray(r["values"], dtype=float),
+            status=Status(r["status"]),
+            position_residual=float(r["position_residual"]),
+            rotation_residual=float(r["rotation_residual"]),
+            iterations=int(r["iterations"]),
+            restarts=int(r["restarts"]),
+            elapsed_s=float(r["elapsed_s"]),
+            tip=str(r["tip"]),
+            trace=[
+                IterationRecord(int(a), float(p), float(o), float(d)) for a, p, o, d in self.trace
+            ],
+        )
+
+    def target_pose(self) -> pin.SE3:
+        """The target as a ``pin.SE3``."""
+        return make_pose(self.target["position"], self.target["orientation"])
+
+
+Reply = Callable[[zenoh.Query, dict[str, Any]], None]
+
+
+class IKService:
+    """One service instance (see module docstring).
+
+    Extension points:
+
+    - ``tracer``: a callable taking a :class:`SolveTrace`, or None (the default). When set before
+      :meth:`start`, solves run with ``SolveOptions(record=True)`` and every solve result with its
+      trace is handed to it (from a pool reader thread; it must not block for long).
+    - sessions: if ``ik_service.wire.sessions`` defines ``SessionManager``, it is built as
+      ``SessionManager(zenoh_session, registry, config, codes=ik_service.wire.codes.code_of,
+      row_factory=self.row_factory, on_session_closed=self.on_session_closed)`` and every query on
+      ``ik/v1/<model>/svc/session/{open,close,update}`` is decoded here (undecodable bytes get
+      ``reply_err``; a payload that is not a map is passed as ``{"_not_a_map": value}``) and handed
+      to ``manager.handle(kind, model, request)``, which returns the reply map (never raises); the
+      service sends it. ``manager.shutdown()`` is called on stop. Models registered later get their
+      session queryables at once.
+    - ``row_factory`` / ``on_session_closed``: tracer hooks passed through to the manager.
+    """
+
+    def __init__(self, config: ServiceConfig, zconf: zenoh.Config) -> None:
+        self.config = config.validate()
+        self.limits = config.limits
+        self.zconf = zconf
+        self.tracer: Callable[[SolveTrace], None] | None = None
+        self.row_factory: Callable[[str, str], Any] | None = None
+        self.on_session_closed: Callable[[str], None] | None = None
+        self.registry = Registry.with_presets(config.models)
+        self.pool = WorkerPool(
+            config.workers, config.models, config.limits, logging.getLogger().getEffectiveLevel()
+        )
+        self.session: zenoh.Session | None = None
+        self.sessions: Any = None
+        self.zid = ""
+        self._queryables: list[Any] = []
+        self._token: Any = None
+        self._register_lock = threading.Lock()
+        self._keys: dict[str, zenoh.KeyExpr] = {}
+        self._described: dict[str, dict[str, Any]] = {}
+
+    # -- life cycle ------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Start the workers, open zenoh, declare everything, then the liveliness token."""
+        self.pool.start()
+        self.session = zenoh.open(self.zconf)
+        self.zid = str(self.session.zid())
+        self.sessions = self._session_manager()
+        for robot in list(self.registry):
+            self._declare_model(robot)
+        self._queryables.append(
+            self.session.declare_queryable(f"{PREFIX}/*/svc/**", self._on_fallback, complete=False)
+        )
+        self._token = self.session.liveliness().declare_token(f"{ALIVE_PREFIX}/{self.zid}")
+        log.info(
+            "service up",
+            extra={"zid": self.zid, "models": self.registry.ids(), "workers": self.pool.size},
+        )
+
+    def close(self) -> None:
+        """Undeclare, stop sessions and workers, close zenoh."""
+        if self.sessions is not None and hasattr(self.sessions, "shutdown"):
+            try:
+                self.sessions.shutdown()
+            except Exception:
+                log.exception("session manager shutdown failed")
+        if self._token is not None:
+            self._token.undeclare()
+            self._token = None
+        for q in self._queryables:
+            q.undeclare()
+        self._queryables.clear()
+        self.pool.close()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+        log.info("service stopped", extra={"zid": self.zid})
+
+    def _session_manager(self) -> Any:
+        try:
+            mod = importlib.import_module("ik_service.wire.sessions")
+        except ModuleNotFoundError as exc:
+            if exc.name != "ik_service.wire.sessions":
+                raise
+            return None
+        cls = getattr(mod, "SessionManager", None)
+        if cls is None:
+            return None
+        return cls(
+            self.session,
+            self.registry,
+            self.config,
+            codes=codes.code_of,
+            row_factory=self.row_factory,
+            on_session_closed=self.on_session_closed,
+        )
+
+    def _declare_model(self, robot: RobotModel) -> None:
+        assert self.session is not None
+        m = robot.id
+        for ep in ENDPOINTS:
+            key = zenoh.KeyExpr(f"{PREFIX}/{m}/svc/{ep}")
+            self._keys[f"{m}/{ep}"] = key
+            cb = getattr(self, f"_on_{ep}")
+            self._queryables.append(
+                self.session.declare_queryable(key, self._guard(cb, m, key), complete=True)
+            )
+        if self.sessions is not None:
+            for ep in SESSION_KINDS:
+                key = zenoh.KeyExpr(f"{PREFIX}/{m}/svc/session/{ep}")
+                self._queryables.append(
+                    self.session.declare_queryable(
+                        key, self._guard(self._on_session, m, key, ep), complete=True
+                    )
+                )
+
+    # -- replies ---------------------------------------------------------------------------------
+
+    @staticmethod
+    def reply(query: zenoh.Query, fields: dict[str, Any], key: Any = None) -> None:
+        """Send one msgpack reply map and finalise the query."""
+        try:
+            query.reply(
+                key if key is not None else query.key_expr,
+                codec.encode(fields),
+                encoding=_ENCODING,
+                express=True,
+            )
+        finally:
+            query.drop()
+
+    @staticmethod
+    def _reply_bytes(query: zenoh.Query, key: Any, payload: bytes) -> None:
+        try:
+            query.reply(key, payload, encoding=_ENCODING, express=True)
+        finally:
+            query.drop()
+
+    def _guard(self, handler: Callable[..., None], *bound: Any) -> Callable[[zenoh.Query], None]:
+        """Wrap a handler so that no exception escapes into zenoh and every query gets a reply."""
+
+        def callback(query: zenoh.Query) -> None:
+            try:
+                handler(query, *bound)
+            except Exception as exc:  # last line of defence: answer FAILURE, keep serving
+                if not isinstance(exc, IKError):
+                    log.exception("handler failed for %s", query.key_expr)
+                try:
+                    self.reply(query, codec.error_body(None, exc))
+                except Exception:
+                    log.exception("could not answer %s", query.key_expr)
+
+        return callback
+
+    def _request(
+        self, query: zenoh.Query, schema: str, allow_empty: bool = False, raw: bytes | None = None
+    ) -> dict[str, Any] | None:
+        """Decode and check a query's payload; answer the query and return None when it fails."""
+        if raw is None:
+            payload = query.payload
+            raw = b"" if payload is None else payload.to_bytes()
+        if not raw and allow_empty:
+            return {"v": codec.VERSION}
+        try:
+            message = codec.decode(raw, self.limits.max_payload_bytes)
+        except codec.Undecodable as exc:
+            try:
+                query.reply_err(codec.encode(codec.body(None, Code.MALFORMED_REQUEST, str(exc))))
+            finally:
+                query.drop()
+            return None
+        except TooLarge as exc:
+            self.reply(query, codec.error_body(None, exc))
+            return None
+        rid = codec.request_id_of(message)
+        try:
+            return codec.check(message, schema)
+        except IKError as exc:
+            self.reply(query, codec.error_body(rid, exc))
+            return None
+
+    # -- handlers --------------------------------------------------------------------------------
+
+    def _on_info(self, query: zenoh.Query, model: str, key: Any) -> None:
+        request = self._request(query, "info_request", allow_empty=True)
+        if request is not None:
+            described = self._described.get(model)
+            if described is None:
+                described = self._described[model] = self.registry.get(model).describe()
+            self.reply(
+                query, codec.body(request.get("request_id"), **described, service=self.zid), key
+            )
+
+    def _on_fk(self, query: zenoh.Query, model: str, key: Any) -> None:
+        request = self._request(query, "fk_request")
+        if request is None:
+            return
+        try:
+            out = handlers.fk(self.registry.get(model), request)
+        except IKError as exc:
+            out = codec.error_body(request.get("request_id"), exc)
+        self.reply(query, out, key)
+
+    def _on_solve(self, query: zenoh.Query, model: str, key: Any) -> None:
+        payload = query.payload
+        raw = b"" if payload is None else payload.to_bytes()
+        request = self._request(query, "solve_request", raw=raw)
+        if request is None:
+            return
+        rid = request.get("request_id")
+        trace = self.tracer is not None
+        try:
+            if "targets" in request:
+                n = len(request["targets"])
+                if n > self.limits.max_batch:
+                    raise TooLarge("batch", n, self.limits.max_batch)
+                self._solve_batch(query, key, model, request, trace)
+                return
+            msg = b"S" + msgpack.packb([model, trace, raw], use_bin_type=True)
+            self.pool.submit([Job(msg, lambda answer: self._solved(query, key, rid, answer))])
+        except IKError as exc:
+            self.reply(query, codec.error_body(rid, exc), key)
+
+    def _solved(self, query: zenoh.Query, key: Any, rid: Any, answer: bytes | None) -> None:
+        if answer is None:
+            self.reply(query, codec.body(rid, Code.FAILURE, "worker process died; retry"), key)
+            return
+        kind = answer[:1]
+        if kind == b"R":
+            self._reply_bytes(query, key, answer[1:])
+            return
+        if kind == b"T":
+            reply, traces = msgpack.unpackb(answer[1:], raw=False)
+            self._reply_bytes(query, key, reply)
+            self._emit(traces)
+            return
+        self.reply(query, codec.body(rid, Code.FAILURE, f"worker error: {answer[1:]!r}"), key)
+
+    def _solve_batch(
+        self, query: zenoh.Query, key: Any, model: str, request: dict[str, Any], trace: bool
+    ) -> None:
+        targets = request["targets"]
+        n = len(targets)
+        n_chunks = min(n, self.pool.size * 4)
+        bounds = [round(i * n / n_chunks) for i in range(n_chunks + 1)]
+        parts: list[bytes | None] = [None] * n_chunks
+        counts = [bounds[i + 1] - bounds[i] for i in range(n_chunks)]
+        remaining = [n_chunks]
+        lock = threading.Lock()
+        rid = request.get("request_id")
+        base = {k: v for k, v in request.items() if k != "targets"}
+
+        solved_counts = [0] * n_chunks
+
+        def finish() -> None:
+            chunks = []
+            for i, part in enumerate(parts):
+                if part is None:
+                    err = codec.body(None, Code.FAILURE, "worker process died; retry")
+                    del err["v"], err["request_id"]
+                    part = b"".join(codec.encode(err) for _ in range(counts[i]))
+                chunks.append(part)
+            packer = msgpack.Packer(use_bin_type=True)
+            head = codec.body(rid, Code.SUCCESS, "", solved=sum(solved_counts))
+            out = bytearray(packer.pack_map_header(len(head) + 1))
+            for k, v in head.items():
+                out += packer.pack(k)
+                out += packer.pack(v)
+            out += packer.pack("results")
+            out += packer.pack_array_header(n)
+            for c in chunks:
+                out += c
+            self._reply_bytes(query, key, bytes(out))
+
+        def make_done(i: int) -> Callable[[bytes | None], None]:
+            def done(answer: bytes | None) -> None:
+                if answer is not None:
+                    kind = answer[:1]
+                    body = answer[1:]
+                    if kind == b"T":
+                        body, traces = msgpack.unpackb(body, raw=False)
+                        self._emit(traces)
+                        kind = b"C"
+                    if kind == b"C":
+                        count, solved, packed = msgpack.unpackb(body, raw=False)
+                        if count == counts[i]:
+                            parts[i] = packed
+                            solved_counts[i] = solved
+                with lock:
+                    remaining[0] -= 1
+                    last = remaining[0] == 0
+                if last:
+                    finish()
+
+            return done
+
+        jobs = []
+        for i in range(n_chunks):
+            sub = dict(base, targets=targets[bounds[i] : bounds[i + 1]], _offset=bounds[i])
+            msg = b"B" + msgpack.packb(
+                [model, trace, msgpack.packb(sub, use_bin_type=True)], use_bin_type=True
+            )
+            jobs.append(Job(msg, make_done(i)))
+        self.pool.submit(jobs)
+
+    def _emit(self, traces: list[dict[str, Any]]) -> None:
+        tracer = self.tracer
+        if tracer is None:
+            return
+        for t in traces:
+            if t is None:
+                continue
+            try:
+                tracer(SolveTrace(**t))
+            except Exception:
+                log.exception("tracer failed")
+
+    def _on_session(self, query: zenoh.Query, model: str, key: Any, kind: str) -> None:
+        payload = query.payload
+        raw = b"" if payload is None else payload.to_bytes()
+        try:
+            message = codec.decode(raw, self.limits.max_payload_bytes) if raw else {}
+        except codec.Undecodable as exc:
+            try:
+                query.reply_err(codec.encode(codec.body(None, Code.MALFORMED_REQUEST, str(exc))))
+            finally:
+                query.drop()
+            return
+        if not isinstance(message, dict):
+            message = {"_not_a_map": message}
+        self.reply(query, self.sessions.handle(kind, model, message), key)
+
+    def _on_fallback(self, query: zenoh.Query) -> None:
+        try:
+            self._fallback(query)
+        except Exception as exc:
+            if not isinstance(exc, IKError):
+                log.exception("fallback handler failed")
+            self.reply(query, codec.error_body(None, exc))
+
+    def _fallback(self, query: zenoh.Query) -> None:
+        key = str(query.key_expr)
+        parts = key.split("/")
+        if any("*" in p or "$" in p for p in parts):
+            query.drop()  # wildcard queries are answered by the per-model queryables
+            return
+        model = parts[2] if len(parts) > 2 else ""
+        endpoint = "/".join(parts[4:])
+        if endpoint == "register":
+            self._on_register(query, model)
+            return
+        if model in self.registry and endpoint in (
+            *ENDPOINTS,
+            *(f"session/{k}" for k in SESSION_KINDS),
+        ):
+            query.drop()  # served by the model's own queryable
+            return
+        rid = None
+        payload = query.payload
+        if payload is not None:
+            try:
+                rid = codec.request_id_of(
+                    codec.decode(payload.to_bytes(), self.limits.max_payload_bytes)
+                )
+            except (codec.Undecodable, TooLarge):
+                rid = None
+        if model not in self.registry:
+            self.reply(query, codec.error_body(rid, ModelNotFound(model, self.registry.ids())))
+            return
+        valid = [*ENDPOINTS, "register"] + (
+            [f"session/{k}" for k in SESSION_KINDS] if self.sessions else []
+        )
+        self.reply(
+            query,
+            codec.error_body(
+                rid, MalformedRequest(f"unknown endpoint '{endpoint}'; valid: {valid}")
+            ),
+        )
+
+    def _on_register(self, query: zenoh.Query, model: str) -> None:
+        request = self._request(query, "register_request")
+        if request is None:
+            return
+        rid = request.get("request_id")
+        try:
+            with self._register_lock:
+                if model not in self.registry and len(self.registry) >= self.limits.max_models:
+                    raise TooLarge("model count", len(self.registry) + 1, self.limits.max_models)
+                robot = handlers.register(self.registry, model, request, self.limits)
+                msg = b"M" + msgpack.packb(
+                    [
+                        model,
+                        request["urdf"],
+                        request["tip"],
+                        list(request.get("lock", [])),
+                        list(request.get("tips", [])),
+                        request.get("description", ""),
+                    ],
+                    use_bin_type=True,
+                )
+                self.pool.register(msg)
+                self._declare_model(robot)
+            log.info("model registered", extra={"model": model, "joints": robot.n})
+            self.reply(query, handlers.info(robot, rid, self.zid))
+        except IKError as exc:
+            self.reply(query, codec.error_body(rid, exc))
+
+
+__all__ = ["ALIVE_PREFIX", "PREFIX", "IKService", "SolveTrace"]
