@@ -194,6 +194,31 @@ class Recording:
 # -- robots ----------------------------------------------------------------------------------------
 
 
+def _eye_for(reach: float) -> tuple[np.ndarray, np.ndarray]:
+    """A camera (look target, eye position) that frames an arm of this reach [m] at the origin."""
+    reach = max(reach, 0.2)
+    look = np.array([0.2 * reach, 0.0, 0.3 * reach])
+    return look, look + 1.3 * reach * np.array([0.75, -0.55, 0.37])
+
+
+def robot_reach(robot: RobotModel) -> float:
+    """Upper bound of the arm's reach [m]: the summed lengths of the joint placements to the tip."""
+    model = robot.model
+    frame = model.frames[robot.frame_id(robot.default_tip)]
+    total = float(np.linalg.norm(frame.placement.translation))
+    j = frame.parentJoint
+    while j > 0:
+        total += float(np.linalg.norm(model.jointPlacements[j].translation))
+        j = model.parents[j]
+    return total
+
+
+def _eye_controls(look: np.ndarray | None, eye: np.ndarray | None) -> rrb.EyeControls3D | None:
+    if look is None or eye is None:
+        return None
+    return rrb.EyeControls3D(position=eye.tolist(), look_target=look.tolist())
+
+
 class NoRobot:
     """Stand-in when the model is unknown to the tracer: poses are drawn, no robot."""
 
@@ -690,6 +715,7 @@ class SessionView:
         self._last_slot = -(2**62)
         self.session = session
         self.root = f"sessions/{session}"
+        self._reach = robot_reach(robot) if robot is not None else 0.0
         self.robot: RobotView | NoRobot = (
             RobotView(rec, self.root, f"{session}/", robot, urdf)
             if robot is not None
@@ -777,9 +803,8 @@ class SessionView:
         rows3d = self.rows_3d(cols.t)
         frame = self.robot.root_frame
         if self.look_target is None and n:
-            self.look_target = 0.5 * cols.achieved_pos[0]
-            reach = max(float(np.linalg.norm(cols.achieved_pos[0])), 0.3)
-            self.eye = self.look_target + 2.2 * reach * np.array([0.75, -0.55, 0.37])
+            reach = self._reach or float(np.linalg.norm(cols.achieved_pos[0]))
+            self.look_target, self.eye = _eye_for(reach)
         if rows3d.size:
             batch.poses(
                 f"/{root}/achieved",
@@ -843,11 +868,7 @@ class SessionView:
                 name=f"{self.session}: robot, target and tip (trails: last {TRAIL_S:g} s)",
                 origin="/",
                 contents=contents,
-                eye_controls=rrb.EyeControls3D(
-                    position=self.eye.tolist(), look_target=self.look_target.tolist()
-                )
-                if self.eye is not None and self.look_target is not None
-                else None,
+                eye_controls=_eye_controls(self.look_target, self.eye),
             ),
             rrb.Vertical(
                 rrb.TimeSeriesView(name="position error [m]", origin=f"{root}/error/position"),
@@ -883,6 +904,7 @@ class SolveView:
         self._rec = rec
         self.model = robot.id
         self.root = f"solves/{robot.id}"
+        self._reach = robot_reach(robot)
         self.robot = RobotView(rec, self.root, f"solves/{robot.id}/", robot, urdf)
         self._target_frame = f"solves/{robot.id}/ik_target"
         self._achieved_frame = f"solves/{robot.id}/ik_achieved"
@@ -902,6 +924,14 @@ class SolveView:
         )
         rec.log(f"{res}/restarts", rr.SeriesPoints(names="restarts"), static=True)
         rec.log(f"{res}/iterations", rr.SeriesPoints(names="iterations"), static=True)
+        for name, unit in (("position", "m"), ("rotation", "rad")):
+            rec.log(
+                f"{res}/{name}_residual",
+                rr.SeriesPoints(names=f"{name} residual [{unit}]"),
+                static=True,
+            )
+        self.look_target: np.ndarray | None = None
+        self.eye: np.ndarray | None = None
 
     def send(
         self,
@@ -927,8 +957,13 @@ class SolveView:
 
         """
         rec, root = self._rec, self.root
-        req = [rr.TimeColumn("request", sequence=[request])]
         k = trace.shape[0]
+        # The per-request data sits on `request` and, at the request's last iteration, on
+        # `solver_iteration`: the 3D view and the summaries follow the convergence plots.
+        req = [
+            rr.TimeColumn("request", sequence=[request]),
+            rr.TimeColumn("solver_iteration", sequence=[first_step + max(k, 1) - 1]),
+        ]
         if k:
             it = [
                 rr.TimeColumn("request", sequence=np.full(k, request)),
@@ -961,6 +996,8 @@ class SolveView:
                 text=[text], level=["INFO" if status == "solved" else "WARN"]
             ),
         )
+        if self.look_target is None:
+            self.look_target, self.eye = _eye_for(self._reach)
         self.robot.send(values.reshape(1, -1), req)
         frame = self.robot.root_frame
         _send_pose(
@@ -996,7 +1033,10 @@ class SolveView:
         ]
         return rrb.Horizontal(
             rrb.Spatial3DView(
-                name=f"{self.model}: solution, target and tip", origin="/", contents=contents
+                name=f"{self.model}: solution, target and tip",
+                origin="/",
+                contents=contents,
+                eye_controls=_eye_controls(self.look_target, self.eye),
             ),
             rrb.Vertical(
                 rrb.TimeSeriesView(
@@ -1014,7 +1054,24 @@ class SolveView:
                 ),
             ),
             rrb.Vertical(
-                rrb.TimeSeriesView(name="per request", origin=f"{root}/result"),
+                rrb.TimeSeriesView(name="solve time [ms]", origin=f"{root}/result/solve_time_ms"),
+                rrb.TimeSeriesView(
+                    name="iterations, restarts, status",
+                    origin=f"{root}/result",
+                    contents=[
+                        f"+ {root}/result/iterations",
+                        f"+ {root}/result/restarts",
+                        f"+ {root}/result/status",
+                    ],
+                ),
+                rrb.TimeSeriesView(
+                    name="residuals [m, rad]",
+                    origin=f"{root}/result",
+                    contents=[
+                        f"+ {root}/result/position_residual",
+                        f"+ {root}/result/rotation_residual",
+                    ],
+                ),
                 rrb.TextLogView(name="results", origin=f"{root}/result/log"),
             ),
             column_shares=[2, 1.5, 1.2],

@@ -388,7 +388,7 @@ class Tracer:
             dtype=np.float64,
         ).reshape(-1, 4)
         first = self._solver_steps.get(ev.model, 0)
-        self._solver_steps[ev.model] = first + trace.shape[0]
+        self._solver_steps[ev.model] = first + max(trace.shape[0], 1)
         values = np.asarray(res.values, dtype=np.float64)
         pin.forwardKinematics(robot.model, data, robot.to_q(values))
         tip = pin.updateFramePlacement(robot.model, data, robot.frame_id(res.tip))
