@@ -22,6 +22,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
+import re
 import signal
 import sys
 import threading
@@ -33,7 +35,8 @@ import msgpack
 import numpy as np
 import zenoh
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+from ik_client.zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, options_from_args
+
 DEFAULT_VIEWER = "rerun+http://127.0.0.1:9876/proxy"
 FLUSH_S = 0.1
 """Period of the logging loop [s]."""
@@ -44,8 +47,8 @@ def add_trace_parser(subparsers: Any, *, zenoh_options: bool = True) -> argparse
 
     Args:
         subparsers: the result of ``parser.add_subparsers()``.
-        zenoh_options: add ``--connect`` (leave False when the parent parser defines it with
-            dest ``connect``, a list of endpoints).
+        zenoh_options: add the zenoh flags of :mod:`ik_client.zconfig` (``--connect``,
+            ``--mode``, ``--config``, ...); leave False when the parent parser already has them.
 
     Returns:
         The subcommand's parser (its ``func`` default is :func:`run_trace`).
@@ -59,13 +62,7 @@ def add_trace_parser(subparsers: Any, *, zenoh_options: bool = True) -> argparse
     p.add_argument("model", help="model id, e.g. panda")
     p.add_argument("session", help="session id, or '*' for every session of the model")
     if zenoh_options:
-        p.add_argument(
-            "--connect",
-            action="append",
-            default=None,
-            metavar="ENDPOINT",
-            help=f"zenoh endpoint of the service (default {DEFAULT_ENDPOINT})",
-        )
+        add_zenoh_arguments(p)
     sink = p.add_mutually_exclusive_group()
     sink.add_argument("--save", type=Path, metavar="FILE", help="write an .rrd file")
     sink.add_argument(
@@ -85,14 +82,6 @@ def add_trace_parser(subparsers: Any, *, zenoh_options: bool = True) -> argparse
     )
     p.set_defaults(func=run_trace)
     return p
-
-
-def _zenoh_config(connect: list[str]) -> zenoh.Config:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", json.dumps(connect))
-    return conf
 
 
 class _Collector:
@@ -124,6 +113,27 @@ class _Collector:
         with self.lock:
             out, self.pending = self.pending, []
         return out
+
+
+def package_path_for(urdf: Path) -> list[str]:
+    """Folders to add to ``ROS_PACKAGE_PATH`` so the URDF's ``package://NAME/...`` meshes resolve.
+
+    For each package name used in the file, the nearest ancestor of the file named NAME is
+    taken as the package (its parent goes on the path), as in an installed ROS share folder or
+    example-robot-data's ``share/example-robot-data/robots/...``.
+    """
+    try:
+        text = urdf.read_text(errors="replace")
+    except OSError:
+        return []
+    names = set(re.findall(r"package://([^/\"'\s]+)/", text))
+    found: list[str] = []
+    for name in sorted(names):
+        for parent in urdf.resolve().parents:
+            if parent.name == name:
+                found.append(str(parent.parent))
+                break
+    return found
 
 
 def _num(x: Any) -> float:
@@ -264,13 +274,23 @@ def run_trace(args: argparse.Namespace) -> int:
             f"error: session id {args.session!r} must match [a-z0-9_-]+ or be '*'", file=sys.stderr
         )
         return 2
-    connect = getattr(args, "connect", None) or [DEFAULT_ENDPOINT]
+    try:
+        zconf = options_from_args(
+            args, default_mode="peer", default_connect=[DEFAULT_ENDPOINT]
+        ).to_config()
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     rec = rr.RecordingStream("ik-trace", recording_id=f"ik-trace-{args.model}-{time.time_ns()}")
     if args.save is not None:
         args.save.parent.mkdir(parents=True, exist_ok=True)
         rec.set_sinks(rr.FileSink(args.save))
     else:
         rec.set_sinks(rr.GrpcSink(args.viewer or DEFAULT_VIEWER))
+    if args.urdf is not None:
+        extra = package_path_for(args.urdf)
+        current = [p for p in os.environ.get("ROS_PACKAGE_PATH", "").split(os.pathsep) if p]
+        os.environ["ROS_PACKAGE_PATH"] = os.pathsep.join(extra + current)
     key = f"ik/v1/{args.model}/sess/{args.session}/ref"
     collector = _Collector()
     stop = threading.Event()
@@ -279,7 +299,7 @@ def run_trace(args: argparse.Namespace) -> int:
     sessions: dict[str, _SessionLog] = {}
     closed: set[str] = set()
     start = time.monotonic()
-    with zenoh.open(_zenoh_config(connect)) as z:
+    with zenoh.open(zconf) as z:
         sub = z.declare_subscriber(key, collector)
         print(f"tracing {key}", flush=True)
         while not stop.is_set():

@@ -35,6 +35,8 @@ RERUN = str(Path(PY).with_name("rerun"))
 
 pytest.importorskip("ik_service.wire.main")
 from ik_client.session import open_session, request  # noqa: E402
+from ik_service.models import PRESETS  # noqa: E402
+from ik_service.models.catalogue import urdf_path  # noqa: E402
 
 
 def free_port() -> int:
@@ -125,7 +127,8 @@ def test_traced_session_matches_what_was_published(tmp_path: Path) -> None:
         cli_file = tmp_path / "cli.rrd"
         cli = subprocess.Popen(
             [PY, "-m", "ik_client.trace_cli", "panda", "*", "--connect", ep,
-             "--save", str(cli_file), "--until-closed", "--duration", "60"],
+             "--save", str(cli_file), "--until-closed", "--duration", "60",
+             "--urdf", str(urdf_path(PRESETS["panda"].urdf))],
             cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         )  # fmt: skip
         cli_out = lines_of(cli, "stdout")
@@ -264,3 +267,8 @@ def test_traced_session_matches_what_was_published(tmp_path: Path) -> None:
         [nan_if_none(published[k]["pos_err"]) for k in sorted(cli_pos)],
         rtol=1e-12, equal_nan=True,
     )  # fmt: skip
+    # ... and drew the robot from the URDF given, meshes resolved, joints moved by the refs.
+    cli_names = entities(cli_file)
+    assert any(e.startswith(f"/urdf_{sid}/panda/visual_geometries/panda_link7") for e in cli_names)
+    moved = column(cli_file, f"/refs/{sid}/joint_tf/panda_joint1", "Transform3D:quaternion", "seq")
+    assert sorted(moved) == sorted(cli_pos)
