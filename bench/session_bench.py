@@ -6,7 +6,7 @@ Measures
 2. tick lateness (start of a tick after its absolute deadline) p50/p99/max and overruns at 500 Hz
    and 1 kHz with 1 and 8 concurrent sessions: the sessions run in this process behind a real zenoh
    session (the service side: ``SessionManager``), a separate client process opens them and streams
-   targets at 100 Hz, references are published over zenoh to it;
+   targets at 97 Hz, references are published over zenoh to it;
 3. target-to-reference latency p50/p99, measured in the client process: from sending a target to
    receiving the first reference whose ``target_seq`` is that target's.
 
@@ -37,6 +37,11 @@ from typing import Any
 import numpy as np
 
 HERE = Path(__file__).resolve()
+
+TARGET_RATE_HZ = 97.0
+"""Targets per second from the client: not a divisor of the tick rates, so that the sends sweep
+every phase of the tick period (at exactly 100 Hz the send/tick phase stays fixed and the
+target-to-reference latency depends on that one phase)."""
 
 
 def pct(values: list[float] | np.ndarray, q: float) -> float:
@@ -209,7 +214,7 @@ def bench_timing(
             s.on_tick = hook
         cmd = [sys.executable, str(HERE), "--role", "client", "--connect", ep,
                "--rate", str(rate), "--sessions", str(sessions), "--duration", str(duration),
-               "--target-rate", "100"]  # fmt: skip
+               "--target-rate", str(TARGET_RATE_HZ)]  # fmt: skip
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
         out, _ = proc.communicate(timeout=duration + 60)
         ticks_before_close = None
@@ -259,7 +264,7 @@ def main() -> int:
     ap.add_argument("--rate", type=float, default=500)
     ap.add_argument("--sessions", type=int, default=1)
     ap.add_argument("--duration", type=float, default=10)
-    ap.add_argument("--target-rate", type=float, default=100)
+    ap.add_argument("--target-rate", type=float, default=TARGET_RATE_HZ)
     ap.add_argument("--realtime", type=int, default=None, metavar="PRIO",
                     help="SCHED_FIFO priority of the tick threads (0: normal policy; default: the "
                          "SessionManager default)")  # fmt: skip
