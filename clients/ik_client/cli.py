@@ -7,6 +7,7 @@
     ik fk panda --q 0 0 0 -1.5 0 1.5 0
     ik solve panda --pos 0.4 0.1 0.5 --quat 1 0 0 0 [--seed ...] [--json]
     ik bench panda --n 1000
+    ik trace ...            (Rerun trace viewer helper, see ``ik trace --help``)
 
 Readable tables by default, ``--json`` for scripts. Exit status: 0 success, 1 no solution or a
 service error, 2 bad usage, 3 no service / timeout.
@@ -275,7 +276,12 @@ COMMANDS = {
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run one ``ik`` command."""
+    """Run one ``ik`` command (``ik trace ...`` is handed to :mod:`ik_client.trace_cli`)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["trace"]:
+        from ik_client import trace_cli
+
+        return int(trace_cli.main(argv[1:]))
     args = parser().parse_args(argv)
     try:
         zopts = options_from_args(args, default_mode="peer", default_connect=[DEFAULT_ENDPOINT])

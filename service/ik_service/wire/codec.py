@@ -57,7 +57,11 @@ def check(message: Any, schema: str) -> dict[str, Any]:
         ik_schemas.validator(schema)(message)
     except ik_schemas.JsonSchemaValueException as exc:
         path = ik_schemas.error_path(exc)
-        raise MalformedRequest(f"{exc.message} (schema {schema})", path) from None
+        hint = ""
+        definition = exc.definition if isinstance(exc.definition, dict) else {}
+        if exc.rule in ("anyOf", "oneOf") and definition.get("description"):
+            hint = f": {definition['description']}"
+        raise MalformedRequest(f"{exc.message}{hint} (schema {schema})", path) from None
     return message
 
 

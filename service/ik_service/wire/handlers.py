@@ -186,9 +186,24 @@ def target_pose(target: dict[str, Any], what: str = "target") -> pin.SE3:
 
 
 def register(
-    registry: Registry, model_id: str, request: dict[str, Any], limits: Limits
+    registry: Registry,
+    model_id: str,
+    request: dict[str, Any],
+    limits: Limits,
+    check_count: bool = False,
 ) -> RobotModel:
-    """Build and add a model from a register request (the caller checks the model-count limit)."""
+    """Build a model from a register request and add it.
+
+    Args:
+        registry: where to add it.
+        model_id: the new id.
+        request: a checked register request.
+        limits: size limits (``max_urdf_bytes``, ``max_models``).
+        check_count: enforce ``max_models`` (the service process does; workers follow it).
+
+    Raises:
+        ModelExists, InvalidModel, TooLarge, JointNotFound, FrameNotFound: from the model builders.
+    """
     from ik_service.models import model_from_urdf
 
     if model_id in registry:
@@ -204,6 +219,10 @@ def register(
         max_bytes=limits.max_urdf_bytes,
         description=request.get("description", ""),
     )
+    if check_count and len(registry) >= limits.max_models:
+        from ik_service.errors import TooLarge
+
+        raise TooLarge("model count", len(registry) + 1, limits.max_models)
     return registry.add(robot)
 
 

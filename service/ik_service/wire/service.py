@@ -149,7 +149,12 @@ class IKService:
         self._token = self.session.liveliness().declare_token(f"{ALIVE_PREFIX}/{self.zid}")
         log.info(
             "service up",
-            extra={"zid": self.zid, "models": self.registry.ids(), "workers": self.pool.size},
+            extra={
+                "zid": self.zid,
+                "models": self.registry.ids(),
+                "workers": self.pool.size,
+                "worker_pids": self.pool.pids(),
+            },
         )
 
     def close(self) -> None:
@@ -479,9 +484,9 @@ class IKService:
         rid = request.get("request_id")
         try:
             with self._register_lock:
-                if model not in self.registry and len(self.registry) >= self.limits.max_models:
-                    raise TooLarge("model count", len(self.registry) + 1, self.limits.max_models)
-                robot = handlers.register(self.registry, model, request, self.limits)
+                robot = handlers.register(
+                    self.registry, model, request, self.limits, check_count=True
+                )
                 msg = b"M" + msgpack.packb(
                     [
                         model,
