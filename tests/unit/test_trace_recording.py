@@ -225,13 +225,18 @@ def test_uploaded_model_gets_a_skeleton_and_per_session_files(
     rng = np.random.default_rng(3)
     robot = registry.get("twolink")
     rows = rows_for(robot, "u1", 30, rng)
-    cfg = TraceConfig(save_dir=tmp_path, per_session=True, run_name="run", flush_interval_s=0.05)
+    cfg = TraceConfig(save_dir=tmp_path, per_session=True, run_name="run", flush_interval_s=5.0)
     with Tracer(cfg, registry.get) as tracer:
-        for r in rows:
+        for r in rows[:-1]:
             tracer.on_row(r)
-        assert tracer.flush()
         tracer.end_session("u1")
+        assert tracer.flush()  # logs the rows, the end is deferred by one flush
+        tracer.on_row(rows[-1])  # the race: a last row drained after the end was announced
+        assert tracer.flush()  # logs it, then closes the file
+        tracer.on_row(dict(rows[-1], tick=999))  # after the close: counted, not logged
         assert tracer.flush()
+    assert tracer.stats().late_rows == 1
+    assert tracer.stats().rows_logged == len(rows)
     session_file = tmp_path / "session-u1.rrd"
     assert tracer.stats().files == [tmp_path / "run.rrd", session_file]
     chunks = chunks_of(session_file)

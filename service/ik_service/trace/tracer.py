@@ -57,6 +57,7 @@ class TraceStats:
         solves_logged: solves sent to Rerun.
         flushes: logger-thread flushes that sent something.
         errors: batches that could not be logged (malformed rows, SDK errors).
+        late_rows: rows of a session that had already ended (not logged).
         flush_seconds: total wall time of the flushes [s].
         files: .rrd files written (run file first).
 
@@ -68,6 +69,7 @@ class TraceStats:
     solves_logged: int = 0
     flushes: int = 0
     errors: int = 0
+    late_rows: int = 0
     flush_seconds: float = 0.0
     files: list[Path] = field(default_factory=list)
 
@@ -112,6 +114,8 @@ class Tracer:
         self._events_lock = threading.Lock()
         self._solves: list[_SolveEvent] = []
         self._ended: list[str] = []
+        self._ending: list[str] = []
+        self._closed: set[str] = set()
         self._sessions: dict[str, _Session] = {}
         self._solve_views: dict[str, adapter.SolveView] = {}
         self._solve_data: dict[str, tuple[RobotModel, pin.Data]] = {}
@@ -123,6 +127,7 @@ class Tracer:
         self._wake = threading.Event()
         self._flushed = threading.Condition()
         self._flush_generation = 0
+        self._in_pass = False
         self._stats = TraceStats()
         self.run_name = config.resolved_run_name()
 
@@ -193,6 +198,7 @@ class Tracer:
             solves_logged=s.solves_logged,
             flushes=s.flushes,
             errors=s.errors,
+            late_rows=s.late_rows,
             flush_seconds=s.flush_seconds,
             files=list(s.files),
         )
@@ -239,7 +245,11 @@ class Tracer:
             self._solves.append(event)
 
     def end_session(self, session_id: str) -> None:
-        """Tell the tracer a session is over (its per-session file is closed at the next flush)."""
+        """Tell the tracer a session is over (``on_session_closed`` hook of the session manager).
+
+        Its state is dropped and its per-session file closed at the flush after next, so rows
+        still buffered are logged first; rows arriving later are counted in ``late_rows``.
+        """
         with self._events_lock:
             self._ended.append(session_id)
 
@@ -253,7 +263,9 @@ class Tracer:
         if self._thread is None:
             return False
         with self._flushed:
-            target = self._flush_generation + 2  # the next complete pass after this call
+            # A pass already running may have drained the queues before this call: wait for it
+            # and for the next one; an idle thread needs one pass.
+            target = self._flush_generation + (2 if self._in_pass else 1)
             self._wake.set()
             return self._flushed.wait_for(
                 lambda: self._flush_generation >= target, timeout=timeout_s
@@ -265,12 +277,20 @@ class Tracer:
         interval = self.config.flush_interval_s
         while True:
             self._wake.wait(timeout=interval)
-            self._wake.clear()
-            stopping = self._stop.is_set()
-            self._flush_once()
             with self._flushed:
-                self._flush_generation += 1
-                self._flushed.notify_all()
+                self._wake.clear()
+                self._in_pass = True
+            stopping = self._stop.is_set()
+            try:
+                self._flush_once()
+            except Exception:  # the logger thread must outlive any SDK or sink failure
+                self._stats.errors += 1
+                log.exception("tracing: flush failed")
+            finally:
+                with self._flushed:
+                    self._in_pass = False
+                    self._flush_generation += 1
+                    self._flushed.notify_all()
             if stopping:
                 return
 
@@ -280,10 +300,13 @@ class Tracer:
         with self._events_lock:
             solves, self._solves = self._solves, []
             ended, self._ended = self._ended, []
-        if not rows and not solves and not ended:
+        if not rows and not solves and not ended and not self._ending:
             return
         new_tabs: set[adapter.Recording] = set()
         for sid, batch in group_by_session(rows).items():
+            if sid in self._closed:
+                self._stats.late_rows += len(batch)
+                continue
             try:
                 self._log_rows(sid, batch, new_tabs)
             except Exception as exc:  # a bad batch must not stop the logger thread
@@ -297,8 +320,13 @@ class Tracer:
                 log.warning("tracing: cannot log a solve on %s: %s", ev.model, exc)
         for rec in new_tabs:
             self._send_blueprint(rec)
-        for sid in ended:
+        # A session's last rows may still be in the buffer when its end is announced (the drain
+        # above can run between the session's last append and its end_session): close it one
+        # flush later, after draining once more.
+        for sid in self._ending:
             self._end_session(sid)
+            self._closed.add(sid)
+        self._ending = ended
         self._stats.flushes += 1
         self._stats.flush_seconds += time.perf_counter() - start
 
