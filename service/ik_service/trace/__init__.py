@@ -8,10 +8,10 @@ Typical use in the service::
     args = parser.parse_args()
     tracer = tracer_from_args(args, registry.get)   # None when tracing is off
     ...
-    on_row = tracer.on_row if tracer else None      # the session loop's per-tick hook
-    if tracer: tracer.log_solve(model_id, request_index, result, target)
+    SessionManager(..., row_factory=tracer.row_factory, on_session_closed=tracer.end_session)
+    tracer.log_solve(model_id, request_index, result, target)   # per solve (record=True)
     ...
-    if tracer: tracer.close()
+    tracer.close()                         # flushes; the .rrd gets its footer
 
 rerun itself is imported lazily (by :mod:`ik_service.trace.tracer`), so importing this package
 and building the parser do not load the SDK.
