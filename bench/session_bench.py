@@ -137,6 +137,7 @@ def client_main(args: argparse.Namespace) -> int:
     from ik_client.session import open_session
 
     lat: list[float] = []
+    parts: list[tuple[float, float, float]] = []
     sent: dict[int, int] = {}
     lock = threading.Lock()
     seen = [0]
@@ -146,11 +147,16 @@ def client_main(args: argparse.Namespace) -> int:
         if seq is None or seq <= seen[0]:
             return
         now = time.monotonic_ns()
+        wall = time.time_ns()
         with lock:
             t = sent.pop(seq, None)
             seen[0] = seq
         if t is not None:
-            lat.append((now - t) / 1e6)
+            total = (now - t) / 1e6
+            lat.append(total)
+            out_ms = (wall - ref["stamp_ns"]) / 1e6  # publish -> here (same machine clock)
+            age_ms = 1e3 * (ref.get("target_age_s") or 0.0)  # arrival -> tick start
+            parts.append((total - age_ms - out_ms, age_ms, out_ms))
 
     with zenoh.open(zconf(connect=[args.connect])) as z:
         sessions = []
@@ -180,7 +186,14 @@ def client_main(args: argparse.Namespace) -> int:
         status = [dict(s.status or {}) for s in sessions]
         for s in sessions:
             s.close()
-    print("RESULT", json.dumps({"latency_ms": lat, "status": status}), flush=True)
+    arr = np.asarray(parts) if parts else np.zeros((0, 3))
+    split = {
+        name: [pct(arr[:, i], 50), pct(arr[:, i], 99)]
+        for i, name in enumerate(("in_and_compute", "wait_for_tick", "out"))
+    }
+    print(
+        "RESULT", json.dumps({"latency_ms": lat, "split_ms": split, "status": status}), flush=True
+    )
     return 0
 
 
@@ -252,6 +265,7 @@ def bench_timing(
         "t2r_n": len(t2r),
         "t2r_p50_ms": pct(t2r, 50),
         "t2r_p99_ms": pct(t2r, 99),
+        "t2r_split_p50_p99_ms": result.get("split_ms"),
     }
 
 
@@ -306,6 +320,11 @@ def main() -> int:
         for rate, n, dur, thr in cases:
             r = bench_timing(rate, n, dur, thr, args.realtime)
             out["timing"].append(r)
+            split = r.get("t2r_split_p50_p99_ms") or {}
+            print(
+                f"{'':6s} t2r split p50/p99 ms: "
+                + ", ".join(f"{k} {v[0]:.3f}/{v[1]:.3f}" for k, v in split.items())
+            )
             print(
                 f"{'':6s} compute p50 {r['compute_p50_us']:.1f} p99 {r['compute_p99_us']:.1f}"
                 f" max {r['compute_max_us']:.0f} us; > half period: {r['compute_over_half_period']}"
