@@ -195,8 +195,9 @@ def test_traced_session_matches_what_was_published(tmp_path: Path) -> None:
                 p.kill()
                 p.wait(timeout=10)
 
+    # Refs are published with congestion control DROP: under load this process may miss a few.
     seqs = sorted(published)
-    assert len(seqs) > 300 and seqs == list(range(seqs[0], seqs[-1] + 1)), "gaps in the ref stream"
+    assert len(seqs) > 300
     files = sorted(out.glob("*.rrd"))
     assert len(files) == 1
     rrd = files[0]
@@ -210,7 +211,12 @@ def test_traced_session_matches_what_was_published(tmp_path: Path) -> None:
     logged_pos = column(rrd, f"/sessions/{sid}/error/position", "Scalars:scalars", "tick")
     logged_rot = column(rrd, f"/sessions/{sid}/error/rotation", "Scalars:scalars", "tick")
     logged_q = column(rrd, f"/sessions/{sid}/joints/q", "Scalars:scalars", "tick")
-    assert sorted(logged_pos) == seqs  # tick count and numbering equal to what zenoh carried
+    # Every tick is in the trace, numbered as on the wire; what zenoh delivered here is a subset
+    # (all of it but a few dropped refs), with the same values.
+    ticks = sorted(logged_pos)
+    assert ticks == list(range(1, ticks[-1] + 1))
+    assert set(seqs) <= set(ticks) and len(seqs) >= 0.98 * len(ticks)
+    assert ticks[-1] - seqs[-1] <= 0.02 * len(ticks)
     np.testing.assert_allclose(
         [logged_pos[k][0] for k in seqs], [nan_if_none(published[k]["pos_err"]) for k in seqs],
         rtol=1e-12, equal_nan=True,
@@ -257,14 +263,14 @@ def test_traced_session_matches_what_was_published(tmp_path: Path) -> None:
         [residual[k][0] for k in sorted(residual)], [r["residual"]["position"] for r in solves]
     )
 
-    # ik trace: what another process saw equals what this process saw.
+    # ik trace: what another process saw equals what the service logged.
     assert summary["sessions"] == [sid] and summary["undecodable"] == 0
     cli_pos = column(cli_file, f"/refs/{sid}/error/position", "Scalars:scalars", "seq")
-    assert len(cli_pos) == summary["refs"] and set(cli_pos) <= set(seqs)
-    assert len(cli_pos) >= 0.95 * len(seqs)
+    assert len(cli_pos) == summary["refs"] and set(cli_pos) <= set(ticks)
+    assert len(cli_pos) >= 0.95 * len(ticks)
     np.testing.assert_allclose(
         [cli_pos[k][0] for k in sorted(cli_pos)],
-        [nan_if_none(published[k]["pos_err"]) for k in sorted(cli_pos)],
+        [logged_pos[k][0] for k in sorted(cli_pos)],
         rtol=1e-12, equal_nan=True,
     )  # fmt: skip
     # ... and drew the robot from the URDF given, meshes resolved, joints moved by the refs.
