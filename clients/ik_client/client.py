@@ -41,6 +41,11 @@ ENCODING = zenoh.Encoding("application/msgpack")
 VERSION = 1
 
 
+def _is_timeout(reply: Any) -> bool:
+    """True for the error reply zenoh itself delivers when a query times out."""
+    return reply.ok is None and reply.err is not None and reply.err.payload.to_bytes() == b"Timeout"
+
+
 class IKClient:
     """A zenoh session talking to IK service instances (a context manager).
 
@@ -172,7 +177,8 @@ class IKClient:
         querier = self._querier(key, round(timeout, 3))
         t0 = time.monotonic()
         for reply in querier.get(payload=payload, encoding=ENCODING):
-            return self._decode(key, reply)
+            if not _is_timeout(reply):
+                return self._decode(key, reply)
         elapsed = time.monotonic() - t0
         raise self._no_reply(key, querier, elapsed, timeout)
 
@@ -219,7 +225,7 @@ class IKClient:
         )
         found: dict[str, ModelInfo] = {}
         for reply in replies:
-            if reply.ok is None:
+            if reply.ok is None:  # a zenoh timeout or a rejected request
                 continue
             try:
                 r = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)

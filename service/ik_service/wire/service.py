@@ -164,16 +164,16 @@ class IKService:
                 self.sessions.shutdown()
             except Exception:
                 log.exception("session manager shutdown failed")
-        if self._token is not None:
-            self._token.undeclare()
-            self._token = None
-        for q in self._queryables:
-            q.undeclare()
+        # Closing the session withdraws the token and every queryable at once. Undeclaring the
+        # queryables one by one first is avoided on purpose: with zenoh 1.x, peers behind a router
+        # then kept a stale route to this instance and their queries to the surviving instance
+        # timed out (tests/integration/test_service_topology.py covers the failover).
         self._queryables.clear()
-        self.pool.close()
+        self._token = None
         if self.session is not None:
             self.session.close()
             self.session = None
+        self.pool.close()
         log.info("service stopped", extra={"zid": self.zid})
 
     def _session_manager(self) -> Any:
