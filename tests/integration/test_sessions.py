@@ -500,3 +500,37 @@ def test_malformed_session_requests_get_clear_errors(z):
         assert len(replies) == 1
     with open_session(z, "panda") as s:
         assert list(s.refs(timeout=2.0, max_count=1))
+
+
+def test_forgotten_sessions_close_themselves(z):
+    from ik_client.session import request
+
+    # idle timeout: a session that never gets a target closes
+    with open_session(z, "panda", rate_hz=100, idle_timeout=0.5) as s:
+        closed = s.wait_status(lambda m: m["state"] == "closed", 3)
+        assert closed is not None and closed["reason"] == "idle_timeout"
+        elapsed = (closed["ticks"] + closed["overruns"]) / 100  # deadlines passed, at 100 Hz
+        assert 0.5 - 0.02 <= elapsed <= 0.5 + 0.2
+    # a client that never declares its liveliness token loses the session after the grace time
+    reply = request(z, "ik/v1/panda/svc/session/open", {"v": 1, "liveliness_grace": 0.3})
+    statuses: list[dict] = []
+    sub = z.declare_subscriber(
+        reply["keys"]["status"],
+        lambda smp: statuses.append(msgpack.unpackb(smp.payload.to_bytes())),
+    )
+    try:
+        poll(lambda: any(m["state"] == "closed" for m in statuses), 3, "closed without a token")
+        assert next(m for m in statuses if m["state"] == "closed")["reason"] == "no_liveliness"
+    finally:
+        sub.undeclare()
+
+
+def test_figure_eight_velocity_is_its_derivative():
+    from ik_client.session import figure_eight
+
+    h = 1e-6
+    for t in (0.0, 0.3, 1.7, 3.9):
+        p0, _ = figure_eight([0.5, 0.0, 0.4], 0.1, 4.0, t - h)
+        p1, _ = figure_eight([0.5, 0.0, 0.4], 0.1, 4.0, t + h)
+        _, v = figure_eight([0.5, 0.0, 0.4], 0.1, 4.0, t)
+        np.testing.assert_allclose(v, (np.array(p1) - np.array(p0)) / (2 * h), atol=1e-6)
