@@ -1,0 +1,256 @@
+"""End-to-end benchmark of the zenoh service (issue 3).
+
+1. Single solves: latency from a client process (p50/p95/p99) over zenoh on loopback, beside the
+   in-process ``IKSolver.solve`` on the same targets and options (``rng_seed = index``). Measured
+   with the ``ik_client`` library and with a bare zenoh querier + msgpack (no client library).
+2. Batch throughput: one request of N panda targets against a service with 1, then 2, worker
+   processes (median of ``--repeats`` runs); solves per second and the speed-up.
+3. Edge validation cost: fastjsonschema per message.
+
+    python bench/e2e_bench.py [--n 500] [--batch 2000] [--json-out FILE]
+
+Prints a table, then one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import ik_schemas
+import msgpack
+import numpy as np
+import zenoh
+
+from ik_client import IKClient
+from ik_service.models import Registry
+from ik_service.solver import IKSolver, SolveOptions, pose_to_lists
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def pct(values: list[float], p: float) -> float:
+    return float(np.percentile(np.asarray(values), p))
+
+
+def summary(values_ms: list[float]) -> dict[str, float]:
+    return {k: round(pct(values_ms, q), 4) for k, q in (("p50", 50), ("p95", 95), ("p99", 99))}
+
+
+def make_targets(model: str, n: int, seed: int) -> tuple[list[dict[str, Any]], Any]:
+    robot = Registry.with_presets([model]).get(model)
+    rng = np.random.default_rng(seed)
+    targets = []
+    for _ in range(n):
+        p, q = pose_to_lists(robot.fk(robot.random_values(rng)))
+        targets.append({"position": p, "orientation": q})
+    return targets, robot
+
+
+def in_process(robot: Any, targets: list[dict[str, Any]]) -> tuple[list[float], float]:
+    from ik_service.wire.handlers import target_pose
+
+    solver = IKSolver(robot)
+    for t in targets[:20]:  # warm-up (compiled kernels)
+        solver.solve(target_pose(t), None, SolveOptions(rng_seed=0))
+    lat, ok = [], 0
+    for i, t in enumerate(targets):
+        pose = target_pose(t)
+        opts = SolveOptions(rng_seed=i)
+        t0 = time.perf_counter()
+        r = solver.solve(pose, None, opts)
+        lat.append((time.perf_counter() - t0) * 1e3)
+        ok += r.success
+    return lat, ok / len(targets)
+
+
+class ServiceProc:
+    def __init__(self, model: str, workers: int) -> None:
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.log = tempfile.NamedTemporaryFile(prefix="ik-e2e-", suffix=".log", delete=False)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "ik_service.wire.main", "--listen", self.endpoint,
+             "--models", model, "--workers", str(workers), "--max-batch", "100000",
+             "--log-level", "warning"],
+            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=self.log,
+        )  # fmt: skip
+
+    def wait_ready(self, client: IKClient, timeout: float = 120.0) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"ik-service exited: {Path(self.log.name).read_text()}")
+            if client.services(timeout=0.5):
+                return
+        raise RuntimeError("ik-service not ready")
+
+    def stop(self) -> None:
+        self.proc.send_signal(signal.SIGTERM)
+        self.proc.wait(timeout=60)
+        os.unlink(self.log.name)
+
+
+def e2e_client(
+    ik: IKClient, model: str, targets: list[dict[str, Any]]
+) -> tuple[list[float], float, list[float]]:
+    for t in targets[:20]:
+        ik.solve(model, t, rng_seed=0)
+    lat, ok, solve = [], 0, []
+    for i, t in enumerate(targets):
+        t0 = time.perf_counter()
+        r = ik.solve(model, t, rng_seed=i)
+        lat.append((time.perf_counter() - t0) * 1e3)
+        ok += r.success
+        solve.append(r.solve_us / 1e3)
+    return lat, ok / len(targets), solve
+
+
+def e2e_raw(z: zenoh.Session, model: str, targets: list[dict[str, Any]]) -> list[float]:
+    q = z.declare_querier(
+        f"ik/v1/{model}/svc/solve",
+        consolidation=zenoh.ConsolidationMode.NONE,
+        timeout=10,
+        express=True,
+    )
+    lat = []
+    for i, t in enumerate(targets):
+        payload = msgpack.packb({"v": 1, "request_id": i, "target": t, "rng_seed": i})
+        t0 = time.perf_counter()
+        for reply in q.get(payload=payload):
+            msgpack.unpackb(reply.ok.payload.to_bytes())
+            break
+        lat.append((time.perf_counter() - t0) * 1e3)
+    q.undeclare()
+    return lat
+
+
+def batch_run(
+    model: str, workers: int, targets: list[dict[str, Any]], repeats: int
+) -> dict[str, Any]:
+    svc = ServiceProc(model, workers)
+    try:
+        with IKClient(svc.endpoint, timeout=120.0) as ik:
+            svc.wait_ready(ik)
+            ik.solve_batch(model, targets[:200])  # warm-up
+            times, solved = [], 0
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                results = ik.solve_batch(model, targets, rng_seed=1, timeout=300)
+                times.append(time.perf_counter() - t0)
+                solved = sum(r.success for r in results)
+        wall = statistics.median(times)
+        return {
+            "workers": workers,
+            "targets": len(targets),
+            "wall_s": round(wall, 4),
+            "all_wall_s": [round(t, 4) for t in times],
+            "solves_per_s": round(len(targets) / wall, 1),
+            "success_rate": round(solved / len(targets), 4),
+        }
+    finally:
+        svc.stop()
+
+
+def validation_cost() -> dict[str, float]:
+    import timeit
+
+    out = {}
+    for name in ("solve_request.single", "solve_request.options", "fk_request.panda"):
+        msg = ik_schemas.examples()[name]
+        v = ik_schemas.validator(name.split(".")[0])
+        n = 5000
+        out[name] = round(
+            min(timeit.repeat(lambda v=v, msg=msg: v(msg), number=n, repeat=5)) / n * 1e6, 2
+        )
+    return out
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--model", default="panda")
+    p.add_argument("--n", type=int, default=500, help="single solves")
+    p.add_argument("--batch", type=int, default=2000, help="targets in the batch")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--latency-workers", type=int, default=2)
+    p.add_argument("--seed", type=int, default=12)
+    p.add_argument("--json-out")
+    args = p.parse_args()
+
+    targets, robot = make_targets(args.model, args.n, args.seed)
+    inproc_lat, inproc_ok = in_process(robot, targets)
+
+    svc = ServiceProc(args.model, args.latency_workers)
+    try:
+        with IKClient(svc.endpoint, timeout=10.0) as ik:
+            svc.wait_ready(ik)
+            client_lat, client_ok, server_solve = e2e_client(ik, args.model, targets)
+            raw_lat = e2e_raw(ik.session, args.model, targets)  # type: ignore[arg-type]
+    finally:
+        svc.stop()
+
+    batch_targets, _ = make_targets(args.model, args.batch, args.seed + 1)
+    b1 = batch_run(args.model, 1, batch_targets, args.repeats)
+    b2 = batch_run(args.model, 2, batch_targets, args.repeats)
+    speedup = b1["wall_s"] / b2["wall_s"]
+
+    result = {
+        "model": args.model,
+        "cpus": os.cpu_count(),
+        "load_avg": os.getloadavg(),
+        "single": {
+            "n": args.n,
+            "in_process_ms": summary(inproc_lat),
+            "in_process_success": round(inproc_ok, 4),
+            "e2e_client_ms": summary(client_lat),
+            "e2e_client_success": round(client_ok, 4),
+            "e2e_raw_zenoh_ms": summary(raw_lat),
+            "service_solve_ms": summary(server_solve),
+            "overhead_p50_ms": round(pct(client_lat, 50) - pct(inproc_lat, 50), 4),
+            "overhead_p50_raw_ms": round(pct(raw_lat, 50) - pct(inproc_lat, 50), 4),
+        },
+        "batch": {"one_worker": b1, "two_workers": b2, "speedup": round(speedup, 3)},
+        "validation_us_per_message": validation_cost(),
+    }
+    s = result["single"]
+    print(f"model {args.model}, {args.n} single solves (same targets, rng_seed = index)")
+    print(f"{'':28s} {'p50':>9s} {'p95':>9s} {'p99':>9s}  success")
+    for label, key, ok in (
+        ("in-process IKSolver [ms]", "in_process_ms", s["in_process_success"]),
+        ("e2e ik_client [ms]", "e2e_client_ms", s["e2e_client_success"]),
+        ("e2e raw zenoh+msgpack [ms]", "e2e_raw_zenoh_ms", None),
+        ("solve inside service [ms]", "service_solve_ms", None),
+    ):
+        row = s[key]
+        tail = f"  {100 * ok:.1f}%" if ok is not None else ""
+        print(f"{label:28s} {row['p50']:9.3f} {row['p95']:9.3f} {row['p99']:9.3f}{tail}")
+    over, over_raw = s["overhead_p50_ms"], s["overhead_p50_raw_ms"]
+    print(f"p50 overhead: {over:.3f} ms (client lib), {over_raw:.3f} ms (raw)")
+    print(
+        f"batch of {args.batch}: 1 worker {b1['wall_s']:.3f} s ({b1['solves_per_s']:.0f}/s), "
+        f"2 workers {b2['wall_s']:.3f} s ({b2['solves_per_s']:.0f}/s), speed-up {speedup:.2f}x"
+    )
+    print("validation us/message:", result["validation_us_per_message"])
+    print(json.dumps(result))
+    if args.json_out:
+        Path(args.json_out).write_text(json.dumps(result, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
