@@ -1,0 +1,189 @@
+"""The wire layer without zenoh: error-code table, codec, handlers, configuration, worker state."""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ik_service import errors
+from ik_service.errors import IKError, InvalidOptions, InvalidTarget, MalformedRequest
+from ik_service.solver.types import make_pose
+from ik_service.wire import codec, handlers
+from ik_service.wire.codes import ERROR_CODES, STATUS_CODES, Code, code_of
+from ik_service.wire.config import Limits, ServiceConfig, load_toml
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def all_error_classes() -> list[type[IKError]]:
+    return [
+        c
+        for c in vars(errors).values()
+        if isinstance(c, type) and issubclass(c, IKError) and c is not IKError
+    ]
+
+
+def test_every_error_class_has_its_own_code() -> None:
+    classes = all_error_classes()
+    assert set(classes) == set(ERROR_CODES), "an ik_service.errors class is missing from the table"
+    assert len(set(ERROR_CODES.values())) == len(ERROR_CODES), "two classes share a code"
+
+
+def test_moveit_numbers_and_project_range() -> None:
+    moveit = {"SUCCESS": 1, "FAILURE": 99999, "TIMED_OUT": -6, "INVALID_GROUP_NAME": -15,
+              "INVALID_GOAL_CONSTRAINTS": -16, "INVALID_ROBOT_STATE": -17, "INVALID_LINK_NAME": -18,
+              "NO_IK_SOLUTION": -31}  # fmt: skip
+    for name, value in moveit.items():
+        assert Code[name] == value
+    for c in Code:
+        if c.name not in moveit:
+            assert c <= -1001, f"{c.name} must be in the project range"
+    assert code_of(ValueError("x")) is Code.FAILURE
+    assert STATUS_CODES  # every status maps
+    assert {s.value for s in STATUS_CODES} == {"solved", "no_solution", "timed_out"}
+
+
+def test_schemas_readme_documents_every_code() -> None:
+    text = (ROOT / "schemas" / "README.md").read_text()
+    for c in Code:
+        assert re.search(rf"\b{c.name}\b.*{int(c)}|{int(c)}.*\b{c.name}\b", text), c.name
+
+
+def test_codec_round_trip_and_errors() -> None:
+    raw = msgpack.packb(
+        {"v": 1, "request_id": "a", "target": {"position": [0, 0, 0], "orientation": [0, 0, 0, 1]}}
+    )
+    msg = codec.check(codec.decode(raw, 10_000), "solve_request")
+    assert codec.request_id_of(msg) == "a"
+    with pytest.raises(codec.Undecodable):
+        codec.decode(b"\xc1", 100)
+    with pytest.raises(errors.TooLarge):
+        codec.decode(raw, 10)
+    with pytest.raises(errors.UnsupportedVersion):
+        codec.check({"v": 3}, "solve_request")
+    with pytest.raises(MalformedRequest) as info:
+        codec.check({"v": 1, "target": {"position": [0, 0]}}, "solve_request")
+    assert info.value.path == ["target"]
+    body = codec.error_body("x", info.value)
+    assert (
+        body["error_name"] == "MALFORMED_REQUEST"
+        and body["path"] == ["target"]
+        and body["request_id"] == "x"
+    )
+    assert codec.error_body(None, RuntimeError("boom"))["error_code"] == Code.FAILURE
+    assert codec.request_id_of({"request_id": True}) is None
+
+
+quaternions = st.lists(st.floats(-1, 1, allow_nan=False), min_size=4, max_size=4).filter(
+    lambda q: sum(x * x for x in q) > 1e-3
+)
+
+
+@settings(max_examples=200, deadline=None)
+@given(q=quaternions, p=st.lists(st.floats(-2, 2, allow_nan=False), min_size=3, max_size=3))
+def test_fast_target_pose_equals_make_pose(q: list[float], p: list[float]) -> None:
+    n = math.sqrt(sum(x * x for x in q))
+    unit = [x / n for x in q]
+    fast = handlers.target_pose({"position": p, "orientation": unit})
+    ref = make_pose(p, unit)
+    assert np.allclose(fast.rotation, ref.rotation, atol=1e-12)
+    assert np.allclose(fast.translation, ref.translation)
+
+
+@pytest.mark.parametrize(
+    ("position", "orientation", "needle"),
+    [
+        ([0, 0, float("nan")], [0, 0, 0, 1], "finite"),
+        ([0, 0, float("inf")], [0, 0, 0, 1], "finite"),
+        ([0, 0, 0], [0, 0, 0, 0], "zero"),
+        ([0, 0, 0], [0, 0, 0, 1.1], "unit"),
+        ([0, 0, 0], [float("nan"), 0, 0, 1], "finite"),
+    ],
+)
+def test_fast_target_pose_rejects_like_make_pose(position, orientation, needle) -> None:
+    with pytest.raises(InvalidTarget, match=needle) as fast:
+        handlers.target_pose({"position": position, "orientation": orientation})
+    with pytest.raises(InvalidTarget) as ref:
+        make_pose(position, orientation)
+    assert fast.value.message == ref.value.message
+
+
+def test_options_mapping_and_limits() -> None:
+    limits = Limits(max_timeout_ms=100, max_iterations=50)
+    o = handlers.options(
+        {"tolerance": {"position": 1e-3, "rotation": 2e-3},
+         "weights": {"position": 2, "orientation": 0}, "timeout_ms": 20, "mode": "distance",
+         "rng_seed": 5, "max_iterations": 10, "max_restarts": 3},
+        limits,
+    )  # fmt: skip
+    assert (o.position_tolerance, o.rotation_tolerance) == (1e-3, 2e-3)
+    assert (o.position_weight, o.orientation_weight) == (2.0, 0.0)
+    assert (o.timeout_ms, o.mode, o.rng_seed, o.max_iterations, o.max_restarts) == (
+        20,
+        "distance",
+        5,
+        10,
+        3,
+    )
+    assert handlers.options({}, limits) is handlers.options({}, limits)  # cached
+    with pytest.raises(InvalidOptions, match="100"):
+        handlers.options({"timeout_ms": 500}, limits)
+    with pytest.raises(InvalidOptions, match="50"):
+        handlers.options({"max_iterations": 51}, limits)
+    with pytest.raises(InvalidOptions):
+        handlers.options({"weights": {"position": 0, "orientation": 0}}, limits)
+
+
+def test_config_from_toml(tmp_path: Path) -> None:
+    f = tmp_path / "svc.toml"
+    f.write_text(
+        '[service]\nmodels = ["panda"]\nworkers = 3\nlog_level = "debug"\n'
+        "[limits]\nmax_batch = 7\n"
+        '[zenoh]\nmode = "client"\nconnect = ["tcp/127.0.0.1:9"]\n'
+    )
+    cfg = load_toml(f)
+    assert cfg.models == ["panda"] and cfg.workers == 3 and cfg.limits.max_batch == 7
+    assert cfg.zenoh["mode"] == "client"
+    f.write_text("[service]\nworkerz = 3\n")
+    with pytest.raises(InvalidOptions, match="workerz"):
+        load_toml(f)
+    with pytest.raises(InvalidOptions, match="workers"):
+        ServiceConfig(workers=0).validate()
+
+
+def test_worker_state_solves_and_reports_per_target_errors() -> None:
+    from ik_service.wire.worker import _WorkerState
+
+    state = _WorkerState(["ur5"], Limits())
+    robot = state.registry.get("ur5")
+    from ik_service.solver.types import pose_to_lists
+
+    p, q = pose_to_lists(robot.fk(robot.mid_values() + 0.1))
+    good = {"position": p, "orientation": q}
+    bad = {"position": [0, 0, float("nan")], "orientation": [0, 0, 0, 1]}
+    single = state.handle(
+        b"S"
+        + msgpack.packb(["ur5", False, msgpack.packb({"v": 1, "request_id": 9, "target": good})])
+    )
+    reply = msgpack.unpackb(single[1:])
+    assert single[:1] == b"R" and reply["request_id"] == 9 and reply["error_code"] == 1
+    chunk = state.handle(
+        b"B" + msgpack.packb(["ur5", False, msgpack.packb({"v": 1, "targets": [good, bad, good]})])
+    )
+    n, solved, packed = msgpack.unpackb(chunk[1:])
+    results = list(msgpack.Unpacker(__import__("io").BytesIO(packed)))
+    assert (n, solved) == (3, 2) and [r["error_code"] for r in results] == [1, -16, 1]
+    traced = state.handle(
+        b"S" + msgpack.packb(["ur5", True, msgpack.packb({"v": 1, "target": good})])
+    )
+    assert traced[:1] == b"T"
+    _, traces = msgpack.unpackb(traced[1:])
+    assert traces[0]["trace"] and traces[0]["model"] == "ur5"
+    assert state.handle(b"Z" + msgpack.packb([]))[:1] == b"E"
