@@ -1,0 +1,26 @@
+# Multi-stage build of the IK service: build a wheel, install it into a slim runtime image, run
+# ik-service as a non-root user. Build from the repository root:
+#   docker build -f docker/Dockerfile -t ik-service .
+FROM python:3.11-slim AS build
+WORKDIR /src
+COPY pyproject.toml README.md ./
+COPY service service
+COPY clients clients
+COPY schemas schemas
+RUN pip install --no-cache-dir --upgrade pip wheel \
+ && pip wheel --no-cache-dir --wheel-dir /wheels .
+
+FROM python:3.11-slim AS runtime
+RUN useradd --create-home --uid 10001 ik
+COPY --from=build /wheels /wheels
+RUN pip install --no-cache-dir /wheels/*.whl && rm -rf /wheels
+COPY clients/examples /app/examples
+COPY docker/service.toml /etc/ik-service/service.toml
+USER ik
+WORKDIR /home/ik
+# numba caches compiled kernels here (writable by the non-root user)
+ENV NUMBA_CACHE_DIR=/home/ik/.cache/numba PYTHONUNBUFFERED=1
+EXPOSE 7447
+# Inside a container the service listens on every interface of the container's own network.
+ENTRYPOINT ["ik-service", "--service-config", "/etc/ik-service/service.toml"]
+CMD ["--listen", "tcp/0.0.0.0:7447"]
