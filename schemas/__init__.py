@@ -77,6 +77,18 @@ def validator(name: str) -> Validator:
     return compiled
 
 
+@functools.cache
+def definition_validator(name: str) -> Validator:
+    """A compiled validator of one shared definition of ``common.json`` (e.g. ``pose``)."""
+    if name not in load("common")["definitions"]:
+        raise KeyError(
+            f"no definition '{name}'; available: {sorted(load('common')['definitions'])}"
+        )
+    ref = {"$ref": f"{BASE_URI}common.json#/definitions/{name}"}
+    compiled: Validator = fastjsonschema.compile(ref, handlers={"https": _resolve})
+    return compiled
+
+
 def examples(name: str | None = None) -> dict[str, Any]:
     """Examples shipped with the schemas, keyed ``<schema>.<example>``.
 
@@ -108,6 +120,7 @@ __all__ = [
     "VERSION",
     "JsonSchemaValueException",
     "Validator",
+    "definition_validator",
     "error_path",
     "examples",
     "load",

@@ -168,7 +168,7 @@ class SolveResult:
             message=str(r.get("message", "")),
             status=r.get("status"),
             joint_names=tuple(sol.get("name", ())),
-            positions=tuple(float(x) for x in sol.get("position", ())),
+            positions=tuple(sol.get("position", ())),  # msgpack floats already
             position_residual=float(res.get("position", math.nan)),
             rotation_residual=float(res.get("rotation", math.nan)),
             iterations=int(r.get("iterations", 0)),

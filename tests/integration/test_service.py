@@ -104,16 +104,19 @@ def test_batch_results_come_back_in_request_order(raw: Raw) -> None:
     targets = [pose_of(raw, "panda", PANDA, q) for q in configs]
     bad = {"position": [0.4, 0.0, float("nan")], "orientation": [0, 0, 0, 1]}
     targets.insert(17, bad)
+    targets.insert(3, {"position": [0.4, 0.0], "orientation": [0, 0, 0, 1]})  # schema violation
     r = raw.ask(
         "ik/v1/panda/svc/solve", {"v": 1, "request_id": "b", "targets": targets, "timeout_ms": 50}
     )
     check_reply("solve_reply", r)
     assert r["request_id"] == "b" and r["error_code"] == 1
     assert len(r["results"]) == len(targets)
-    assert r["results"][17]["error_name"] == "INVALID_GOAL_CONSTRAINTS"
+    assert r["results"][18]["error_name"] == "INVALID_GOAL_CONSTRAINTS"
+    assert r["results"][3]["error_name"] == "MALFORMED_REQUEST"
+    assert r["results"][3]["path"] == ["targets", 3, "position"]
     solved = 0
     for i, (t, res) in enumerate(zip(targets, r["results"], strict=True)):
-        if i == 17 or res["error_code"] != 1:
+        if i in (3, 18) or res["error_code"] != 1:
             continue
         solved += 1
         back = pose_of(raw, "panda", res["solution"]["name"], res["solution"]["position"])

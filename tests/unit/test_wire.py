@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import math
 import re
 from pathlib import Path
@@ -174,12 +175,15 @@ def test_worker_state_solves_and_reports_per_target_errors() -> None:
     )
     reply = msgpack.unpackb(single[1:])
     assert single[:1] == b"R" and reply["request_id"] == 9 and reply["error_code"] == 1
-    chunk = state.handle(
-        b"B" + msgpack.packb(["ur5", False, msgpack.packb({"v": 1, "targets": [good, bad, good]})])
-    )
+    malformed = {"position": [0, 0], "orientation": [0, 0, 0, 1]}
+    sub = msgpack.packb({"v": 1, "targets": [good, bad, good, malformed]})
+    chunk = state.handle(b"B" + msgpack.packb(["ur5", False, sub, 40]))
     n, solved, packed = msgpack.unpackb(chunk[1:])
-    results = list(msgpack.Unpacker(__import__("io").BytesIO(packed)))
-    assert (n, solved) == (3, 2) and [r["error_code"] for r in results] == [1, -16, 1]
+    results = list(msgpack.Unpacker(io.BytesIO(packed)))
+    assert (n, solved) == (4, 2) and [r["error_code"] for r in results] == [1, -16, 1, -1001]
+    assert (
+        results[3]["path"] == ["targets", 43, "position"] and "targets[43]" in results[3]["message"]
+    )
     traced = state.handle(
         b"S" + msgpack.packb(["ur5", True, msgpack.packb({"v": 1, "target": good})])
     )

@@ -42,8 +42,14 @@ def request_id_of(message: Any) -> Any:
     return None
 
 
-def check(message: Any, schema: str) -> dict[str, Any]:
+def check(message: Any, schema: str, defer: str | None = None) -> dict[str, Any]:
     """Check the version, then the message against its schema.
+
+    Args:
+        message: the decoded request.
+        schema: schema name.
+        defer: a list field whose items after the first are checked later (the batch ``targets``:
+            the workers check their own chunk, in parallel); everything else is checked here.
 
     Raises:
         UnsupportedVersion: if ``v`` is present and not 1.
@@ -53,8 +59,14 @@ def check(message: Any, schema: str) -> dict[str, Any]:
         raise MalformedRequest(f"request must be a msgpack map, got {type(message).__name__}")
     if "v" in message and message["v"] != VERSION:
         raise UnsupportedVersion(message["v"], [VERSION])
+    checked = message
+    if defer is not None:
+        items = message.get(defer)
+        if isinstance(items, list) and len(items) > 1:
+            checked = dict(message)
+            checked[defer] = items[:1]
     try:
-        ik_schemas.validator(schema)(message)
+        ik_schemas.validator(schema)(checked)
     except ik_schemas.JsonSchemaValueException as exc:
         path = ik_schemas.error_path(exc)
         hint = ""

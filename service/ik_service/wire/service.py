@@ -253,7 +253,12 @@ class IKService:
         return callback
 
     def _request(
-        self, query: zenoh.Query, schema: str, allow_empty: bool = False, raw: bytes | None = None
+        self,
+        query: zenoh.Query,
+        schema: str,
+        allow_empty: bool = False,
+        raw: bytes | None = None,
+        defer: str | None = None,
     ) -> dict[str, Any] | None:
         """Decode and check a query's payload; answer the query and return None when it fails."""
         if raw is None:
@@ -274,7 +279,11 @@ class IKService:
             return None
         rid = codec.request_id_of(message)
         try:
-            return codec.check(message, schema)
+            if defer is not None and isinstance(message, dict):
+                items = message.get(defer)
+                if isinstance(items, list) and len(items) > self.limits.max_batch:
+                    raise TooLarge("batch", len(items), self.limits.max_batch)
+            return codec.check(message, schema, defer)
         except IKError as exc:
             self.reply(query, codec.error_body(rid, exc))
             return None
@@ -304,7 +313,7 @@ class IKService:
     def _on_solve(self, query: zenoh.Query, model: str, key: Any) -> None:
         payload = query.payload
         raw = b"" if payload is None else payload.to_bytes()
-        request = self._request(query, "solve_request", raw=raw)
+        request = self._request(query, "solve_request", raw=raw, defer="targets")
         if request is None:
             return
         rid = request.get("request_id")
@@ -396,9 +405,9 @@ class IKService:
 
         jobs = []
         for i in range(n_chunks):
-            sub = dict(base, targets=targets[bounds[i] : bounds[i + 1]], _offset=bounds[i])
+            sub = dict(base, targets=targets[bounds[i] : bounds[i + 1]])
             msg = b"B" + msgpack.packb(
-                [model, trace, msgpack.packb(sub, use_bin_type=True)], use_bin_type=True
+                [model, trace, msgpack.packb(sub, use_bin_type=True), bounds[i]], use_bin_type=True
             )
             jobs.append(Job(msg, make_done(i)))
         self.pool.submit(jobs)

@@ -30,9 +30,10 @@ from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
 from typing import Any
 
+import ik_schemas
 import msgpack
 
-from ik_service.errors import Busy, IKError
+from ik_service.errors import Busy, IKError, MalformedRequest
 from ik_service.wire import handlers
 from ik_service.wire.codec import VERSION, encode, error_body
 from ik_service.wire.config import Limits
@@ -77,9 +78,18 @@ class _WorkerState:
         return s
 
     def solve_request(
-        self, model: str, request: dict[str, Any], trace: bool
+        self, model: str, request: dict[str, Any], trace: bool, offset: int | None = None
     ) -> tuple[list[Any], list[Any]]:
-        """Solve every target of a request; per-target results and (optional) traces."""
+        """Solve every target of a request; per-target results and (optional) traces.
+
+        Args:
+            model: model id.
+            request: the (checked) solve request, or a batch chunk.
+            trace: record per-iteration traces.
+            offset: for a batch chunk, index of its first target in the whole batch; each target
+                of a chunk is checked against the pose schema here (the service process checked
+                the rest of the request), a bad one gives a MALFORMED_REQUEST result.
+        """
         robot = self.registry.get(model)
         solver = self.solver(model)
         opts = handlers.options(request, self.limits, record=trace)
@@ -88,9 +98,17 @@ class _WorkerState:
         targets = request["targets"] if "targets" in request else [request["target"]]
         results: list[Any] = []
         traces: list[Any] = []
+        check_pose = ik_schemas.definition_validator("pose") if offset is not None else None
         for i, t in enumerate(targets):
             try:
-                pose = handlers.target_pose(t, "target" if "target" in request else f"targets[{i}]")
+                where = "target" if offset is None else f"targets[{offset + i}]"
+                if check_pose is not None:
+                    try:
+                        check_pose(t)
+                    except ik_schemas.JsonSchemaValueException as exc:
+                        path = ["targets", offset + i, *ik_schemas.error_path(exc)]  # type: ignore[operator]
+                        raise MalformedRequest(f"{where}: {exc.message}", path) from None
+                pose = handlers.target_pose(t, where)
                 res = solver.solve(pose, seed, opts, tip)
             except IKError as exc:
                 err = error_body(None, exc)
@@ -104,7 +122,7 @@ class _WorkerState:
                     {
                         "model": model,
                         "request_id": request.get("request_id"),
-                        "index": request.get("_offset", 0) + i,
+                        "index": (offset or 0) + i,
                         "target": t,
                         "seed": None if seed is None else [float(x) for x in seed],
                         "result": res.to_dict(),
@@ -134,10 +152,10 @@ class _WorkerState:
                 return b"T" + msgpack.packb([reply, traces], use_bin_type=True)
             return b"R" + reply
         if op == b"B":
-            model, trace, raw = args
+            model, trace, raw, offset = args
             request = msgpack.unpackb(raw, raw=False)
             try:
-                results, traces = self.solve_request(model, request, trace)
+                results, traces = self.solve_request(model, request, trace, offset)
             except Exception as exc:
                 if not isinstance(exc, IKError):
                     log.error("batch failed: %s", traceback.format_exc())
