@@ -148,14 +148,29 @@ def batch_run(
         with IKClient(svc.endpoint, timeout=120.0) as ik:
             svc.wait_ready(ik)
             ik.solve_batch(model, targets[:200])  # warm-up
-            times, solved = [], 0
+            times, raw_times, solved = [], [], 0
+            payload = msgpack.packb({"v": 1, "targets": targets, "rng_seed": 1})
             for _ in range(repeats):
                 t0 = time.perf_counter()
                 results = ik.solve_batch(model, targets, rng_seed=1, timeout=300)
                 times.append(time.perf_counter() - t0)
                 solved = sum(r.success for r in results)
+                # the same batch with a bare querier: the service's own time plus the transfer
+                t0 = time.perf_counter()
+                replies = ik.session.get(  # type: ignore[union-attr]
+                    f"ik/v1/{model}/svc/solve",
+                    payload=payload,
+                    consolidation=zenoh.ConsolidationMode.NONE,
+                    timeout=300,
+                )
+                reply = next(iter(replies))
+                assert len(msgpack.unpackb(reply.ok.payload.to_bytes())["results"]) == len(targets)
+                raw_times.append(time.perf_counter() - t0)
         wall = statistics.median(times)
+        raw_wall = statistics.median(raw_times)
         return {
+            "raw_wall_s": round(raw_wall, 4),
+            "raw_solves_per_s": round(len(targets) / raw_wall, 1),
             "workers": workers,
             "targets": len(targets),
             "wall_s": round(wall, 4),
@@ -208,6 +223,7 @@ def main() -> int:
     b1 = batch_run(args.model, 1, batch_targets, args.repeats)
     b2 = batch_run(args.model, 2, batch_targets, args.repeats)
     speedup = b1["wall_s"] / b2["wall_s"]
+    speedup_raw = b1["raw_wall_s"] / b2["raw_wall_s"]
 
     result = {
         "model": args.model,
@@ -224,7 +240,12 @@ def main() -> int:
             "overhead_p50_ms": round(pct(client_lat, 50) - pct(inproc_lat, 50), 4),
             "overhead_p50_raw_ms": round(pct(raw_lat, 50) - pct(inproc_lat, 50), 4),
         },
-        "batch": {"one_worker": b1, "two_workers": b2, "speedup": round(speedup, 3)},
+        "batch": {
+            "one_worker": b1,
+            "two_workers": b2,
+            "speedup": round(speedup, 3),
+            "speedup_raw": round(speedup_raw, 3),
+        },
         "validation_us_per_message": validation_cost(),
     }
     s = result["single"]
@@ -243,7 +264,12 @@ def main() -> int:
     print(f"p50 overhead: {over:.3f} ms (client lib), {over_raw:.3f} ms (raw)")
     print(
         f"batch of {args.batch}: 1 worker {b1['wall_s']:.3f} s ({b1['solves_per_s']:.0f}/s), "
-        f"2 workers {b2['wall_s']:.3f} s ({b2['solves_per_s']:.0f}/s), speed-up {speedup:.2f}x"
+        f"2 workers {b2['wall_s']:.3f} s ({b2['solves_per_s']:.0f}/s), speed-up {speedup:.2f}x "
+        "(ik_client)"
+    )
+    print(
+        f"{'':15s} 1 worker {b1['raw_wall_s']:.3f} s, 2 workers {b2['raw_wall_s']:.3f} s, "
+        f"speed-up {speedup_raw:.2f}x (bare zenoh querier + msgpack)"
     )
     print("validation us/message:", result["validation_us_per_message"])
     print(json.dumps(result))

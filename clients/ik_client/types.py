@@ -104,7 +104,7 @@ class FKResult:
     tip: str
 
 
-@dataclass(frozen=True)
+@dataclass(eq=False)
 class SolveResult:
     """One solve's outcome.
 
@@ -136,7 +136,7 @@ class SolveResult:
     restarts: int = 0
     solve_us: float = math.nan
     tip: str = ""
-    raw: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
+    raw: dict[str, Any] = field(default_factory=dict, repr=False)
 
     @property
     def success(self) -> bool:

@@ -350,7 +350,7 @@ class IKService:
     ) -> None:
         targets = request["targets"]
         n = len(targets)
-        n_chunks = min(n, self.pool.size * 8)  # small chunks keep the workers evenly loaded
+        n_chunks = min(n, self.pool.size * 16)  # small chunks keep the workers evenly loaded
         bounds = [round(i * n / n_chunks) for i in range(n_chunks + 1)]
         parts: list[bytes | None] = [None] * n_chunks
         counts = [bounds[i + 1] - bounds[i] for i in range(n_chunks)]
