@@ -182,6 +182,57 @@ def batch_run(
         svc.stop()
 
 
+_ECHO = """
+import json, sys, threading, zenoh
+c = zenoh.Config()
+c.insert_json5("mode", '"peer"')
+c.insert_json5("listen/endpoints", json.dumps([sys.argv[1]]))
+c.insert_json5("scouting/multicast/enabled", "false")
+s = zenoh.open(c)
+reply = bytes(600)
+def cb(q):
+    q.reply(q.key_expr, reply, express=True)
+    q.drop()
+qa = s.declare_queryable("ik/v1/echo/svc/solve", cb, complete=True)
+print("up", flush=True)
+sys.stdin.read()
+qa.undeclare()
+s.close()
+"""
+
+
+def zenoh_floor(n: int) -> dict[str, float]:
+    """Round trip to a Python queryable that answers a fixed 600-byte reply at once [ms]."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _ECHO, ep], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert proc.stdout is not None and proc.stdout.readline().strip() == "up"
+        with IKClient(ep, timeout=5.0) as ik:
+            assert ik.session is not None
+            q = ik.session.declare_querier(
+                "ik/v1/echo/svc/solve", consolidation=zenoh.ConsolidationMode.NONE, express=True
+            )
+            payload = msgpack.packb({"v": 1, "target": {"position": [0, 0, 0]}})
+            lat = []
+            for i in range(n + 50):
+                t0 = time.perf_counter()
+                for reply in q.get(payload=payload):
+                    reply.ok.payload.to_bytes()
+                    break
+                if i >= 50:
+                    lat.append((time.perf_counter() - t0) * 1e3)
+        return summary(lat)
+    finally:
+        proc.stdin.close()  # type: ignore[union-attr]
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+
+
 def validation_cost() -> dict[str, float]:
     import timeit
 
@@ -207,6 +258,7 @@ def main() -> int:
     p.add_argument("--json-out")
     args = p.parse_args()
 
+    floor = zenoh_floor(args.n)
     targets, robot = make_targets(args.model, args.n, args.seed)
     inproc_lat, inproc_ok = in_process(robot, targets)
 
@@ -239,6 +291,7 @@ def main() -> int:
             "service_solve_ms": summary(server_solve),
             "overhead_p50_ms": round(pct(client_lat, 50) - pct(inproc_lat, 50), 4),
             "overhead_p50_raw_ms": round(pct(raw_lat, 50) - pct(inproc_lat, 50), 4),
+            "zenoh_echo_floor_ms": floor,
         },
         "batch": {
             "one_worker": b1,
@@ -256,6 +309,7 @@ def main() -> int:
         ("e2e ik_client [ms]", "e2e_client_ms", s["e2e_client_success"]),
         ("e2e raw zenoh+msgpack [ms]", "e2e_raw_zenoh_ms", None),
         ("solve inside service [ms]", "service_solve_ms", None),
+        ("zenoh echo floor [ms]", "zenoh_echo_floor_ms", None),
     ):
         row = s[key]
         tail = f"  {100 * ok:.1f}%" if ok is not None else ""
