@@ -10,6 +10,7 @@ import ik_schemas
 import msgpack
 import numpy as np
 import pytest
+import zenoh
 from conftest import PY, ROOT, Raw, Service
 
 from ik_client import (
@@ -26,6 +27,7 @@ pytestmark = pytest.mark.integration
 
 PANDA = [f"panda_joint{i}" for i in range(1, 8)]
 HOME = [0.0, -0.3, 0.0, -2.0, 0.0, 1.8, 0.8]
+FAR_TARGET = {"position": [3.0, 0.0, 0.5], "orientation": [1, 0, 0, 0]}
 TWO_LINK = """<robot name="two_link">
   <link name="base"/><link name="l1"/><link name="tool"/>
   <joint name="j1" type="revolute"><parent link="base"/><child link="l1"/>
@@ -127,6 +129,15 @@ def test_batch_results_come_back_in_request_order(raw: Raw) -> None:
 
 
 def test_register_serves_the_new_model_at_once(raw: Raw) -> None:
+    # keep one worker busy while the model is registered: it must get the model before its next job
+    slow = raw.z.get(
+        "ik/v1/panda/svc/solve",
+        payload=msgpack.packb(
+            {"v": 1, "target": FAR_TARGET, "timeout_ms": 1500, "max_restarts": 10**6}
+        ),
+        consolidation=zenoh.ConsolidationMode.NONE,
+        timeout=30,
+    )  # fmt: skip
     r = raw.ask(
         "ik/v1/two_link/svc/register", {"v": 1, "request_id": "r", "urdf": TWO_LINK, "tip": "tool"}
     )
@@ -144,6 +155,7 @@ def test_register_serves_the_new_model_at_once(raw: Raw) -> None:
         "ik/v1/two_link/svc/solve", {"v": 1, "targets": targets, "weights": {"orientation": 0.0}}
     )
     assert [x["error_code"] for x in b["results"]] == [1] * 8
+    assert [msgpack.unpackb(x.ok.payload.to_bytes())["error_name"] for x in slow] == ["TIMED_OUT"]
     assert "two_link" in [
         msgpack.unpackb(x.ok.payload.to_bytes())["model"] for x in raw.replies("ik/v1/*/svc/info")
     ]
