@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import threading
 from typing import Any
@@ -179,3 +180,145 @@ def test_lazy_values_are_converted_by_the_logger_side() -> None:
     bad = dict(lazy[0], cond=np.zeros(3))
     with pytest.raises(ValueError, match="cond"):
         columns_from_rows([bad])
+
+
+# -- tick records (the session loop's fast path) ---------------------------------------------------
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.ns = 5_000_000_000
+
+    def __call__(self) -> int:
+        return self.ns
+
+
+def _traced_session_run() -> tuple[list[dict[str, Any]], list[tuple[Any, ...]], Any]:
+    """A real panda session through every state, with both hooks: (dict rows, tick records)."""
+    from ik_service.diffik import Session, SessionParams
+    from ik_service.diffik.tick import warmup
+    from ik_service.models import load_preset
+    from ik_service.solver.types import pose_to_lists
+
+    warmup()
+    robot = load_preset("panda")
+    clock = _Clock()
+    wall = iter(range(10**18, 10**18 + 10**9, 1_000_003))
+    rows: list[dict[str, Any]] = []
+    ticks: list[tuple[Any, ...]] = []
+    params = SessionParams(rate_hz=500, stale_timeout=0.05, halt_time=0.02, idle_timeout=60)
+    s = Session(
+        "s1", "panda", robot, params, None,
+        publish_ref=lambda m: None, publish_status=lambda m: None,
+        on_row=rows.append, on_tick=ticks.append, clock=clock, wall_clock=lambda: next(wall),
+    )  # fmt: skip
+    p, o = pose_to_lists(robot.fk(robot.mid_values()))
+    seq = [0]
+
+    def step(n: int, target: bool = False, late_ns: int = 0) -> None:
+        for k in range(n):
+            if target:
+                seq[0] += 1
+                dy = 0.05 * math.sin(0.01 * seq[0])
+                s.offer_target(
+                    {"seq": seq[0], "pose": {"position": [p[0], p[1] + dy, p[2]],
+                     "orientation": o}, "twist": [0.0, 0.01, 0.0, 0.0, 0.0, 0.0]}
+                )  # fmt: skip
+            clock.ns += s.period_ns
+            s.tick(lateness_ns=late_ns + 1_000 * k)
+
+    step(3)  # idle, no target yet: no error, no Jacobian
+    s.offer_state({"seq": 1, "joints": {"name": robot.joint_names,
+                   "position": (robot.mid_values() + 0.05).tolist()}})  # fmt: skip
+    step(3)  # resynchronised while idle: the achieved pose moves
+    step(37, target=True, late_ns=20_000)  # tracking (cond refreshed every 10 ticks)
+    step(40)  # the target goes stale: halting, halted (evaluated against the old target)
+    step(15, target=True)  # tracking again
+    s.pause()
+    step(20, target=True)  # paused: halting, halted while targets still arrive
+    s.resume()
+    step(12, target=True)
+    s.request_close("done")
+    step(30)  # halting, halted, then the close record without a Jacobian
+    assert s.closed
+    return rows, ticks, robot
+
+
+def _assert_same_columns(a: Any, b: Any) -> None:
+    import dataclasses
+
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, np.ndarray):
+            assert x.dtype == y.dtype and x.shape == y.shape, f.name
+            np.testing.assert_array_equal(x, y, err_msg=f.name)  # bit for bit (NaN == NaN)
+        else:
+            assert x == y, f.name
+
+
+def test_tick_records_make_exactly_the_columns_of_the_dict_rows() -> None:
+    from ik_service.trace.columns import TICK_FIELDS, columns_from_ticks
+
+    rows, ticks, robot = _traced_session_run()
+    assert len(rows) == len(ticks) == ticks[-1][1] and all(
+        len(r) == len(TICK_FIELDS) for r in ticks
+    )
+    a, b = columns_from_rows(rows), columns_from_ticks(ticks)
+    _assert_same_columns(a, b)
+    # The run covered what the fast path defers: NaN errors, states, missing targets, cond carry.
+    assert {"idle", "tracking", "halting", "halted"} <= set(b.states)
+    assert np.isnan(b.pos_err[:6]).all() and np.isnan(b.cond[:6]).all()
+    assert len(b.target_rows) == len(b) - 6 and np.isfinite(b.cond[6:-1]).all()
+    assert math.isnan(b.cond[-1])  # the close record: no Jacobian
+    assert len(set(b.cond[6:-1].tolist())) > 3  # refreshed, not constant
+    assert b.joint_names == robot.joint_names and b.tip == "panda_hand_tcp"
+    assert not np.array_equal(b.achieved_pos[2], b.achieved_pos[3 + 1])  # resync moved the tip
+
+
+@settings(max_examples=40, deadline=None)
+@given(cuts=st.lists(st.integers(1, 10_000), max_size=8))
+def test_tick_records_split_into_flushes_give_the_same_columns(cuts: list[int]) -> None:
+    """The logger drains at arbitrary ticks: state and cond carry over between batches."""
+    from ik_service.trace.columns import columns_from_ticks
+
+    ticks = _RUN[1]
+    whole = columns_from_ticks(ticks)
+    bounds = [0, *sorted({c % (len(ticks) - 1) + 1 for c in cuts}), len(ticks)]
+    state: str | None = None
+    cond = math.nan
+    parts = []
+    for lo, hi in itertools.pairwise(bounds):
+        part = columns_from_ticks(ticks[lo:hi], state, cond)
+        state, cond = part.last_state or state, float(part.cond[-1])
+        parts.append(part)
+    np.testing.assert_array_equal(np.concatenate([p.cond for p in parts]), whole.cond)
+    np.testing.assert_array_equal(np.concatenate([p.tick for p in parts]), whole.tick)
+    np.testing.assert_array_equal(np.concatenate([p.q for p in parts]), whole.q)
+    offsets = np.cumsum([0] + [len(p) for p in parts])
+    changes = [int(o + i) for o, p in zip(offsets, parts, strict=False) for i in p.state_rows]
+    assert changes == whole.state_rows
+    assert [s for p in parts for s in p.states] == whole.states
+
+
+def test_malformed_tick_records_are_rejected_with_the_field_named() -> None:
+    from ik_service.trace.columns import columns_from_ticks, group_ticks_by_session
+
+    ticks = _RUN[1]
+    with pytest.raises(ValueError, match="at least one record"):
+        columns_from_ticks([])
+    with pytest.raises(ValueError, match="tuple of 14"):
+        columns_from_ticks([ticks[0][:-1]])
+    with pytest.raises(ValueError, match="'q'"):
+        columns_from_ticks([(*ticks[0][:7], [0.0], *ticks[0][8:])])
+    with pytest.raises(ValueError, match="'achieved'"):
+        columns_from_ticks([(*ticks[0][:-1], "nope")])
+    with pytest.raises(ValueError, match="'target'"):
+        columns_from_ticks([(*ticks[10][:12], {"position": [0, 0, 0]}, *ticks[10][13:])])
+    other = type(ticks[0][0])(**{**vars(ticks[0][0]), "session": "s2"})
+    with pytest.raises(ValueError, match="more than one session"):
+        columns_from_ticks([ticks[0], (other, *ticks[1][1:])])
+    groups, bad = group_ticks_by_session([ticks[0], (other, *ticks[1][1:]), ("x",), ticks[2]])
+    assert bad == 1 and [len(g) for g in groups.values()] == [2, 1] and list(groups) == ["s1", "s2"]
+
+
+_RUN = _traced_session_run()

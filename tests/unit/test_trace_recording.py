@@ -305,3 +305,61 @@ def test_joint_transforms_match_rerun_urdf_joint_model(seed: int) -> None:
                 )
                 < 1e-6
             )
+
+
+def test_session_tick_records_round_trip_through_an_rrd(registry: Registry, tmp_path: Path) -> None:
+    """The session's fast path (``on_tick=tracer.row_factory(...)``) logs what its rows hold.
+
+    A real session feeds tick records to a real Tracer (flushing between bursts, so state and
+    condition number carry over batches) and, for comparison, dict rows to a list; the .rrd read
+    back must hold the dict rows' values.
+    """
+    from ik_service.diffik import Session, SessionParams
+    from ik_service.solver.types import pose_to_lists
+
+    panda = registry.get("panda")
+    rows: list[dict[str, Any]] = []
+    clock = [1_000_000_000]
+    cfg = TraceConfig(save_dir=tmp_path, run_name="run", flush_interval_s=5.0)
+    with Tracer(cfg, registry.get) as tracer:
+        s = Session(
+            "f1", "panda", panda, SessionParams(rate_hz=500, stale_timeout=0.04, halt_time=0.02),
+            publish_ref=lambda m: None, publish_status=lambda m: None, on_row=rows.append,
+            on_tick=tracer.row_factory("panda", "f1"), clock=lambda: clock[0],
+        )  # fmt: skip
+        p, o = pose_to_lists(panda.fk(panda.mid_values()))
+        for k in range(150):
+            if 5 <= k < 100:
+                s.offer_target(
+                    {"seq": k, "pose": {"position": [p[0], p[1] + 0.001 * k, p[2]],
+                     "orientation": o}}
+                )  # fmt: skip
+            clock[0] += s.period_ns
+            s.tick(lateness_ns=1_000 * k)
+            if k % 37 == 36:
+                assert tracer.flush()
+    stats = tracer.stats()
+    assert stats.rows_received == stats.rows_logged == len(rows) == 150
+    assert stats.errors == 0 and stats.rows_dropped == 0
+
+    chunks = chunks_of(tmp_path / "run.rrd")
+    root = "/sessions/f1"
+    ticks, pos = column(chunks, f"{root}/error/position", "Scalars:scalars", "tick")
+    assert ticks == [r["tick"] for r in rows] == list(range(1, 151))
+    np.testing.assert_array_equal([v[0] for v in pos], [r["pos_err"] for r in rows])
+    _, cond = column(chunks, f"{root}/cond", "Scalars:scalars", "tick")
+    np.testing.assert_array_equal([v[0] for v in cond], [r["cond"] for r in rows])
+    assert np.isfinite([r["cond"] for r in rows[5:100]]).all()
+    _, q = column(chunks, f"{root}/joints/q", "Scalars:scalars", "tick")
+    np.testing.assert_array_equal(q, [r["q"] for r in rows])
+    _, late = column(chunks, f"{root}/timing/lateness", "Scalars:scalars", "tick")
+    np.testing.assert_array_equal([v[0] for v in late], [r["lateness_s"] for r in rows])
+    _, states = column(chunks, f"{root}/state", "TextLog:text", "tick")
+    assert [x[0].split(": ")[1] for x in states] == ["idle", "tracking", "halting", "halted"]
+    tf_ticks, ach = column(chunks, f"{root}/achieved", "Transform3D:translation", "tick")
+    by_tick = {r["tick"]: r for r in rows}
+    got = [(t, a[0]) for t, a in zip(tf_ticks, ach, strict=True) if a is not None]
+    assert len(got) >= 150 // 10
+    np.testing.assert_allclose(
+        [a for _, a in got], [by_tick[t]["achieved"]["position"] for t, _ in got], atol=1e-6
+    )

@@ -34,8 +34,11 @@ from ik_service.models.robot import RobotModel
 
 Publish = Callable[[dict[str, Any]], None]
 
+TickSink = Callable[[tuple[Any, ...]], None]
+"""The tracer's per-tick hook: takes one tick record (see :class:`TraceHeader`)."""
+
 COND_EVERY = 10
-"""The condition number in trace rows is refreshed every 10 ticks (an eigenvalue solve)."""
+"""The condition number in traces is refreshed every 10 ticks (an eigenvalue solve)."""
 
 STATUS_PERIOD_NS = 50_000_000
 """Status messages are published on every state change and at least every 50 ms (20 Hz)."""
@@ -78,6 +81,37 @@ class Target:
         return {"position": self.position, "orientation": self.orientation}
 
 
+@dataclass(frozen=True, eq=False)
+class TraceHeader:
+    """What every tick record of one session shares (one object per session, by reference).
+
+    A tick record is a plain tuple of values the tick already has, in the order of
+    ``ik_service.trace.columns.TICK_FIELDS``; its first item is this header. The tracer's logger
+    thread turns records into columns, using the two functions below so that the logged numbers
+    are exactly what the session would have computed itself.
+
+    Attributes:
+        session: session id.
+        model: model id.
+        tip: tip frame.
+        joint_names: joint names (the order of ``q`` and ``dq``).
+        opened_ns: service clock at open [ns] (a record's ``now_ns`` minus this is session time).
+        condition: ``J (6, n) -> float``: the condition number of a Jacobian
+            (:meth:`DiffIK.condition <ik_service.diffik.tick.DiffIK.condition>`).
+        quaternion: ``R (3, 3) -> (x, y, z, w)``: the unit quaternion of a rotation, ``w >= 0``
+            (what the session's dict rows use).
+
+    """
+
+    session: str
+    model: str
+    tip: str
+    joint_names: list[str]
+    opened_ns: int
+    condition: Callable[[np.ndarray], float]
+    quaternion: Callable[[np.ndarray], tuple[float, float, float, float]]
+
+
 @dataclass(frozen=True)
 class Measured:
     """Measured joints in the latest-value slot."""
@@ -101,6 +135,7 @@ class Session:
         publish_ref: Publish,
         publish_status: Publish,
         on_row: Callable[[dict[str, Any]], None] | None = None,
+        on_tick: TickSink | None = None,
         on_closed: Callable[[Session], None] | None = None,
         require_liveliness: bool = False,
         clock: Callable[[], int] = time.monotonic_ns,
@@ -116,7 +151,12 @@ class Session:
             initial: initial joint values; default the mid-limit configuration.
             publish_ref: called with each reference message (a dict, wire form).
             publish_status: called with each status message.
-            on_row: optional tracer hook, called with one plain dict per tick.
+            on_row: optional tracer hook, called with one plain dict per tick (the keys of
+                ``ik_service.trace.columns.ROW_KEYS``; about 5 us per tick to build: kept for
+                other consumers, the tracer uses ``on_tick``).
+            on_tick: optional tracer hook (``Tracer.row_factory``), called with one tick record
+                per tick: a tuple of raw values the tick already computed, no conversion
+                (:class:`TraceHeader`; about 0.5 us per tick).
             on_closed: called once, after the final status, when the session closes.
             require_liveliness: close the session if :meth:`client_alive` is not called with True
                 within ``params.liveliness_grace``.
@@ -142,6 +182,7 @@ class Session:
         self._publish_ref = publish_ref
         self._publish_status = publish_status
         self.on_row = on_row
+        self.on_tick = on_tick
         self._on_closed = on_closed
         self._clock = clock
         self._wall = wall_clock
@@ -171,6 +212,12 @@ class Session:
         self.max_lateness_ns = 0
         self.last_error = ""
         self._cond = math.nan
+        self._cond_due = True  # the next tick record with a Jacobian carries it (for cond)
+        self._idle_pose: Any = None  # tip pose while no target was ever received (for traces)
+        self.trace_header = TraceHeader(
+            sid, model_id, self.core.tip, self.joint_names, now, DiffIK.condition,
+            _kernels.quaternion,
+        )  # fmt: skip
         self._pos_err: float | None = None
         self._rot_err: float | None = None
         self._set_params_derived(self.params)
@@ -366,6 +413,7 @@ class Session:
                 ):
                     self._last_state_seq = measured.seq
                     core.resync(measured.values)
+                    self._idle_pose = None
             e = None
             if target is not None:
                 info = core.evaluate(target.pose)
@@ -398,6 +446,46 @@ class Session:
                 "target_age_s": age_s,
             }
         )
+        on_tick = self.on_tick
+        if on_tick is not None:
+            # The fast trace path: one tuple of what this tick already has (layout:
+            # ik_service.trace.columns.TICK_FIELDS); the logger thread converts it. The core's
+            # R, p, J are buffers reused by the next tick: their bytes are copied (~0.1 us each);
+            # J only when the condition number is due.
+            if info is not None:
+                achieved: Any = (info.R.tobytes(), info.p.tobytes())
+                if self._cond_due or self.ticks % COND_EVERY == 1:
+                    cond: Any = info.J.tobytes()
+                    self._cond_due = False
+                else:
+                    cond = None  # unchanged since the previous record
+            else:
+                cond = math.nan
+                self._cond_due = True
+                if target is None:  # no target yet: q changes only on resync
+                    achieved = self._idle_pose
+                    if achieved is None:
+                        achieved = self._idle_pose = core.pose()
+                else:  # the final record of a halted session that closes
+                    achieved = core.pose()
+            on_tick(
+                (
+                    self.trace_header,
+                    self.ticks,
+                    now,
+                    stamp,
+                    state,
+                    self._pos_err,
+                    self._rot_err,
+                    q,
+                    dq,
+                    self.last_lateness_ns,
+                    age_s,
+                    cond,
+                    target,
+                    achieved,
+                )
+            )
         on_row = self.on_row
         if on_row is not None:
             if info is not None:

@@ -1,18 +1,22 @@
-"""The control loop's side of tracing: a bounded row buffer and the row -> column conversion.
+"""The control loop's side of tracing: bounded buffers and the record -> column conversion.
 
-Pure Python and numpy (no rerun): the session loop hands one row per tick to
-:meth:`RowBuffer.append`, which only stores a reference under a lock (O(1), no allocation beyond
-the list slot). The logger thread drains the buffer every 50-100 ms and turns the rows of one
-session into numpy columns with :func:`columns_from_rows`, which the Rerun adapter sends with
-``send_columns``.
+Pure Python and numpy (no rerun). The logger thread drains the buffers every 50-100 ms and turns
+one session's records into numpy columns (:class:`SessionColumns`), which the Rerun adapter sends
+with ``send_columns``. Two record forms:
 
-A row is a dict with exactly the keys of :data:`ROW_KEYS` (see the session loop); the buffer takes
-ownership of it, so the caller must not mutate a row after handing it over.
+- **tick records** (the session loop's fast path, :func:`columns_from_ticks`): a plain tuple of
+  the raw values the tick already has, in the order of :data:`TICK_FIELDS`, handed to
+  :meth:`RowBuffer.append` by ``Session(on_tick=Tracer.row_factory(...))``. Building it costs
+  the tick about 0.5 us (a tuple and three ``tobytes`` copies of the core's reused buffers);
+  every conversion (session time, seconds, the quaternion, the condition number, NaN for missing
+  errors) happens here, off the control loop.
+- **rows** (:func:`columns_from_rows`, for other producers and ``Tracer.on_row``): a dict with
+  exactly the keys of :data:`ROW_KEYS`. ``cond`` may be the Jacobian itself (a (6, n) array: the
+  condition number ``sigma_max / sigma_min`` is computed in a batched SVD), and ``target`` /
+  ``achieved`` may be ``pin.SE3`` copies instead of ``{"position", "orientation"}`` dicts.
 
-To keep the tick cheap, two values may be handed over unprocessed (the logger thread converts
-them): ``cond`` may be the Jacobian itself (a (6, n) array: the condition number
-``sigma_max / sigma_min`` is computed in a batched SVD), and ``target`` / ``achieved`` may be
-``pin.SE3`` copies instead of ``{"position", "orientation"}`` dicts.
+The buffer takes ownership of a record: the caller must not mutate it (or the lists in it)
+after handing it over.
 """
 
 from __future__ import annotations
@@ -44,7 +48,44 @@ ROW_KEYS = (
     "achieved",
     "tip",
 )
-"""Keys of a session tick row (the contract with the session loop)."""
+"""Keys of a session tick row (the dict form, for producers other than the session loop)."""
+
+TICK_FIELDS = (
+    "header",
+    "tick",
+    "now_ns",
+    "stamp_ns",
+    "state",
+    "pos_err",
+    "rot_err",
+    "q",
+    "dq",
+    "lateness_ns",
+    "target_age_s",
+    "cond",
+    "target",
+    "achieved",
+)
+"""Fields of a tick record, in tuple order (the contract with ``ik_service.diffik.Session``).
+
+- ``header``: one object per session with ``session, model, tip, joint_names, opened_ns`` and the
+  functions ``condition(J) -> float`` and ``quaternion(R) -> (x, y, z, w)``
+  (``ik_service.diffik.session.TraceHeader``);
+- ``tick`` (int), ``now_ns`` (service monotonic clock [ns]; session time is
+  ``(now_ns - opened_ns) / 1e9``), ``stamp_ns`` (wall clock [ns]), ``state`` (str);
+- ``pos_err``, ``rot_err``: error norms [m], [rad], or None (no target yet: logged as NaN);
+- ``q``, ``dq``: lists of joint values / velocities; ``lateness_ns``: int [ns];
+  ``target_age_s``: float [s] or None;
+- ``cond``: the bytes of the (6, n) float64 Jacobian (C order) when the condition number is
+  refreshed, None when unchanged since the session's previous record, or a float (NaN: no
+  Jacobian at this tick);
+- ``target``: None or an object with ``position`` [x, y, z] and ``orientation`` [x, y, z, w]
+  (the target as sent);
+- ``achieved``: the tip pose, ``(R bytes (3, 3) float64 C order, p bytes (3,))`` or a
+  ``pin.SE3``.
+"""
+
+_F = {name: i for i, name in enumerate(TICK_FIELDS)}
 
 
 class RowBuffer:
@@ -292,3 +333,170 @@ def group_by_session(rows: list[dict[str, Any]]) -> dict[str, list[dict[str, Any
     for r in rows:
         out.setdefault(str(r.get("session")), []).append(r)
     return out
+
+
+def columns_from_ticks(
+    records: list[tuple[Any, ...]],
+    previous_state: str | None = None,
+    previous_cond: float = math.nan,
+) -> SessionColumns:
+    """Turn the tick records of ONE session (oldest first) into columns.
+
+    Produces exactly the columns that :func:`columns_from_rows` makes of the session's dict rows
+    for the same ticks (the unit tests hold the two paths equal).
+
+    Args:
+        records: non-empty list of tick records (:data:`TICK_FIELDS`) sharing one header.
+        previous_state: the state of the last record of the previous batch (see
+            :func:`columns_from_rows`).
+        previous_cond: the condition number of the last record of the previous batch (a record
+            whose ``cond`` is None repeats it).
+
+    Raises:
+        ValueError: if ``records`` is empty, mixes sessions, or a record has the wrong length or
+            values of the wrong shape (the message names the field).
+
+    """
+    if not records:
+        raise ValueError("columns_from_ticks needs at least one record")
+    width = len(TICK_FIELDS)
+    if any(len(r) != width for r in records):
+        raise ValueError(f"a tick record is a tuple of {width} values {list(TICK_FIELDS)}")
+    header = records[0][0]
+    if any(r[0] is not header for r in records):
+        raise ValueError("columns_from_ticks got records of more than one session")
+    n_rows = len(records)
+    names = [str(x) for x in header.joint_names]
+    n = len(names)
+
+    def field(name: str) -> list[Any]:
+        i = _F[name]
+        return [r[i] for r in records]
+
+    def scalars(name: str, dtype: type = np.float64) -> np.ndarray:
+        try:
+            return np.fromiter(field(name), dtype=dtype, count=n_rows)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"tick records: '{name}' must be a number in every record") from exc
+
+    def errors(name: str) -> np.ndarray:
+        return np.fromiter(
+            (math.nan if v is None else v for v in field(name)), dtype=np.float64, count=n_rows
+        )
+
+    def joints(name: str) -> np.ndarray:
+        try:
+            arr = np.array(field(name), dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"tick records: '{name}' must be a list of {n} numbers") from exc
+        if arr.shape != (n_rows, n):
+            raise ValueError(f"tick records: '{name}' must have {n} values {names} in every record")
+        return arr
+
+    # Session time and seconds: the same float operations as the dict rows.
+    t = (scalars("now_ns", np.int64) - int(header.opened_ns)) / 1e9
+    lateness = scalars("lateness_ns", np.int64) / 1e9
+
+    cond = np.empty(n_rows)
+    last = float(previous_cond)
+    condition = header.condition
+    for i, v in enumerate(field("cond")):
+        if v is None:
+            pass
+        elif isinstance(v, bytes | bytearray):
+            # A writable C-contiguous copy: the same array type the session passes to the kernel.
+            jac = np.frombuffer(v, dtype=np.float64).reshape(6, -1).copy()
+            if jac.shape[1] != n:
+                raise ValueError(f"tick records: 'cond' Jacobian must be (6, {n})")
+            last = float(condition(jac))
+        else:
+            last = float(v)
+        cond[i] = last
+
+    quaternion = header.quaternion
+    achieved_pos = np.empty((n_rows, 3))
+    achieved_quat = np.empty((n_rows, 4))
+    for i, a in enumerate(field("achieved")):
+        try:
+            if isinstance(a, tuple):
+                rot = np.frombuffer(a[0], dtype=np.float64).reshape(3, 3).copy()
+                achieved_pos[i] = np.frombuffer(a[1], dtype=np.float64)
+            else:  # a pin.SE3
+                rot = a.rotation
+                achieved_pos[i] = a.translation
+            achieved_quat[i] = quaternion(rot)
+        except (AttributeError, TypeError, ValueError, IndexError) as exc:
+            raise ValueError(
+                "tick records: 'achieved' must be (R bytes, p bytes) or a pin.SE3"
+            ) from exc
+
+    ages = field("target_age_s")
+    age_rows = [i for i, a in enumerate(ages) if a is not None]
+    targets = field("target")
+    target_rows = [i for i, tg in enumerate(targets) if tg is not None]
+    try:
+        positions = [targets[i].position for i in target_rows]
+        orientations = [targets[i].orientation for i in target_rows]
+        target_pos = np.array(positions, dtype=np.float64).reshape(len(target_rows), 3)
+        target_quat = np.array(orientations, dtype=np.float64).reshape(len(target_rows), 4)
+    except (AttributeError, TypeError, ValueError) as exc:
+        raise ValueError(
+            "tick records: 'target' must have position [x, y, z] and orientation "
+            "[qx, qy, qz, qw] (or be None)"
+        ) from exc
+
+    state_rows: list[int] = []
+    states: list[str] = []
+    last_state = previous_state
+    for i, st in enumerate(field("state")):
+        if st != last_state:
+            state_rows.append(i)
+            states.append(str(st))
+            last_state = st
+
+    return SessionColumns(
+        session=str(header.session),
+        model=str(header.model),
+        tip=str(header.tip),
+        joint_names=names,
+        tick=scalars("tick", np.int64),
+        t=t,
+        stamp_ns=scalars("stamp_ns", np.int64),
+        pos_err=errors("pos_err"),
+        rot_err=errors("rot_err"),
+        lateness_s=lateness,
+        cond=cond,
+        q=joints("q"),
+        dq=joints("dq"),
+        achieved_pos=achieved_pos,
+        achieved_quat=achieved_quat,
+        age_rows=np.asarray(age_rows, dtype=np.int64),
+        target_age_s=np.array([ages[i] for i in age_rows], dtype=np.float64),
+        target_rows=np.asarray(target_rows, dtype=np.int64),
+        target_pos=target_pos,
+        target_quat=target_quat,
+        state_rows=state_rows,
+        states=states,
+    )
+
+
+def group_ticks_by_session(
+    records: list[tuple[Any, ...]],
+) -> tuple[dict[str, list[tuple[Any, ...]]], int]:
+    """Split drained tick records into per-session lists (by header), keeping each one's order.
+
+    Returns:
+        The lists by session id, and the number of records skipped because they are not a tuple
+        whose first item is a header with ``.session``.
+
+    """
+    out: dict[str, list[tuple[Any, ...]]] = {}
+    bad = 0
+    for r in records:
+        try:
+            sid = str(r[0].session)
+        except (AttributeError, IndexError, KeyError, TypeError):
+            bad += 1
+            continue
+        out.setdefault(sid, []).append(r)
+    return out, bad

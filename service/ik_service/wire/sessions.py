@@ -71,9 +71,10 @@ OPEN_PARAM_FIELDS = (
 DEFAULT_REALTIME_PRIORITY = 10
 """``SCHED_FIFO`` priority of the tick threads unless configured (0 = normal policy)."""
 
-RowSink = Callable[[dict[str, Any]], None]
+RowSink = Callable[[tuple[Any, ...]], None]
 RowFactory = Callable[[str, str], RowSink | None]
-"""``factory(model, sid) -> on_row`` callable or None: how a tracer attaches to new sessions."""
+"""``factory(model, sid) -> hook`` or None: how a tracer attaches to new sessions; the hook takes
+one tick record per tick (``Session(on_tick=hook)``, ``ik_service.trace.columns.TICK_FIELDS``)."""
 
 
 def session_prefix(model: str, sid: str) -> str:
@@ -307,7 +308,7 @@ class SessionManager:
         )
         entities: list[Any] = [pub_ref, pub_status]
         packb = msgpack.packb
-        on_row = self.row_factory(model, sid) if self.row_factory is not None else None
+        on_tick = self.row_factory(model, sid) if self.row_factory is not None else None
         live_box: list[_Live] = []
         try:
             sess = Session(
@@ -318,7 +319,7 @@ class SessionManager:
                 initial,
                 publish_ref=lambda msg: pub_ref.put(packb(msg)),
                 publish_status=lambda msg: pub_status.put(packb(msg)),
-                on_row=on_row,
+                on_tick=on_tick,
                 on_closed=lambda s: self._closed(live_box[0]),
                 require_liveliness=True,
             )
