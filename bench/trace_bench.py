@@ -6,12 +6,13 @@ deadlines) on panda, with a feeder thread offering a figure-eight target at 100 
 reference with msgpack (the wire work minus the zenoh put). The two conditions alternate, so a
 load change on the shared machine hits both:
 
-- ``off``: ``on_row=None`` (the session builds no row);
-- ``on``: ``on_row=tracer.on_row`` with a real Tracer writing an .rrd (logger thread every 80 ms,
-  URDF robot, send_columns).
-
-Modes: ``off`` (no row), ``rows`` (the session builds each row, a no-op hook drops it: the
-session's own cost of tracing), ``on`` (the real tracer).
+- ``off``: no hook (the session builds nothing for tracing);
+- ``rows``: ``on_tick`` is a no-op: the session builds its tick record (a tuple of raw values),
+  which is dropped: the session's own cost of tracing;
+- ``on``: ``on_tick=tracer.row_factory(...)`` (what the service attaches) with a real Tracer
+  writing an .rrd (logger thread every 80 ms, URDF robot, send_columns);
+- ``dict`` (with ``--dict``): the previous design, the session builds a 17-key dict row per tick
+  for ``tracer.on_row`` (same real Tracer), for a side-by-side comparison.
 
 Measured per tick (from the scheduler's ``on_tick`` hook): the tick's compute time (the tick
 itself, including building the row and ``on_row``), the lateness of its start, and the process
@@ -26,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import platform
 import statistics
 import sys
@@ -55,12 +57,17 @@ def run_one(
 ) -> dict[str, Any]:
     robot = registry.get("panda")
     tracer = None
-    on_row = None
-    if mode == "on":
+    hooks: dict[str, Any] = {}
+    if mode in ("on", "dict"):
         tracer = Tracer(TraceConfig(save_dir=out_dir, run_name=tag), registry.get).start()
-        on_row = tracer.row_factory("panda", tag)  # what the service attaches to a session
+    if mode == "on":
+        assert tracer is not None
+        hooks["on_tick"] = tracer.row_factory("panda", tag)  # what the service attaches
+    elif mode == "dict":
+        assert tracer is not None
+        hooks["on_row"] = tracer.on_row
     elif mode == "rows":
-        on_row = _discard
+        hooks["on_tick"] = _discard
     compute: list[int] = []
     lateness: list[int] = []
     packb = msgpack.packb
@@ -77,8 +84,8 @@ def run_one(
         None,
         publish_ref=publish,
         publish_status=publish,
-        on_row=on_row,
         require_liveliness=False,
+        **hooks,
     )
     c, quat = pose_to_lists(robot.fk(robot.mid_values()))
     stop = threading.Event()
@@ -112,6 +119,7 @@ def run_one(
     lateness.clear()
     ticks0 = sess.ticks
     overruns0 = sess.overruns
+    load0 = os.getloadavg()[0]
     cpu0, wall0 = time.process_time(), time.perf_counter()
     flush0 = tracer.stats() if tracer else None
     deadline = time.monotonic() + duration
@@ -152,11 +160,12 @@ def run_one(
         "rows_dropped": stats.rows_dropped if stats else 0,
         "flush_ms_mean": flush_ms,
         "rrd_bytes": sum(f.stat().st_size for f in stats.files) if stats else 0,
+        "load1": 0.5 * (load0 + os.getloadavg()[0]),  # 1-min load average (whole machine)
     }
 
 
-def _discard(row: dict[str, Any]) -> None:
-    """An on_row that drops the row: isolates the session's cost of building rows."""
+def _discard(record: tuple[Any, ...]) -> None:
+    """An on_tick that drops the record: isolates the session's cost of building it."""
 
 
 def on_row_cost(n: int = 200_000) -> float:
@@ -178,6 +187,9 @@ def main() -> int:
     ap.add_argument("--rate", type=float, default=500.0, help="tick rate [Hz]")
     ap.add_argument("--json", type=Path, default=None, help="also write the JSON here")
     ap.add_argument(
+        "--dict", action="store_true", help="also run the previous design (dict rows, on_row)"
+    )
+    ap.add_argument(
         "--switch-interval",
         type=float,
         default=0.001,
@@ -190,7 +202,7 @@ def main() -> int:
     runs: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
         run_one(registry, "on", 0.5, args.rate, Path(tmp), "warm")  # load rerun, numba, caches
-        modes = ["off", "rows", "on"]
+        modes = ["off", "rows", "on"] + (["dict"] if args.dict else [])
         for r in range(args.rounds):
             for mode in modes if r % 2 == 0 else modes[::-1]:
                 runs.append(
@@ -213,6 +225,10 @@ def main() -> int:
     summary["tracer_compute_p50_pct"] = 100 * (on["compute_us_p50"] / rows["compute_us_p50"] - 1)
     summary["tracer_compute_mean_pct"] = 100 * (on["compute_us_mean"] / rows["compute_us_mean"] - 1)
     summary["rows_compute_p50_pct"] = 100 * (rows["compute_us_p50"] / off["compute_us_p50"] - 1)
+    if "dict" in summary:
+        summary["dict_compute_p50_pct"] = 100 * (
+            summary["dict"]["compute_us_p50"] / off["compute_us_p50"] - 1
+        )
     summary["on_row_ns"] = on_row_cost()
     summary["config"] = {
         "rounds": args.rounds,
@@ -235,8 +251,13 @@ def main() -> int:
             f" {s['lateness_us_p50']:8.1f}u"
             f" {s['lateness_us_p99']:8.1f}u {s['cpu_us_per_tick']:8.1f}u {s['overruns']:8.0f}"
         )
+    if "dict" in summary:
+        print(
+            f"previous design (dict rows, on_row) vs off: tick compute p50"
+            f" {summary['dict_compute_p50_pct']:+.1f} %"
+        )
     print(
-        f"session row building (rows vs off): tick compute p50"
+        f"session tick record (rows vs off): tick compute p50"
         f" {summary['rows_compute_p50_pct']:+.1f} %;"
         f" tracer (on vs rows): p50 {summary['tracer_compute_p50_pct']:+.1f} %, mean"
         f" {summary['tracer_compute_mean_pct']:+.1f} %"
@@ -248,6 +269,8 @@ def main() -> int:
         f"{summary['overhead_cpu_per_tick_pct']:+.1f} %; on_row {summary['on_row_ns']:.0f} ns; "
         f"flush {on['flush_ms_mean']:.2f} ms every 80 ms; rows dropped {on['rows_dropped']:.0f}"
     )
+    loads = [x["load1"] for x in runs]
+    print(f"machine load (1-min average) during the runs: {min(loads):.2f} to {max(loads):.2f}")
     text = json.dumps({"summary": summary, "runs": runs})
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
