@@ -416,19 +416,26 @@ def columns_from_ticks(
     quaternion = header.quaternion
     achieved_pos = np.empty((n_rows, 3))
     achieved_quat = np.empty((n_rows, 4))
-    for i, a in enumerate(field("achieved")):
-        try:
-            if isinstance(a, tuple):
-                rot = np.frombuffer(a[0], dtype=np.float64).reshape(3, 3).copy()
-                achieved_pos[i] = np.frombuffer(a[1], dtype=np.float64)
-            else:  # a pin.SE3
-                rot = a.rotation
-                achieved_pos[i] = a.translation
-            achieved_quat[i] = quaternion(rot)
-        except (AttributeError, TypeError, ValueError, IndexError) as exc:
-            raise ValueError(
-                "tick records: 'achieved' must be (R bytes, p bytes) or a pin.SE3"
-            ) from exc
+    poses = field("achieved")
+    raw = [i for i, a in enumerate(poses) if type(a) is tuple]
+    try:
+        if raw:  # (R bytes, p bytes): one buffer each for the whole batch
+            rots = np.frombuffer(b"".join([poses[i][0] for i in raw]), dtype=np.float64)
+            # A writable C-contiguous copy: the array type the session passes to the kernel.
+            rots = rots.reshape(len(raw), 3, 3).copy()
+            pos = np.frombuffer(b"".join([poses[i][1] for i in raw]), dtype=np.float64)
+            achieved_pos[raw] = pos.reshape(len(raw), 3)
+            achieved_quat[raw] = [quaternion(r) for r in rots]
+        if len(raw) < n_rows:  # pin.SE3 poses
+            done = set(raw)
+            for i, a in enumerate(poses):
+                if i not in done:
+                    achieved_pos[i] = a.translation
+                    achieved_quat[i] = quaternion(a.rotation)
+    except (AttributeError, TypeError, ValueError, IndexError) as exc:
+        raise ValueError(
+            "tick records: 'achieved' must be (R bytes, p bytes) or a pin.SE3"
+        ) from exc
 
     ages = field("target_age_s")
     age_rows = [i for i, a in enumerate(ages) if a is not None]
