@@ -233,6 +233,7 @@ def parser() -> argparse.ArgumentParser:
 
     def common(sp: argparse.ArgumentParser) -> None:
         sp.add_argument("--json", action="store_true", help="print JSON instead of tables")
+        add_zenoh_arguments(sp, repeat=True)
 
     s = sub.add_parser("models", help="list the models served")
     common(s)

@@ -47,46 +47,55 @@ class ZenohOptions:
         return zenoh_config(self)
 
 
-def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add the zenoh flags to a parser (defaults are applied by :func:`options_from_args`)."""
+def add_zenoh_arguments(parser: argparse.ArgumentParser, *, repeat: bool = False) -> None:
+    """Add the zenoh flags to a parser (defaults are applied by :func:`options_from_args`).
+
+    Args:
+        parser: the parser (or subparser) to extend.
+        repeat: the flags are already on a parent parser; add them here without defaults, so
+            they may also be given after a subcommand (``ik solve ... --connect EP``).
+    """
+    if repeat:
+        d: dict[str, Any] = {"default": argparse.SUPPRESS}
+        lists: dict[str, Any] = d
+    else:
+        d, lists = {}, {"default": []}
     g = parser.add_argument_group("zenoh")
-    g.add_argument("--config", "-c", metavar="FILE", help="zenoh configuration file (json5)")
-    g.add_argument("--mode", "-m", choices=("peer", "client", "router"), help="zenoh session mode")
+    g.add_argument("--config", "-c", metavar="FILE", help="zenoh configuration file (json5)", **d)
+    g.add_argument(
+        "--mode", "-m", choices=("peer", "client", "router"), help="zenoh session mode", **d
+    )
     g.add_argument(
         "--connect",
         "-e",
         action="append",
-        default=[],
         metavar="ENDPOINT",
         help="endpoint to connect to",
+        **lists,
     )
     g.add_argument(
-        "--listen",
-        "-l",
-        action="append",
-        default=[],
-        metavar="ENDPOINT",
-        help="endpoint to listen on",
+        "--listen", "-l", action="append", metavar="ENDPOINT", help="endpoint to listen on", **lists
     )
     g.add_argument(
         "--no-multicast-scouting",
         dest="multicast_scouting",
         action="store_false",
-        default=None,
         help="disable multicast scouting (the default)",
+        **(d if repeat else {"default": None}),
     )
     g.add_argument(
         "--multicast-scouting",
         dest="multicast_scouting",
         action="store_true",
         help="enable multicast scouting",
+        **(d if repeat else {"default": None}),
     )
     g.add_argument(
         "--cfg",
         action="append",
-        default=[],
         metavar="KEY:VALUE",
         help="set a zenoh config value (json5), e.g. --cfg 'transport/shared_memory/enabled:false'",
+        **lists,
     )
 
 
