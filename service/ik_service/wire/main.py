@@ -8,7 +8,6 @@ it cleanly.
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import signal
 import sys
@@ -20,36 +19,7 @@ from typing import Any
 from ik_client.zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, options_from_args
 from ik_service.errors import IKError
 from ik_service.wire.config import ServiceConfig, load_toml
-
-_STD_ATTRS = set(vars(logging.makeLogRecord({})).keys()) | {"message", "asctime"}
-
-
-class JsonFormatter(logging.Formatter):
-    """One JSON object per line: time, level, logger, message and any ``extra`` fields."""
-
-    def format(self, record: logging.LogRecord) -> str:
-        """Format a record as a JSON line."""
-        out: dict[str, Any] = {
-            "ts": round(record.created, 6),
-            "level": record.levelname.lower(),
-            "logger": record.name,
-            "msg": record.getMessage(),
-        }
-        for k, v in vars(record).items():
-            if k not in _STD_ATTRS and not k.startswith("_"):
-                out[k] = v
-        if record.exc_info:
-            out["exc"] = self.formatException(record.exc_info)
-        return json.dumps(out, default=str)
-
-
-def setup_logging(level: str) -> None:
-    """Send structured (JSON-lines) logs to stderr at the given level."""
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(JsonFormatter())
-    root = logging.getLogger()
-    root.handlers[:] = [handler]
-    root.setLevel(level.upper())
+from ik_service.wire.logs import setup_logging
 
 
 def parser() -> argparse.ArgumentParser:

@@ -200,7 +200,9 @@ def worker_main(
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the service stops its workers itself
-    logging.basicConfig(level=level, format="%(message)s")
+    from ik_service.wire.logs import setup_logging
+
+    setup_logging(logging.getLevelName(level))
     state = _WorkerState(presets, Limits(**limits))
     conn.send_bytes(b"R")
     while True:
