@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test lint bench demo clean
+.PHONY: run test lint bench bench-all demo clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -26,6 +26,12 @@ test: lint
 bench: $(STAMP)
 	$(BIN)/python -m pip install --quiet -e ".[dev,bench]"
 	$(BIN)/python bench/ik_bench.py $(ARGS)
+
+# Every benchmark: IK solver vs ik_LM, service end to end, streaming sessions, tracing overhead.
+bench-all: bench
+	$(BIN)/python bench/e2e_bench.py
+	$(BIN)/python bench/session_bench.py
+	$(BIN)/python bench/trace_bench.py
 
 # make demo: ik-service with tracing to a file, a figure eight streamed to panda for 10 s, then an
 # .rrd to open with `rerun FILE` (issue 5). DEMO_ENDPOINT keeps it off `make run`'s port.

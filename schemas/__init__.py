@@ -108,7 +108,7 @@ def examples(name: str | None = None) -> dict[str, Any]:
 
 def error_path(exc: JsonSchemaValueException) -> list[str | int]:
     """The location of a validation error inside the message (without the leading ``data``)."""
-    path = list(exc.path or [])
+    path: list[str | int] = list(exc.path or [])
     if path and path[0] == "data":
         path = path[1:]
     return path

@@ -7,6 +7,7 @@
     ik fk panda --q 0 0 0 -1.5 0 1.5 0
     ik solve panda --pos 0.4 0.1 0.5 --quat 1 0 0 0 [--seed ...] [--json]
     ik bench panda --n 1000
+    ik stream panda [--rate 500 --duration 10]   (a figure-eight session, prints the error)
     ik trace ...            (Rerun trace viewer helper, see ``ik trace --help``)
 
 Readable tables by default, ``--json`` for scripts. Exit status: 0 success, 1 no solution or a
@@ -25,6 +26,7 @@ from typing import Any
 
 from ik_client.client import IKClient
 from ik_client.errors import IKClientError, ServiceError, TransportError
+from ik_client.session import add_stream_parser, cmd_stream
 from ik_client.types import ModelInfo, SolveResult
 from ik_client.zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, options_from_args
 
@@ -264,6 +266,8 @@ def parser() -> argparse.ArgumentParser:
         s.add_argument("--timeout-ms", type=float, help="solver time budget [ms]")
         s.add_argument("--rng-seed", type=int)
         common(s)
+    s = add_stream_parser(sub)
+    add_zenoh_arguments(s, repeat=True)
     return p
 
 
@@ -273,6 +277,7 @@ COMMANDS = {
     "fk": cmd_fk,
     "solve": cmd_solve,
     "bench": cmd_bench,
+    "stream": cmd_stream,
 }
 
 

@@ -134,13 +134,19 @@ class RobotModel:
     _chains: dict[str, Chain] = field(init=False, repr=False, default_factory=dict)
     _frame_ids: dict[str, int] = field(init=False, repr=False, default_factory=dict)
     _continuous: bool = field(init=False, repr=False, default=False)
+    _index_of: dict[str, int] = field(init=False, repr=False, default_factory=dict)
+    _lower_tol: np.ndarray = field(init=False, repr=False)
+    _upper_tol: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.data = self.model.createData()
         self._continuous = any(j.type == "continuous" for j in self.joints)
+        self._index_of = {j.name: j.index for j in self.joints}
         self.lower = np.array([j.lower for j in self.joints])
         self.upper = np.array([j.upper for j in self.joints])
         self.velocity = np.array([j.velocity for j in self.joints])
+        self._lower_tol = self.lower - 1e-9
+        self._upper_tol = self.upper + 1e-9
         for tip in self.tips:
             self.frame_id(tip)
 
@@ -286,10 +292,10 @@ class RobotModel:
             JointNotFound: if the model has no such movable joint.
 
         """
-        for j in self.joints:
-            if j.name == name:
-                return j.index
-        raise JointNotFound(name, self.joint_names)
+        index = self._index_of.get(name)
+        if index is None:
+            raise JointNotFound(str(name), self.joint_names)
+        return index
 
     # -- configurations --------------------------------------------------------------------------
 
@@ -340,10 +346,9 @@ class RobotModel:
 
         Raises:
             InvalidSeed: if it has the wrong size, is not finite, or lies outside the limits.
-
         """
         try:
-            arr = np.asarray(values, dtype=float).reshape(-1)
+            arr = np.array(values, dtype=float).reshape(-1)
         except (TypeError, ValueError) as exc:
             raise InvalidSeed(f"{what} must be a list of {self.n} numbers") from exc
         if arr.shape != (self.n,):
@@ -351,18 +356,18 @@ class RobotModel:
                 f"{what} has {arr.size} values; model '{self.id}' has {self.n} joints: "
                 f"{self.joint_names}"
             )
+        # One vectorised test for the common case (comparisons with NaN are False).
+        if bool(np.all((arr >= self._lower_tol) & (arr <= self._upper_tol))):
+            return arr
         if not np.all(np.isfinite(arr)):
             bad = [self.joint_names[i] for i in np.flatnonzero(~np.isfinite(arr))]
             raise InvalidSeed(f"{what} is not finite for joints {bad}")
-        out = np.flatnonzero((arr < self.lower - 1e-9) | (arr > self.upper + 1e-9))
-        if out.size:
-            i = int(out[0])
-            j = self.joints[i]
-            raise InvalidSeed(
-                f"{what} value {arr[i]:.6g} of joint '{j.name}' is outside its limits "
-                f"[{j.lower:.6g}, {j.upper:.6g}]"
-            )
-        return arr
+        i = int(np.flatnonzero((arr < self._lower_tol) | (arr > self._upper_tol))[0])
+        j = self.joints[i]
+        raise InvalidSeed(
+            f"{what} value {arr[i]:.6g} of joint '{j.name}' is outside its limits "
+            f"[{j.lower:.6g}, {j.upper:.6g}]"
+        )
 
     def values_from_named(self, names: list[str], positions: list[float], what: str) -> np.ndarray:
         """Joint values from a JointState-like (names, positions) pair, in model order.
@@ -376,14 +381,19 @@ class RobotModel:
         """
         if len(names) != len(positions):
             raise InvalidSeed(f"{what}: {len(names)} names but {len(positions)} positions")
-        if len(set(names)) != len(names):
-            raise InvalidSeed(f"{what}: duplicate joint names in {names}")
-        values = np.full(self.n, np.nan)
-        for name, pos in zip(names, positions, strict=True):
-            values[self.joint_index(name)] = pos
-        missing = [self.joint_names[i] for i in np.flatnonzero(np.isnan(values))]
-        if missing:
+        if len(names) != self.n or set(names) != self._index_of.keys():
+            if len(set(names)) != len(names):
+                raise InvalidSeed(f"{what}: duplicate joint names in {names}")
+            for name in names:
+                self.joint_index(name)
+            missing = [n for n in self.joint_names if n not in set(names)]
             raise InvalidSeed(f"{what}: missing joints {missing}")
+        values = np.empty(self.n)
+        try:
+            for name, pos in zip(names, positions, strict=True):
+                values[self._index_of[name]] = pos
+        except (TypeError, ValueError) as exc:
+            raise InvalidSeed(f"{what}: positions must be numbers") from exc
         return self.check_values(values, what)
 
     # -- kinematics ------------------------------------------------------------------------------

@@ -194,22 +194,23 @@ def make_pose(position: Any, orientation: Any, what: str = "target") -> pin.SE3:
     Raises:
         InvalidTarget: if a value is not finite, the sizes are wrong, or the quaternion is zero or
             not unit length (``| |q| - 1 | > 1e-3``; it is normalised within that band).
-
     """
+    if isinstance(position, str | bytes) or isinstance(orientation, str | bytes):
+        raise InvalidTarget(f"{what}: position and orientation must be lists of numbers")
     try:
-        p = np.asarray(position, dtype=float).reshape(-1)
-        quat = np.asarray(orientation, dtype=float).reshape(-1)
+        p = [float(v) for v in position]
+        quat = [float(v) for v in orientation]
     except (TypeError, ValueError) as exc:
         raise InvalidTarget(f"{what}: position and orientation must be lists of numbers") from exc
-    if p.shape != (3,):
-        raise InvalidTarget(f"{what}: position must have 3 values [x, y, z], got {p.size}")
-    if quat.shape != (4,):
+    if len(p) != 3:
+        raise InvalidTarget(f"{what}: position must have 3 values [x, y, z], got {len(p)}")
+    if len(quat) != 4:
         raise InvalidTarget(
-            f"{what}: orientation must have 4 values [qx, qy, qz, qw], got {quat.size}"
+            f"{what}: orientation must have 4 values [qx, qy, qz, qw], got {len(quat)}"
         )
-    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(quat))):
+    if not all(math.isfinite(v) for v in (*p, *quat)):
         raise InvalidTarget(f"{what}: position and orientation must be finite (no NaN or inf)")
-    norm = float(np.linalg.norm(quat))
+    norm = math.sqrt(sum(v * v for v in quat))
     if norm < 1e-9:
         raise InvalidTarget(f"{what}: orientation quaternion is zero; give a unit quaternion")
     if abs(norm - 1.0) > 1e-3:
@@ -217,8 +218,15 @@ def make_pose(position: Any, orientation: Any, what: str = "target") -> pin.SE3:
             f"{what}: orientation quaternion has norm {norm:.6g}; "
             "it must be unit length (within 1e-3)"
         )
-    x, y, z, w = quat / norm
-    return pin.SE3(pin.Quaternion(w, x, y, z).toRotationMatrix(), p)
+    x, y, z, w = (v / norm for v in quat)
+    R = np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+    return pin.SE3(R, np.array(p))
 
 
 def pose_to_lists(pose: pin.SE3) -> tuple[list[float], list[float]]:
