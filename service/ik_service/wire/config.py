@@ -42,6 +42,9 @@ class ServiceConfig:
         models: preset models to load (None: every preset).
         workers: solver worker processes.
         log_level: ``debug``, ``info``, ``warning`` or ``error``.
+        fast_path: solve single targets first in the service process with a bounded pass (the
+            seed and the seed-database neighbours, no random restarts; see
+            :mod:`ik_service.wire.service`); False sends every solve to the workers.
         limits: see :class:`Limits`.
         zenoh: zenoh settings from the TOML ``[zenoh]`` table (``mode``, ``connect``, ``listen``,
             ``config``, ``multicast_scouting``, ``cfg``); flags override them.
@@ -50,6 +53,7 @@ class ServiceConfig:
     models: list[str] | None = None
     workers: int = field(default_factory=lambda: max(1, os.cpu_count() or 1))
     log_level: str = "info"
+    fast_path: bool = True
     limits: Limits = field(default_factory=Limits)
     zenoh: dict[str, Any] = field(default_factory=dict)
 
@@ -65,6 +69,8 @@ class ServiceConfig:
             raise InvalidOptions(
                 f"log_level must be one of debug, info, warning, error; got {self.log_level!r}"
             )
+        if not isinstance(self.fast_path, bool):
+            raise InvalidOptions(f"fast_path must be true or false, got {self.fast_path!r}")
         for f in fields(Limits):
             value = getattr(self.limits, f.name)
             if not isinstance(value, int | float) or value <= 0:
@@ -75,8 +81,8 @@ class ServiceConfig:
 def load_toml(path: str | Path) -> ServiceConfig:
     """Read a service configuration file.
 
-    The file has a ``[service]`` table (``models``, ``workers``, ``log_level``), a ``[limits]``
-    table (the fields of :class:`Limits`) and a ``[zenoh]`` table.
+    The file has a ``[service]`` table (``models``, ``workers``, ``log_level``, ``fast_path``),
+    a ``[limits]`` table (the fields of :class:`Limits`) and a ``[zenoh]`` table.
 
     Raises:
         InvalidOptions: on an unreadable file or an unknown key.
@@ -90,7 +96,7 @@ def load_toml(path: str | Path) -> ServiceConfig:
     if unknown:
         raise InvalidOptions(f"unknown tables {sorted(unknown)} in {path}; valid: {sorted(known)}")
     svc = dict(data.get("service", {}))
-    valid = {"models", "workers", "log_level"}
+    valid = {"models", "workers", "log_level", "fast_path"}
     if set(svc) - valid:
         raise InvalidOptions(
             f"unknown [service] keys {sorted(set(svc) - valid)}; valid: {sorted(valid)}"

@@ -35,6 +35,14 @@ def parser() -> argparse.ArgumentParser:
         help="preset models to load, comma separated (default: every preset)",
     )
     p.add_argument("--workers", type=int, help="solver worker processes (default: one per core)")
+    p.add_argument(
+        "--no-fast-path",
+        dest="fast_path",
+        action="store_false",
+        default=None,
+        help="send every solve to the workers (default: single targets get a bounded in-process "
+        "first pass, the seed and the seed-database neighbours, before the workers)",
+    )
     p.add_argument("--queue-size", type=int, help="jobs waiting for a worker before BUSY")
     p.add_argument("--max-batch", type=int, help="most targets in one solve request")
     p.add_argument("--max-models", type=int, help="most models held (presets + registered)")
@@ -60,6 +68,8 @@ def build(args: argparse.Namespace) -> tuple[ServiceConfig, Any]:
         cfg.workers = args.workers
     if args.log_level:
         cfg.log_level = args.log_level
+    if args.fast_path is not None:
+        cfg.fast_path = args.fast_path
     for name in ("queue_size", "max_batch", "max_models", "max_urdf_bytes", "max_timeout_ms"):
         value = getattr(args, name)
         if value is not None:

@@ -11,15 +11,38 @@ Keys (DESIGN.md, wire contract v1):
   serves and for wildcard queries, so it never doubles an answer;
 - ``ik/v1/alive/service/<zid>``: liveliness token.
 
-Info and fk are answered in the zenoh callback (microseconds); solves go to the worker processes;
-a batch is split into chunks across the workers and reassembled in request order.
+Info and fk are answered in the zenoh callback (microseconds). A batch is split into chunks across
+the worker processes and reassembled in request order.
+
+Single-target solves take a fast path first (``ServiceConfig.fast_path``, on by default): the
+service process holds its own warmed ``IKSolver`` per model (a :class:`~ik_service.wire.worker.
+SolverState` sharing the service's registry, so registered models are there too) and solves in the
+zenoh callback with a *bounded first pass*: the request's options with ``max_restarts`` at most
+:data:`FAST_RESTARTS` (the seed attempt, then the seed database's neighbours, no random restarts)
+and a time budget of at most :data:`FAST_BUDGET_MS`. A solved target (most of them) is answered at
+once, with no cross-process hop. Otherwise the request goes to the worker pool as before with what
+is left of its ``timeout_ms`` (none left: the first pass's best approximation, ``TIMED_OUT``), so
+the full random-restart search runs off the service process; a first pass that already was the
+whole search (``max_restarts <= 6``, not cut short) is answered as it is. Only one query at a time
+uses the in-process solvers (a non-blocking lock; a busy one sends the query to the workers), so
+concurrent clients still spread over the workers and batches never touch it. ``mode: "distance"``
+and ``max_iterations`` above :data:`FAST_MAX_ITERATIONS` always go to the workers. Replies have the
+same content either way (``handlers.result_fields``); the tracer sees both paths.
+
+GIL budget: the first pass is one compiled call that holds the GIL; :data:`FAST_BUDGET_MS` stops
+new attempts after 0.4 ms and one attempt is at most :data:`FAST_MAX_ITERATIONS` iterations, so the
+pass holds it for about 0.5 ms at most on panda (unreachable target: 0.50 ms p50, 0.55 ms p99;
+``bench/RESULTS.md``). Session tick threads in this process (``sessions.py``) wait at most that
+long for it, once per solve query.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import logging
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -31,11 +54,17 @@ import zenoh
 
 from ik_service.errors import IKError, MalformedRequest, ModelNotFound, TooLarge
 from ik_service.models import Registry, RobotModel
-from ik_service.solver.types import IterationRecord, SolveResult, Status, make_pose
+from ik_service.solver.types import (
+    IterationRecord,
+    SolveOptions,
+    SolveResult,
+    Status,
+    make_pose,
+)
 from ik_service.wire import codec, codes, handlers
 from ik_service.wire.codes import Code
 from ik_service.wire.config import ServiceConfig
-from ik_service.wire.worker import Job, WorkerPool
+from ik_service.wire.worker import Job, SolverState, WorkerPool, trace_of
 
 log = logging.getLogger("ik_service.wire.service")
 
@@ -44,6 +73,13 @@ ALIVE_PREFIX = f"{PREFIX}/alive/service"
 ENDPOINTS = ("info", "fk", "solve")
 SESSION_KINDS = ("open", "close", "update")
 _ENCODING = zenoh.Encoding(codec.ENCODING)
+
+FAST_RESTARTS = 6
+"""Most attempts after the seed in the in-process first pass (the seed database gives 6)."""
+FAST_BUDGET_MS = 0.4
+"""Time budget of the first pass [ms]: no attempt starts after it (the running one finishes)."""
+FAST_MAX_ITERATIONS = 100
+"""Requests with a larger ``max_iterations`` (per attempt) skip the first pass."""
 
 
 @dataclass
@@ -124,10 +160,18 @@ class IKService:
         self.pool = WorkerPool(
             config.workers, config.models, config.limits, logging.getLogger().getEffectiveLevel()
         )
+        self.local: SolverState | None = (
+            SolverState(None, config.limits, registry=self.registry, warm=False)
+            if config.fast_path
+            else None
+        )
+        self._local_lock = threading.Lock()
+        self._first_options: dict[SolveOptions, SolveOptions] = {}
         self.session: zenoh.Session | None = None
         self.sessions: Any = None
         self.zid = ""
         self._queryables: list[Any] = []
+        self._served: set[str] = set()  # keys of the per-model queryables
         self._token: Any = None
         self._register_lock = threading.Lock()
         self._keys: dict[str, zenoh.KeyExpr] = {}
@@ -136,8 +180,8 @@ class IKService:
     # -- life cycle ------------------------------------------------------------------------------
 
     def start(self) -> None:
-        """Start the workers, open zenoh, declare everything, then the liveliness token."""
-        self.pool.start()
+        """Start the workers, warm the fast path's solvers, open zenoh, declare, then the token."""
+        self.pool.start(while_waiting=self._warm_local)
         self.session = zenoh.open(self.zconf)
         self.zid = str(self.session.zid())
         self.sessions = self._session_manager()
@@ -156,6 +200,15 @@ class IKService:
                 "worker_pids": self.pool.pids(),
             },
         )
+
+    def _warm_local(self) -> None:
+        """Build and warm the in-process solvers (while the workers warm theirs)."""
+        if self.local is None:
+            return
+        t0 = time.perf_counter()
+        for robot in list(self.registry):
+            self.local.warm(robot.id)
+        log.debug("fast path warm", extra={"seconds": round(time.perf_counter() - t0, 3)})
 
     def close(self) -> None:
         """Undeclare, stop sessions and workers, close zenoh."""
@@ -201,6 +254,7 @@ class IKService:
         for ep in ENDPOINTS:
             key = zenoh.KeyExpr(f"{PREFIX}/{m}/svc/{ep}")
             self._keys[f"{m}/{ep}"] = key
+            self._served.add(str(key))
             cb = getattr(self, f"_on_{ep}")
             self._queryables.append(
                 self.session.declare_queryable(key, self._guard(cb, m, key), complete=True)
@@ -208,6 +262,7 @@ class IKService:
         if self.sessions is not None:
             for ep in SESSION_KINDS:
                 key = zenoh.KeyExpr(f"{PREFIX}/{m}/svc/session/{ep}")
+                self._served.add(str(key))
                 self._queryables.append(
                     self.session.declare_queryable(
                         key, self._guard(self._on_session, m, key, ep), complete=True
@@ -311,6 +366,7 @@ class IKService:
         self.reply(query, out, key)
 
     def _on_solve(self, query: zenoh.Query, model: str, key: Any) -> None:
+        t0 = time.perf_counter()
         payload = query.payload
         raw = b"" if payload is None else payload.to_bytes()
         request = self._request(query, "solve_request", raw=raw, defer="targets")
@@ -325,10 +381,105 @@ class IKService:
                     raise TooLarge("batch", n, self.limits.max_batch)
                 self._solve_batch(query, key, model, request, trace)
                 return
-            msg = b"S" + msgpack.packb([model, trace, raw], use_bin_type=True)
-            self.pool.submit([Job(msg, lambda answer: self._solved(query, key, rid, answer))])
+            if self.local is not None and self._solve_fast(
+                query, key, model, request, raw, trace, t0
+            ):
+                return
+            self._forward(query, key, model, rid, raw, trace, None)
         except IKError as exc:
             self.reply(query, codec.error_body(rid, exc), key)
+
+    def _forward(
+        self,
+        query: zenoh.Query,
+        key: Any,
+        model: str,
+        rid: Any,
+        raw: bytes,
+        trace: bool,
+        timeout_ms: float | None,
+    ) -> None:
+        """Send one solve to the worker pool (``timeout_ms``: the budget left, or None).
+
+        Raises:
+            Busy: if the queue is full.
+        """
+        msg = b"S" + msgpack.packb([model, trace, raw, timeout_ms], use_bin_type=True)
+        self.pool.submit([Job(msg, lambda answer: self._solved(query, key, rid, answer))])
+
+    def _first_pass(self, opts: SolveOptions) -> SolveOptions:
+        """The bounded first pass's options: ``opts`` with fewer restarts and a shorter budget.
+
+        Cached per ``opts`` (the base options, without the request's ``rng_seed``).
+        """
+        first = self._first_options.get(opts)
+        if first is None:
+            first = dataclasses.replace(
+                opts,
+                max_restarts=min(opts.max_restarts, FAST_RESTARTS),
+                timeout_ms=min(opts.timeout_ms, FAST_BUDGET_MS),
+            )
+            if len(self._first_options) > 1024:
+                self._first_options.clear()
+            self._first_options[opts] = first
+        return first
+
+    def _solve_fast(
+        self,
+        query: zenoh.Query,
+        key: Any,
+        model: str,
+        request: dict[str, Any],
+        raw: bytes,
+        trace: bool,
+        t0: float,
+    ) -> bool:
+        """The in-process first pass (see the module docstring).
+
+        Returns:
+            True if the query is handled (answered, or forwarded with the budget left); False if
+            the fast path does not apply (distance mode, many iterations, no warm solver yet, or
+            another query is using it): the caller forwards the query as it is.
+
+        Raises:
+            Busy: if the query is forwarded and the queue is full.
+        """
+        assert self.local is not None
+        solver = self.local.solvers.get(model)
+        if (
+            solver is None
+            or request.get("mode") == "distance"
+            or request.get("max_iterations", 0) > FAST_MAX_ITERATIONS
+            or not self._local_lock.acquire(blocking=False)
+        ):
+            return False
+        rid = request.get("request_id")
+        try:
+            robot = self.registry.get(model)
+            opts = handlers.base_options(request, self.limits, record=trace)  # no rng_seed
+            first = handlers.with_rng_seed(self._first_pass(opts), request.get("rng_seed"))
+            seed = handlers.seed(robot, request)
+            tip = robot.check_tip(request.get("tip"))
+            res = solver.solve(handlers.target_pose(request["target"]), seed, first, tip)
+        except IKError as exc:
+            self.reply(query, codec.error_body(rid, exc), key)  # what a worker answers
+            return True
+        finally:
+            self._local_lock.release()
+        if res.status is not Status.SOLVED and not (
+            res.status is Status.NO_SOLUTION and opts.max_restarts <= FAST_RESTARTS
+        ):
+            left_ms = opts.timeout_ms - (time.perf_counter() - t0) * 1e3
+            if left_ms > 0:
+                self._forward(query, key, model, rid, raw, trace, left_ms)
+                return True
+            res = dataclasses.replace(res, status=Status.TIMED_OUT)
+        fields = handlers.result_fields(res)
+        data = codec.encode({"v": codec.VERSION, "request_id": rid, **fields})
+        self._reply_bytes(query, key, data)
+        if trace:
+            self._emit([trace_of(model, request, 0, request["target"], seed, res)])
+        return True
 
     def _solved(self, query: zenoh.Query, key: Any, rid: Any, answer: bytes | None) -> None:
         if answer is None:
@@ -440,6 +591,11 @@ class IKService:
         self.reply(query, self.sessions.handle(kind, model, message), key)
 
     def _on_fallback(self, query: zenoh.Query) -> None:
+        # zenoh hands this queryable every query of the per-model keys too: drop those first
+        # thing, with one set lookup (the full parse below cost ~25 us on each solve query).
+        if str(query.key_expr) in self._served:
+            query.drop()
+            return
         try:
             self._fallback(query)
         except Exception as exc:
@@ -508,6 +664,13 @@ class IKService:
                     use_bin_type=True,
                 )
                 self.pool.register(msg)
+                if self.local is not None:
+                    try:
+                        self.local.warm(model)  # before the queryables: fast from the first query
+                    except Exception:
+                        log.exception(
+                            "fast path: cannot warm %s; its solves go to the workers", model
+                        )
                 self._declare_model(robot)
             log.info("model registered", extra={"model": model, "joints": robot.n})
             self.reply(query, handlers.info(robot, rid, self.zid))

@@ -4,8 +4,9 @@ Each worker process holds its own :class:`~ik_service.models.Registry` and one `
 model; it talks to the service over one persistent pipe carrying msgpack bytes (no pickling of
 objects). Messages are ``op byte + msgpack``:
 
-- ``S [model, trace, raw request]``: one solve; answer ``R`` + the encoded reply (``T`` +
-  ``[reply, trace]`` when tracing).
+- ``S [model, trace, raw request, timeout_ms or None]``: one solve (``timeout_ms``, if given,
+  replaces the request's budget: what is left after the service's in-process first pass);
+  answer ``R`` + the encoded reply (``T`` + ``[reply, trace]`` when tracing).
 - ``B [model, trace, sub request]``: a chunk of a batch; answer ``C`` + ``[n, n solved,
   concatenated encoded results]`` (``T``-wrapped when tracing).
 - ``M [id, urdf, tip, lock, tips, description]``: register a model; answer ``R`` or ``E [text]``.
@@ -19,6 +20,7 @@ before a crashed worker was restarted) is there when it is needed.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import multiprocessing as mp
 import threading
@@ -46,39 +48,87 @@ log = logging.getLogger("ik_service.wire.worker")
 # ----------------------------------------------------------------------------------------------
 
 
-class _WorkerState:
-    def __init__(self, presets: list[str] | None, limits: Limits) -> None:
+def trace_of(
+    model: str,
+    request: dict[str, Any],
+    index: int,
+    target: dict[str, Any],
+    seed: Any,
+    result: Any,
+) -> dict[str, Any]:
+    """The plain-data trace of one solve (the fields of ``service.SolveTrace``)."""
+    return {
+        "model": model,
+        "request_id": request.get("request_id"),
+        "index": index,
+        "target": target,
+        "seed": None if seed is None else [float(x) for x in seed],
+        "result": result.to_dict(),
+        "trace": [[r.attempt, r.position_error, r.rotation_error, r.damping] for r in result.trace],
+    }
+
+
+class SolverState:
+    """A registry with one warmed ``IKSolver`` per model, and the solve handling around it.
+
+    Used by every worker process, and by the service process for its in-process fast path (see
+    :mod:`ik_service.wire.service`), so both produce replies of the same content.
+
+    Args:
+        presets: preset models to load when ``registry`` is None (None: every preset).
+        limits: the service's limits (option ranges).
+        registry: an existing registry to share (the service process passes its own).
+        warm: build and warm a solver per model now (see :meth:`warm`).
+    """
+
+    def __init__(
+        self,
+        presets: list[str] | None,
+        limits: Limits,
+        registry: Any = None,
+        warm: bool = True,
+    ) -> None:
         from ik_service.models import Registry
 
-        self.registry = Registry.with_presets(presets)
+        self.registry = Registry.with_presets(presets) if registry is None else registry
         self.limits = limits
         self.solvers: dict[str, Any] = {}
-        for robot in self.registry:
-            self.warm(robot.id)
+        if warm:
+            for robot in list(self.registry):
+                self.warm(robot.id)
 
-    def warm(self, model: str) -> None:
-        """Build the model's solver and run two solves (compiled kernels load on first use)."""
-        import numpy as np
+    def warm(self, model: str) -> Any:
+        """Build the model's solver and warm it (every tip's seed database, every kernel path).
 
-        from ik_service.solver.types import SolveOptions
+        ``IKSolver.warm_up`` builds the seed databases and runs quick solves (reachable and
+        unreachable, with and without recording), so no request pays a compile or a build.
 
-        robot = self.registry.get(model)
-        solver = self.solver(model)
-        opts = SolveOptions(timeout_ms=100.0, rng_seed=0)
-        for values in (robot.mid_values(), robot.random_values(np.random.default_rng(0))):
-            solver.solve(robot.fk(values), None, opts)
+        Returns:
+            The solver.
+        """
+        from ik_service.solver import IKSolver
+
+        solver = self.solvers.get(model)
+        if solver is None:
+            solver = IKSolver(self.registry.get(model))
+        solver.warm_up()
+        self.solvers[model] = solver  # published only once warm (the fast path looks it up)
+        return solver
 
     def solver(self, model: str) -> Any:
+        """The model's solver (built and warmed on first use)."""
         s = self.solvers.get(model)
         if s is None:
-            from ik_service.solver import IKSolver
-
-            s = IKSolver(self.registry.get(model))
-            self.solvers[model] = s
+            s = self.warm(model)
         return s
 
     def solve_request(
-        self, model: str, request: dict[str, Any], trace: bool, offset: int | None = None
+        self,
+        model: str,
+        request: dict[str, Any],
+        trace: bool,
+        offset: int | None = None,
+        timeout_ms: float | None = None,
     ) -> tuple[list[Any], list[Any]]:
         """Solve every target of a request; per-target results and (optional) traces.
 
@@ -89,10 +139,14 @@ class _WorkerState:
             offset: for a batch chunk, index of its first target in the whole batch; each target
                 of a chunk is checked against the pose schema here (the service process checked
                 the rest of the request), a bad one gives a MALFORMED_REQUEST result.
+            timeout_ms: time budget [ms] replacing the request's (what is left of it after the
+                service's in-process first pass), or None.
         """
         robot = self.registry.get(model)
         solver = self.solver(model)
         opts = handlers.options(request, self.limits, record=trace)
+        if timeout_ms is not None:
+            opts = dataclasses.replace(opts, timeout_ms=timeout_ms)
         seed = handlers.seed(robot, request)
         tip = robot.check_tip(request.get("tip"))
         targets = request["targets"] if "targets" in request else [request["target"]]
@@ -118,31 +172,20 @@ class _WorkerState:
                 continue
             results.append(handlers.result_fields(res))
             if trace:
-                traces.append(
-                    {
-                        "model": model,
-                        "request_id": request.get("request_id"),
-                        "index": (offset or 0) + i,
-                        "target": t,
-                        "seed": None if seed is None else [float(x) for x in seed],
-                        "result": res.to_dict(),
-                        "trace": [
-                            [r.attempt, r.position_error, r.rotation_error, r.damping]
-                            for r in res.trace
-                        ],
-                    }
-                )
+                traces.append(trace_of(model, request, (offset or 0) + i, t, seed, res))
         return results, traces
 
     def handle(self, msg: bytes) -> bytes:
+        """Answer one pool message (see the module docstring for the ops)."""
         op = msg[:1]
         args = msgpack.unpackb(msg[1:], raw=False)
         if op == b"S":
-            model, trace, raw = args
+            model, trace, raw = args[:3]
+            timeout_ms = args[3] if len(args) > 3 else None
             request = msgpack.unpackb(raw, raw=False)
             rid = request.get("request_id")
             try:
-                results, traces = self.solve_request(model, request, trace)
+                results, traces = self.solve_request(model, request, trace, None, timeout_ms)
                 reply = encode({"v": VERSION, "request_id": rid, **results[0]})
             except Exception as exc:  # every failure becomes a reply, never a crash
                 if not isinstance(exc, IKError):
@@ -203,7 +246,7 @@ def worker_main(
     from ik_service.wire.logs import setup_logging
 
     setup_logging(logging.getLevelName(level))
-    state = _WorkerState(presets, Limits(**limits))
+    state = SolverState(presets, Limits(**limits))
     conn.send_bytes(b"R")
     while True:
         try:
@@ -268,14 +311,23 @@ class WorkerPool:
 
     # -- life cycle ------------------------------------------------------------------------------
 
-    def start(self, timeout_s: float = 120.0) -> None:
-        """Start every worker and wait until each has loaded its models.
+    def start(
+        self, timeout_s: float = 120.0, while_waiting: Callable[[], None] | None = None
+    ) -> None:
+        """Start every worker and wait until each has loaded and warmed its models.
+
+        Args:
+            timeout_s: how long to wait for the workers [s].
+            while_waiting: run in this thread after the workers are spawned, before waiting for
+                them (the service warms its own solvers meanwhile).
 
         Raises:
             RuntimeError: if a worker is not ready within ``timeout_s``.
         """
         for w in self._workers:
             self._spawn(w)
+        if while_waiting is not None:
+            while_waiting()
         deadline = time.monotonic() + timeout_s
         for w in self._workers:
             assert w.conn is not None
@@ -438,4 +490,6 @@ class WorkerPool:
         return [int(w.process.pid) for w in self._workers if w.process is not None]
 
 
-__all__ = ["Job", "WorkerPool", "worker_main"]
+_WorkerState = SolverState  # the former name
+
+__all__ = ["Job", "SolverState", "WorkerPool", "trace_of", "worker_main"]
