@@ -2,12 +2,15 @@
 
 1. Single solves: latency from a client process (p50/p95/p99) over zenoh on loopback, beside the
    in-process ``IKSolver.solve`` on the same targets and options (``rng_seed = index``). Measured
-   with the ``ik_client`` library and with a bare zenoh querier + msgpack (no client library).
+   with the ``ik_client`` library and with a bare zenoh querier + msgpack (no client library);
+   then (unless ``--no-compare``) the bare querier against a service run with ``--no-fast-path``
+   (every solve through the worker processes), and the time the in-process first pass holds the
+   GIL on an unreachable target.
 2. Batch throughput: one request of N panda targets against a service with 1, then 2, worker
    processes (median of ``--repeats`` runs); solves per second and the speed-up.
 3. Edge validation cost: fastjsonschema per message.
 
-    python bench/e2e_bench.py [--n 500] [--batch 2000] [--json-out FILE]
+    python bench/e2e_bench.py [--n 500] [--batch 2000] [--no-compare] [--json-out FILE]
 
 Prints a table, then one JSON object.
 """
@@ -81,13 +84,13 @@ def in_process(robot: Any, targets: list[dict[str, Any]]) -> tuple[list[float], 
 
 
 class ServiceProc:
-    def __init__(self, model: str, workers: int) -> None:
+    def __init__(self, model: str, workers: int, *extra: str) -> None:
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.log = tempfile.NamedTemporaryFile(prefix="ik-e2e-", suffix=".log", delete=False)
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "ik_service.wire.main", "--listen", self.endpoint,
              "--models", model, "--workers", str(workers), "--max-batch", "100000",
-             "--log-level", "warning"],
+             "--log-level", "warning", *extra],
             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=self.log,
         )  # fmt: skip
 
@@ -233,6 +236,42 @@ def zenoh_floor(n: int) -> dict[str, float]:
             proc.wait(timeout=10)
 
 
+def first_pass_bound(model: str, n: int = 300) -> dict[str, Any]:
+    """How long the service's in-process first pass holds the GIL on an unreachable target [ms].
+
+    The pass is one compiled call (``IKSolver.solve`` with the service's first-pass options); a
+    target 3 m away fails every attempt, the worst case for the fast path.
+    """
+    import dataclasses
+
+    import pinocchio as pin
+
+    from ik_service.wire.service import FAST_BUDGET_MS, FAST_RESTARTS
+
+    robot = Registry.with_presets([model]).get(model)
+    solver = IKSolver(robot)
+    solver.warm_up()
+    reach = robot.fk(robot.mid_values())
+    far = pin.SE3(reach.rotation, reach.translation + np.array([3.0, 0.0, 0.0]))
+    out: dict[str, Any] = {"max_restarts": FAST_RESTARTS, "budget_ms": FAST_BUDGET_MS}
+    for record in (False, True):
+        opts = dataclasses.replace(
+            SolveOptions(record=record, rng_seed=1),
+            max_restarts=FAST_RESTARTS,
+            timeout_ms=FAST_BUDGET_MS,
+        )
+        lat = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            r = solver.solve(far, None, opts)
+            lat.append((time.perf_counter() - t0) * 1e3)
+        row = summary(lat)
+        row["max"] = round(max(lat), 4)
+        row["attempts"] = r.restarts + 1
+        out["record" if record else "plain"] = row
+    return out
+
+
 def validation_cost() -> dict[str, float]:
     import timeit
 
@@ -255,6 +294,9 @@ def main() -> int:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--latency-workers", type=int, default=2)
     p.add_argument("--seed", type=int, default=12)
+    p.add_argument(
+        "--no-compare", action="store_true", help="skip the run with --no-fast-path (workers only)"
+    )
     p.add_argument("--json-out")
     args = p.parse_args()
 
@@ -270,6 +312,17 @@ def main() -> int:
             raw_lat = e2e_raw(ik.session, args.model, targets)  # type: ignore[arg-type]
     finally:
         svc.stop()
+    workers_lat: list[float] = []
+    if not args.no_compare:  # the same single solves with every solve sent to the workers
+        svc = ServiceProc(args.model, args.latency_workers, "--no-fast-path")
+        try:
+            with IKClient(svc.endpoint, timeout=10.0) as ik:
+                svc.wait_ready(ik)
+                e2e_client(ik, args.model, targets[:50])  # warm-up
+                workers_lat = e2e_raw(ik.session, args.model, targets)  # type: ignore[arg-type]
+        finally:
+            svc.stop()
+    bound = first_pass_bound(args.model)
 
     batch_targets, _ = make_targets(args.model, args.batch, args.seed + 1)
     b1 = batch_run(args.model, 1, batch_targets, args.repeats)
@@ -292,6 +345,8 @@ def main() -> int:
             "overhead_p50_ms": round(pct(client_lat, 50) - pct(inproc_lat, 50), 4),
             "overhead_p50_raw_ms": round(pct(raw_lat, 50) - pct(inproc_lat, 50), 4),
             "zenoh_echo_floor_ms": floor,
+            "e2e_raw_no_fast_path_ms": summary(workers_lat) if workers_lat else None,
+            "first_pass_unreachable_ms": bound,
         },
         "batch": {
             "one_worker": b1,
@@ -310,8 +365,11 @@ def main() -> int:
         ("e2e raw zenoh+msgpack [ms]", "e2e_raw_zenoh_ms", None),
         ("solve inside service [ms]", "service_solve_ms", None),
         ("zenoh echo floor [ms]", "zenoh_echo_floor_ms", None),
+        ("e2e raw, --no-fast-path [ms]", "e2e_raw_no_fast_path_ms", None),
     ):
         row = s[key]
+        if row is None:
+            continue
         tail = f"  {100 * ok:.1f}%" if ok is not None else ""
         print(f"{label:28s} {row['p50']:9.3f} {row['p95']:9.3f} {row['p99']:9.3f}{tail}")
     over, over_raw = s["overhead_p50_ms"], s["overhead_p50_raw_ms"]
@@ -325,6 +383,12 @@ def main() -> int:
         f"{'':15s} 1 worker {b1['raw_wall_s']:.3f} s, 2 workers {b2['raw_wall_s']:.3f} s, "
         f"speed-up {speedup_raw:.2f}x (bare zenoh querier + msgpack)"
     )
+    for k in ("plain", "record"):
+        b = bound[k]
+        print(
+            f"first pass on an unreachable target ({k}, {b['attempts']} attempts): "
+            f"p50 {b['p50']:.3f} p99 {b['p99']:.3f} max {b['max']:.3f} ms (GIL held)"
+        )
     print("validation us/message:", result["validation_us_per_message"])
     print(json.dumps(result))
     if args.json_out:
