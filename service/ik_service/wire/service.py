@@ -31,9 +31,13 @@ same content either way (``handlers.result_fields``); the tracer sees both paths
 
 GIL budget: the first pass is one compiled call that holds the GIL; :data:`FAST_BUDGET_MS` stops
 new attempts after 0.4 ms and one attempt is at most :data:`FAST_MAX_ITERATIONS` iterations, so the
-pass holds it for about 0.5 ms at most on panda (unreachable target: 0.50 ms p50, 0.55 ms p99;
-``bench/RESULTS.md``). Session tick threads in this process (``sessions.py``) wait at most that
-long for it, once per solve query.
+pass holds it for about 0.5 ms at most on panda (unreachable target: 0.44 ms p50, 0.46 ms p99, 0.54
+ms max over two runs; ``bench/RESULTS.md``). Session tick threads in this process (``sessions.py``)
+wait at most that long for it, once per solve query. With a tracer the pass records its trace (0.79
+ms p50 in all, the extra being interruptible Python). A registration warms the new model's solver
+here before its queryables are declared (``IKSolver.warm_up``: 0.09-0.14 s for a 6-7 joint arm, in
+compiled and library calls of up to ~10 ms each), so a tick can be ~10 ms late while a model is
+registered.
 """
 
 from __future__ import annotations
