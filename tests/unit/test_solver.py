@@ -59,6 +59,14 @@ def test_convergence_near_a_solution_takes_few_iterations():
         assert res.success and res.restarts == 0 and res.iterations <= 5
 
 
+def test_trace_numbers_every_attempt():
+    model, solver = ROBOTS["panda"], SOLVERS["panda"]
+    far = pin.SE3(np.eye(3), np.array([2.0, 0.0, 0.5]))
+    res = solver.solve(far, options=SolveOptions(record=True, max_restarts=9, timeout_ms=1000))
+    assert res.restarts == 9
+    assert sorted({r.attempt for r in res.trace}) == list(range(10))
+
+
 def test_error_decreases_along_the_recorded_trace():
     model, solver = ROBOTS["ur5"], SOLVERS["ur5"]
     target = model.fk(model.mid_values() + 0.3)

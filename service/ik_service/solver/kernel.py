@@ -486,7 +486,8 @@ def solve_chain(
         placement, axis, kind, tip: the chain (see ``Chain``).
         lim: (n, 3) lower, upper, wrap (1.0 where a joint spans a full turn).
         target: (3, 4) ``[R_d | p_d]``.
-        params: (w_p, w_o, tol_p, tol_r, lam, rho_min, alpha, max_iter, mode, trace_pos);
+        params: (w_p, w_o, tol_p, tol_r, lam, rho_min, alpha, max_iter, mode, trace_pos,
+            first attempt index for the trace);
             mode 0 returns the first solution, 1 the solution nearest ``seed`` found by the
             deadline.
         starts: (k, n) start configurations within limits.
@@ -512,6 +513,7 @@ def solve_chain(
     max_iter = int(params[7])
     distance_mode = params[8] > 0.5
     trace_pos = int(params[9])
+    attempt0 = int(params[10])
     if n_random > 0:
         np.random.seed(rng_seed)  # noqa: NPY002 - numba supports the legacy API only
     x = np.empty(n)
@@ -553,7 +555,7 @@ def solve_chain(
             alpha,
             trace,
             trace_pos,
-            attempts,
+            attempt0 + attempts,
         )
         trace_pos += rows
         attempts += 1

@@ -223,6 +223,7 @@ class IKSolver:
             starts = db.nearest(target, 6) if db is not None else np.empty((0, idx.size))
             starts = starts[: opts.max_restarts]
             params[9] = stats[6]
+            params[10] = stats[2]
             n_random = max(opts.max_restarts - len(starts), 0)
             kernel.solve_chain(
                 *args,

@@ -122,6 +122,7 @@ class SolveOptions:
             float(self.max_iterations),
             1.0 if self.mode == "distance" else 0.0,
             0.0,
+            0.0,
         )
         object.__setattr__(self, "kernel_params", kernel_params)
 

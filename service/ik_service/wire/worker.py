@@ -364,9 +364,11 @@ class WorkerPool:
         for w in self._workers:
             if w.conn is not None:
                 w.conn.close()
+        # A worker exits on EOF of its pipe, but forked siblings inherit copies of the parent's
+        # pipe ends, so EOF may never come: give each a moment, then terminate it.
         for w in self._workers:
             if w.process is not None:
-                w.process.join(timeout_s)
+                w.process.join(min(timeout_s, 0.5))
                 if w.process.is_alive():
                     w.process.terminate()
                     w.process.join(timeout_s)
