@@ -60,7 +60,7 @@ def test_convergence_near_a_solution_takes_few_iterations():
 
 
 def test_trace_numbers_every_attempt():
-    model, solver = ROBOTS["panda"], SOLVERS["panda"]
+    solver = SOLVERS["panda"]
     far = pin.SE3(np.eye(3), np.array([2.0, 0.0, 0.5]))
     res = solver.solve(far, options=SolveOptions(record=True, max_restarts=9, timeout_ms=1000))
     assert res.restarts == 9
