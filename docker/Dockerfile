@@ -20,6 +20,10 @@ USER ik
 WORKDIR /home/ik
 # numba caches compiled kernels here (writable by the non-root user)
 ENV NUMBA_CACHE_DIR=/home/ik/.cache/numba PYTHONUNBUFFERED=1
+# Compile the numba kernels (solver and differential-IK tick) into that cache at build time, so a
+# new container is ready in seconds instead of compiling for ~15 s on its first start.
+RUN python -c "from ik_service.models import load_preset; from ik_service.solver import IKSolver; \
+from ik_service.diffik.tick import warmup; IKSolver(load_preset('panda')).warm_up(); warmup()"
 EXPOSE 7447
 # Inside a container the service listens on every interface of the container's own network.
 ENTRYPOINT ["ik-service", "--service-config", "/etc/ik-service/service.toml"]

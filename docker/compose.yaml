@@ -14,6 +14,8 @@ services:
     image: ik-service
     depends_on: [router]
     command: ["--mode", "client", "--connect", "tcp/router:7447", "--workers", "2"]
+    # lets the session tick threads use SCHED_FIFO (they fall back to the normal policy without)
+    cap_add: [SYS_NICE]
 
   sample-client:
     image: ik-service

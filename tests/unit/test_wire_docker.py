@@ -33,3 +33,15 @@ def test_dockerfile_runs_as_non_root_with_the_sample_config() -> None:
     assert text.count("FROM ") >= 2 and "USER ik" in text
     assert "docker/service.toml" in text
     load_toml(ROOT / "docker" / "service.toml")
+
+
+def test_dockerfile_warm_up_command_runs() -> None:
+    """The build-time warm-up (numba kernels into the cache) is a command that works."""
+    import re
+    import subprocess
+    import sys
+
+    text = (ROOT / "docker" / "Dockerfile").read_text().replace("\\\n", "")
+    match = re.search(r'RUN python -c "([^"]+)"', text)
+    assert match is not None
+    subprocess.run([sys.executable, "-c", match.group(1)], check=True, timeout=300)
