@@ -311,21 +311,22 @@ def test_compiled_linearization_matches_pinocchio():
     pos=st.lists(st.floats(-10, 10), min_size=3, max_size=3),
     quat=st.lists(st.floats(-1, 1), min_size=4, max_size=4),
 )
-def test_parse_pose_matches_make_pose(pos, quat):
-    from ik_service.diffik.session import parse_pose
-    from ik_service.errors import InvalidTarget
-    from ik_service.solver.types import make_pose
+def test_parse_pose_matches_pinocchio_quaternions(pos, quat):
+    import pinocchio as pin
 
-    try:
-        expect = make_pose(pos, quat)
-    except InvalidTarget as exc:
-        with pytest.raises(InvalidTarget) as err:
+    from ik_service.errors import InvalidTarget
+    from ik_service.solver.types import parse_pose
+
+    norm = float(np.linalg.norm(quat))
+    if norm < 1e-9 or abs(norm - 1.0) > 1e-3:
+        with pytest.raises(InvalidTarget, match="quaternion"):
             parse_pose(pos, quat)
-        assert err.value.message == exc.message
         return
     R, p = parse_pose(pos, quat)
-    np.testing.assert_allclose(R, expect.rotation, atol=1e-12)
-    np.testing.assert_allclose(p, expect.translation, atol=0)
+    x, y, z, w = quat
+    expect = pin.Quaternion(w, x, y, z).normalized().toRotationMatrix()
+    np.testing.assert_allclose(R, expect, atol=1e-12)
+    np.testing.assert_allclose(p, pos, atol=0)
 
 
 def test_target_with_twist_is_advanced_by_its_age(panda):

@@ -31,6 +31,7 @@ from ik_service.diffik.params import SessionParams
 from ik_service.diffik.tick import DiffIK, StepInfo
 from ik_service.errors import IKError, InvalidOptions, InvalidSeed, InvalidTarget
 from ik_service.models.robot import RobotModel
+from ik_service.solver.types import parse_pose
 
 Publish = Callable[[dict[str, Any]], None]
 
@@ -586,52 +587,6 @@ class Session:
 
 def _replace(params: SessionParams, **changes: Any) -> SessionParams:
     return dataclasses.replace(params, **changes)
-
-
-def parse_pose(
-    position: Any, orientation: Any, what: str = "target"
-) -> tuple[np.ndarray, np.ndarray]:
-    """``(R, p)`` arrays of a pose; the checks and messages of ``solver.types.make_pose``.
-
-    Plain Python on the 7 numbers (a few microseconds, against ~60 for the numpy version): it runs
-    in zenoh callback threads for every target.
-
-    Raises:
-        InvalidTarget: a value is not finite, the sizes are wrong, or the quaternion is zero or not
-            unit length (``| |q| - 1 | > 1e-3``; it is normalised within that band).
-
-    """
-    try:
-        p = [float(v) for v in position]
-        quat = [float(v) for v in orientation]
-    except (TypeError, ValueError) as exc:
-        raise InvalidTarget(f"{what}: position and orientation must be lists of numbers") from exc
-    if len(p) != 3:
-        raise InvalidTarget(f"{what}: position must have 3 values [x, y, z], got {len(p)}")
-    if len(quat) != 4:
-        raise InvalidTarget(
-            f"{what}: orientation must have 4 values [qx, qy, qz, qw], got {len(quat)}"
-        )
-    if not all(map(math.isfinite, p)) or not all(map(math.isfinite, quat)):
-        raise InvalidTarget(f"{what}: position and orientation must be finite (no NaN or inf)")
-    x, y, z, w = quat
-    norm = math.sqrt(x * x + y * y + z * z + w * w)
-    if norm < 1e-9:
-        raise InvalidTarget(f"{what}: orientation quaternion is zero; give a unit quaternion")
-    if abs(norm - 1.0) > 1e-3:
-        raise InvalidTarget(
-            f"{what}: orientation quaternion has norm {norm:.6g}; it must be unit length "
-            "(within 1e-3)"
-        )
-    x, y, z, w = x / norm, y / norm, z / norm, w / norm
-    R = np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-    return R, np.array(p)
 
 
 def _describe(exc: BaseException, what: str) -> str:

@@ -189,8 +189,12 @@ class SolveResult:
         }
 
 
-def make_pose(position: Any, orientation: Any, what: str = "target") -> pin.SE3:
-    """Build a pose from a position ``[x, y, z]`` [m] and a quaternion ``[qx, qy, qz, qw]``.
+def parse_pose(
+    position: Any, orientation: Any, what: str = "target"
+) -> tuple[np.ndarray, np.ndarray]:
+    """Check a position ``[x, y, z]`` [m] and quaternion ``[qx, qy, qz, qw]``; return ``(R, p)``.
+
+    Plain Python on the 7 numbers (a few microseconds): it runs for every target of a stream.
 
     Raises:
         InvalidTarget: if a value is not finite, the sizes are wrong, or the quaternion is zero or
@@ -227,7 +231,17 @@ def make_pose(position: Any, orientation: Any, what: str = "target") -> pin.SE3:
             [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
         ]
     )
-    return pin.SE3(R, np.array(p))
+    return R, np.array(p)
+
+
+def make_pose(position: Any, orientation: Any, what: str = "target") -> pin.SE3:
+    """Build a pose from a position ``[x, y, z]`` [m] and a quaternion ``[qx, qy, qz, qw]``.
+
+    Raises:
+        InvalidTarget: see :func:`parse_pose`.
+    """
+    R, p = parse_pose(position, orientation, what)
+    return pin.SE3(R, p)
 
 
 def pose_to_lists(pose: pin.SE3) -> tuple[list[float], list[float]]:
