@@ -59,6 +59,26 @@ def test_convergence_near_a_solution_takes_few_iterations():
         assert res.success and res.restarts == 0 and res.iterations <= 5
 
 
+def test_first_start_resumes_a_search_after_the_starts_already_tried():
+    model, solver = ROBOTS["panda"], SOLVERS["panda"]
+    q = model.mid_values()
+    target = model.fk(q)
+    assert solver.solve(target, seed=q, options=GENEROUS).iterations == 0  # the seed solves it
+    resumed = solver.solve(target, seed=q, options=SolveOptions(first_start=1, timeout_ms=200))
+    assert resumed.success and resumed.iterations > 0  # the seed was not tried again
+    past_db = solver.solve(
+        target, seed=q, options=SolveOptions(first_start=7, rng_seed=3, record=True)
+    )
+    assert past_db.success and model.within_limits(past_db.values, tol=0.0)
+    out_of_starts = solver.solve(
+        target, seed=q, options=SolveOptions(first_start=7, max_restarts=0, timeout_ms=200)
+    )
+    assert out_of_starts.status is Status.NO_SOLUTION and out_of_starts.iterations == 0
+    assert out_of_starts.position_residual == pytest.approx(0.0, abs=1e-12)
+    with pytest.raises(InvalidOptions, match="first_start"):
+        SolveOptions(first_start=-1)
+
+
 def test_trace_numbers_every_attempt():
     solver = SOLVERS["panda"]
     far = pin.SE3(np.eye(3), np.array([2.0, 0.0, 0.5]))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from collections.abc import Iterator
@@ -184,7 +185,7 @@ class IKSolver:
             position_residual=pos_res,
             rotation_residual=rot_res,
             iterations=iterations,
-            restarts=max(attempts - 1, 0),
+            restarts=max(attempts + opts.first_start - 1, 0),
             elapsed_s=time.perf_counter() - t0,
             tip=ctx.chain.tip,
             trace=records,
@@ -211,20 +212,31 @@ class IKSolver:
         rng_seed = 0 if opts.rng_seed is None else int(opts.rng_seed) % (2**32)
         args = (chain.placement, chain.axis, chain.kind, chain.tip_placement, ctx.lim, target_m)
         # First the seed alone (most targets end here), then database neighbours and random.
-        kernel.solve_chain(
-            *args, params, seed_c[None, :], seed_c, 0, rng_seed, deadline, out, stats, trace
-        )
-        iterations, attempts = int(stats[1]), int(stats[2])
-        solved, timed_out = stats[0] > 0.5, False
+        skip = opts.first_start
+        if skip == 0:
+            kernel.solve_chain(
+                *args, params, seed_c[None, :], seed_c, 0, rng_seed, deadline, out, stats, trace
+            )
+            iterations, attempts = int(stats[1]), int(stats[2])
+            solved = stats[0] > 0.5
+        else:  # resume a search whose first starts were already tried
+            iterations = attempts = 0
+            solved = False
+            out[:] = seed_c
+            stats[3:5] = np.inf
+        timed_out = False
         if (not solved or distance) and opts.max_restarts > 0:
             best = out.copy()
             best_stats = stats.copy()
             db = self._database(ctx)
-            starts = db.nearest(target, 6) if db is not None else np.empty((0, idx.size))
-            starts = starts[: opts.max_restarts]
+            # Start i + 1 is database neighbour i; random starts follow; max_restarts is the
+            # index of the last start (the seed is start 0).
+            every = db.nearest(target, 6) if db is not None else np.empty((0, idx.size))
+            first = max(skip, 1)
+            starts = every[first - 1 : opts.max_restarts]
             params[9] = stats[6]
             params[10] = stats[2]
-            n_random = max(opts.max_restarts - len(starts), 0)
+            n_random = max(opts.max_restarts - max(first, 1 + len(every)) + 1, 0)
             kernel.solve_chain(
                 *args,
                 params,
@@ -263,7 +275,12 @@ class IKSolver:
                 IterationRecord(int(r[0]), float(r[1]), float(r[2]), float(r[3]))
                 for r in trace[:rows]
             ]
-        return values, solved, timed_out, iterations, attempts, records, stats[3], stats[4]
+        pos_res, rot_res = float(stats[3]), float(stats[4])
+        if not math.isfinite(pos_res):  # no attempt ran (a resumed search out of starts)
+            pose = self.robot.fk(values, chain.tip)
+            pos_res = float(np.linalg.norm(target.translation - pose.translation))
+            rot_res = float(np.linalg.norm(pin.log3(target.rotation @ pose.rotation.T)))
+        return values, solved, timed_out, iterations, attempts, records, pos_res, rot_res
 
     @staticmethod
     def _score(stats: np.ndarray, opts: SolveOptions) -> float:
@@ -288,8 +305,9 @@ class IKSolver:
         records: list[IterationRecord] = []
         iterations = attempts = 0
         timed_out = False
-        for start in self._starts(ctx, seed, rng, target):
-            if attempts > opts.max_restarts:
+        starts = itertools.islice(self._starts(ctx, seed, rng, target), opts.first_start, None)
+        for start in starts:
+            if attempts + opts.first_start > opts.max_restarts:
                 break
             if attempts > 0 and time.perf_counter() >= deadline:
                 timed_out = True

@@ -55,6 +55,9 @@ class SolveOptions:
         lm_lambda: scale of the error-dependent damping in the adaptive mode.
         alpha: step size, ``0 < alpha <= 1``.
         record: keep the per-iteration convergence trace in the result.
+        first_start: index of the first start configuration used, in the order seed (0), seed
+            database neighbours (1-6), random; a caller that already tried the first k starts
+            (the service's bounded first pass) resumes the search with ``first_start=k``.
 
     """
 
@@ -74,6 +77,7 @@ class SolveOptions:
     lm_lambda: float = 1.0
     alpha: float = 1.0
     record: bool = False
+    first_start: int = 0
 
     def __post_init__(self) -> None:
         def positive(name: str, value: float, allow_zero: bool = False) -> None:
@@ -97,6 +101,8 @@ class SolveOptions:
             raise InvalidOptions(
                 f"max_iterations must be in [1, 100000], got {self.max_iterations!r}"
             )
+        if not (isinstance(self.first_start, int) and 0 <= self.first_start <= 1_000_000):
+            raise InvalidOptions(f"first_start must be in [0, 1000000], got {self.first_start!r}")
         if not (isinstance(self.max_restarts, int) and 0 <= self.max_restarts <= 1_000_000):
             raise InvalidOptions(f"max_restarts must be in [0, 1000000], got {self.max_restarts!r}")
         choices: dict[str, tuple[str, ...]] = {

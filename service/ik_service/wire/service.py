@@ -402,13 +402,19 @@ class IKService:
         raw: bytes,
         trace: bool,
         timeout_ms: float | None,
+        first_start: int = 0,
     ) -> None:
-        """Send one solve to the worker pool (``timeout_ms``: the budget left, or None).
+        """Send one solve to the worker pool.
+
+        Args:
+            query, key, model, rid, raw, trace: the query and its decoded parts.
+            timeout_ms: the budget left, or None for the request's own.
+            first_start: starts the first pass already tried (the worker resumes after them).
 
         Raises:
             Busy: if the queue is full.
         """
-        msg = b"S" + msgpack.packb([model, trace, raw, timeout_ms], use_bin_type=True)
+        msg = b"S" + msgpack.packb([model, trace, raw, timeout_ms, first_start], use_bin_type=True)
         self.pool.submit([Job(msg, lambda answer: self._solved(query, key, rid, answer))])
 
     def _first_pass(self, opts: SolveOptions) -> SolveOptions:
@@ -475,7 +481,7 @@ class IKService:
         ):
             left_ms = opts.timeout_ms - (time.perf_counter() - t0) * 1e3
             if left_ms > 0:
-                self._forward(query, key, model, rid, raw, trace, left_ms)
+                self._forward(query, key, model, rid, raw, trace, left_ms, res.restarts + 1)
                 return True
             res = dataclasses.replace(res, status=Status.TIMED_OUT)
         fields = handlers.result_fields(res)

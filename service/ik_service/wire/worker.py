@@ -4,9 +4,10 @@ Each worker process holds its own :class:`~ik_service.models.Registry` and one `
 model; it talks to the service over one persistent pipe carrying msgpack bytes (no pickling of
 objects). Messages are ``op byte + msgpack``:
 
-- ``S [model, trace, raw request, timeout_ms or None]``: one solve (``timeout_ms``, if given,
-  replaces the request's budget: what is left after the service's in-process first pass);
-  answer ``R`` + the encoded reply (``T`` + ``[reply, trace]`` when tracing).
+- ``S [model, trace, raw request, timeout_ms or None, first_start]``: one solve (``timeout_ms``,
+  if given, replaces the request's budget: what is left after the service's in-process first
+  pass; ``first_start``: the starts that pass tried, skipped here); answer ``R`` + the encoded
+  reply (``T`` + ``[reply, trace]`` when tracing).
 - ``B [model, trace, sub request]``: a chunk of a batch; answer ``C`` + ``[n, n solved,
   concatenated encoded results]`` (``T``-wrapped when tracing).
 - ``M [id, urdf, tip, lock, tips, description]``: register a model; answer ``R`` or ``E [text]``.
@@ -129,6 +130,7 @@ class SolverState:
         trace: bool,
         offset: int | None = None,
         timeout_ms: float | None = None,
+        first_start: int = 0,
     ) -> tuple[list[Any], list[Any]]:
         """Solve every target of a request; per-target results and (optional) traces.
 
@@ -141,12 +143,18 @@ class SolverState:
                 the rest of the request), a bad one gives a MALFORMED_REQUEST result.
             timeout_ms: time budget [ms] replacing the request's (what is left of it after the
                 service's in-process first pass), or None.
+            first_start: start configurations the first pass already tried; the search resumes
+                after them (``SolveOptions.first_start``).
         """
         robot = self.registry.get(model)
         solver = self.solver(model)
         opts = handlers.options(request, self.limits, record=trace)
-        if timeout_ms is not None:
-            opts = dataclasses.replace(opts, timeout_ms=timeout_ms)
+        if timeout_ms is not None or first_start:
+            opts = dataclasses.replace(
+                opts,
+                timeout_ms=opts.timeout_ms if timeout_ms is None else timeout_ms,
+                first_start=first_start,
+            )
         seed = handlers.seed(robot, request)
         tip = robot.check_tip(request.get("tip"))
         targets = request["targets"] if "targets" in request else [request["target"]]
@@ -182,10 +190,13 @@ class SolverState:
         if op == b"S":
             model, trace, raw = args[:3]
             timeout_ms = args[3] if len(args) > 3 else None
+            first_start = args[4] if len(args) > 4 else 0
             request = msgpack.unpackb(raw, raw=False)
             rid = request.get("request_id")
             try:
-                results, traces = self.solve_request(model, request, trace, None, timeout_ms)
+                results, traces = self.solve_request(
+                    model, request, trace, None, timeout_ms, first_start
+                )
                 reply = encode({"v": VERSION, "request_id": rid, **results[0]})
             except Exception as exc:  # every failure becomes a reply, never a crash
                 if not isinstance(exc, IKError):
