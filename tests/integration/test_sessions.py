@@ -12,7 +12,6 @@ import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -23,6 +22,7 @@ import msgpack
 import numpy as np
 import pytest
 import zenoh
+from conftest import free_port, poll, zconf
 
 from ik_client.session import SessionError, open_session
 from ik_service.models import load_preset
@@ -32,32 +32,6 @@ pytestmark = pytest.mark.integration
 
 ROOT = Path(__file__).resolve().parents[2]
 PY = sys.executable
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def zconf(endpoint: str) -> zenoh.Config:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    return conf
-
-
-def poll(cond, timeout: float, what: str):
-    deadline = time.monotonic() + timeout
-    ev = threading.Event()
-    while True:
-        value = cond()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        ev.wait(0.01)
 
 
 def wait_service(ep: str, proc: subprocess.Popen, timeout: float = 60.0) -> None:

@@ -7,17 +7,12 @@ import subprocess
 import urllib.request
 
 import pytest
+from conftest import free_port
 
 from ik_service.trace import TraceConfig
 from ik_service.trace.tracer import Tracer
 
 pytestmark = pytest.mark.integration
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def listeners(port: int) -> list[str]:

@@ -13,7 +13,6 @@ import json
 import math
 import queue
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -26,6 +25,7 @@ import numpy as np
 import pytest
 import rerun as rr
 import zenoh
+from conftest import free_port, poll, zconf
 
 pytestmark = pytest.mark.integration
 
@@ -37,32 +37,6 @@ pytest.importorskip("ik_service.wire.main")
 from ik_client.session import open_session, request  # noqa: E402
 from ik_service.models import PRESETS  # noqa: E402
 from ik_service.models.catalogue import urdf_path  # noqa: E402
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def zconf(endpoint: str) -> zenoh.Config:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    return conf
-
-
-def poll(cond: Any, timeout: float, what: str) -> Any:
-    deadline = time.monotonic() + timeout
-    ev = threading.Event()
-    while True:
-        value = cond()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        ev.wait(0.02)
 
 
 def lines_of(proc: subprocess.Popen[str], stream: str) -> queue.Queue[str]:
