@@ -131,6 +131,9 @@ class RobotModel:
     lower: np.ndarray = field(init=False, repr=False)
     upper: np.ndarray = field(init=False, repr=False)
     velocity: np.ndarray = field(init=False, repr=False)
+    full_turn: np.ndarray = field(init=False, repr=False)
+    """Per joint: a revolute joint whose range spans a full turn (a value may be shifted by 2 pi
+    and stay within limits)."""
     _chains: dict[str, Chain] = field(init=False, repr=False, default_factory=dict)
     _frame_ids: dict[str, int] = field(init=False, repr=False, default_factory=dict)
     _continuous: bool = field(init=False, repr=False, default=False)
@@ -147,6 +150,9 @@ class RobotModel:
         self.velocity = np.array([j.velocity for j in self.joints])
         self._lower_tol = self.lower - 1e-9
         self._upper_tol = self.upper + 1e-9
+        self.full_turn = np.array(
+            [j.type != "prismatic" and j.upper - j.lower >= TWO_PI - 1e-9 for j in self.joints]
+        )
         for tip in self.tips:
             self.frame_id(tip)
 
@@ -432,7 +438,7 @@ class RobotModel:
             index.append(info.index)
             lower.append(info.lower)
             upper.append(info.upper)
-            wrap.append(info.type != "prismatic" and info.upper - info.lower >= TWO_PI - 1e-9)
+            wrap.append(bool(self.full_turn[info.index]))
         chain = Chain(
             tip=tip,
             placement=np.ascontiguousarray(np.array(placement).reshape(-1, 4, 4)),

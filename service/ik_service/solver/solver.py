@@ -93,9 +93,7 @@ class IKSolver:
         self.database_size = database_size
         self.database_seed = database_seed
         self._tips: dict[str, _TipContext] = {}
-        self._wrap = np.array(
-            [j.type != "prismatic" and j.upper - j.lower >= TWO_PI - 1e-9 for j in robot.joints]
-        )
+        self._wrap = robot.full_turn
         self._mid = robot.mid_values()
         self._names = robot.joint_names
 
