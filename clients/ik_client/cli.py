@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -293,6 +294,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         zopts = options_from_args(args, default_mode="peer", default_connect=[DEFAULT_ENDPOINT])
         with IKClient(options=zopts, timeout=args.timeout) as ik:
             return COMMANDS[args.command](ik, args)
+    except BrokenPipeError:  # e.g. `ik solve ... | head -1`: the reader left, not an error
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except TransportError as exc:
         print(f"ik: {exc}", file=sys.stderr)
         return 3
