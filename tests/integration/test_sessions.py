@@ -357,6 +357,32 @@ def test_bad_targets_counted_and_ignored(z, panda):
         st.halt()
 
 
+def test_huge_finite_targets_never_reach_the_references(z, panda):
+    """A finite but huge position or twist is rejected; every reference stays finite."""
+    q0, pose0 = start_pose(panda)
+    good = lists(pose0)
+    good["position"][0] += 0.01
+    with open_session(z, "panda", rate_hz=500, tau=0.05, initial=initial(panda, q0)) as s:
+        st = Streamer(s, good, 100, 5)
+        poll(lambda: (s.last_ref or {}).get("state") == "tracking", 3, "tracking")
+        o = good["orientation"]
+        hostile = [
+            {"seq": 10**6, "pose": {"position": [1e308, 0, 0], "orientation": o}},
+            {"seq": 10**6 + 1, "pose": good, "twist": [1e308, 0, 0, 0, 0, 0]},
+            {"seq": 10**6 + 2, "pose": good, "twist": [0, 0, 0, -1e300, 0, 0]},
+        ]
+        for msg in hostile:
+            s.send_raw(msgpack.packb(msg))
+        poll(lambda: (s.status or {}).get("rejected") == len(hostile), 3, "rejected count")
+        refs = list(s.refs(timeout=1.0, max_count=200))
+        assert len(refs) == 200
+        for r in refs:
+            assert all(math.isfinite(v) for v in r["position"] + r["velocity"]), r
+        assert refs[-1]["state"] == "tracking" and refs[-1]["target_seq"] < 10**6
+        poll(lambda: s.last_ref["pos_err"] < 1e-4, 3, "converged on the good target")
+        st.halt()
+
+
 def test_update_pause_resume_and_errors(z, panda):
     q0, pose0 = start_pose(panda)
     with open_session(z, "panda", rate_hz=200, initial=initial(panda, q0)) as s:

@@ -351,3 +351,31 @@ def clip_active(dq: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> int:  # pragm
             dq[i] = ub[i]
             active += 1
     return active
+
+
+@njit(cache=True)
+def reference_fault(
+    q: np.ndarray, dq: np.ndarray, lower: np.ndarray, upper: np.ndarray, vmax: np.ndarray
+) -> int:  # pragma: no cover - compiled
+    """Check a reference before it is published.
+
+    Args:
+        q: (n,) joint values [rad or m].
+        dq: (n,) joint velocities [rad/s or m/s].
+        lower, upper: (n,) hard position limits (``+-inf`` where unbounded).
+        vmax: (n,) velocity limits.
+
+    Returns:
+        0 when every value is finite, within its position limits (1e-9 tolerance) and its velocity
+        limit (relative 1e-9); else 1 (not finite), 2 (out of position limits) or 3 (over a
+        velocity limit), the first failing test in that order.
+    """
+    code = 0
+    for k in range(q.shape[0]):
+        if not (np.isfinite(q[k]) and np.isfinite(dq[k])):
+            return 1
+        if q[k] < lower[k] - 1e-9 or q[k] > upper[k] + 1e-9:
+            code = 2
+        elif code == 0 and abs(dq[k]) > vmax[k] * (1.0 + 1e-9) + 1e-12:
+            code = 3
+    return code

@@ -28,7 +28,7 @@ import numpy as np
 
 from ik_service.diffik import _kernels
 from ik_service.diffik.params import SessionParams
-from ik_service.diffik.tick import DiffIK, StepInfo
+from ik_service.diffik.tick import FAULTS, DiffIK, StepInfo
 from ik_service.errors import IKError, InvalidOptions, InvalidSeed, InvalidTarget
 from ik_service.models.robot import RobotModel
 from ik_service.solver.types import parse_pose
@@ -209,6 +209,8 @@ class Session:
         self.targets = 0
         self.states = 0
         self.halts = 0
+        self.faults = 0
+        self._faulted_seq: int | None = None  # a target whose step was withheld: not resumed
         self.last_lateness_ns = 0
         self.max_lateness_ns = 0
         self.last_error = ""
@@ -257,6 +259,7 @@ class Session:
                 twist = np.asarray(raw, dtype=float).reshape(-1)
                 if twist.shape != (6,) or not np.all(np.isfinite(twist)):
                     raise InvalidTarget("twist must be 6 finite numbers [vx, vy, vz, wx, wy, wz]")
+            self.core.check_target(se3[1], twist)
         except (KeyError, TypeError, ValueError, IKError) as exc:
             self.reject(_describe(exc, "target"))
             return False
@@ -372,6 +375,7 @@ class Session:
         core = self.core
         dt = self.dt
         info: StepInfo | None = None
+        e: np.ndarray | None = None
 
         if state is State.TRACKING and (self._closing or self._paused or not fresh):
             reason = self._closing or ("paused" if self._paused else "stale_target")
@@ -389,14 +393,21 @@ class Session:
                 self._closing = "idle_timeout"
                 self._close(now)
                 return
-            if fresh and not self._paused:
+            if (
+                fresh
+                and not self._paused
+                and target is not None
+                and target.seq != self._faulted_seq
+            ):
                 state = self._change(State.TRACKING, "target", now)
 
         if state is State.TRACKING:
             assert target is not None
             info = core.track(target.pose, target.twist, dt, age_ns / 1e9 if age_ns else 0.0)
             e = info.e
-        else:
+            if info.fault:
+                state = self._fault(info.fault, target, now)
+        if state is not State.TRACKING:
             if state is State.HALTING:
                 if core.halt(dt):
                     state = self._change(State.HALTED, "halted", now)
@@ -420,8 +431,8 @@ class Session:
                 info = core.evaluate(target.pose)
                 e = info.e
         if e is not None:
-            self._pos_err = math.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2])
-            self._rot_err = math.sqrt(e[3] * e[3] + e[4] * e[4] + e[5] * e[5])
+            self._pos_err = math.hypot(e[0], e[1], e[2])
+            self._rot_err = math.hypot(e[3], e[4], e[5])
         self._publish(now, target, age_ns, info)
         if now - self._last_status_ns >= STATUS_PERIOD_NS:
             self._send_status(now)
@@ -520,6 +531,18 @@ class Session:
                 }
             )
 
+    def _fault(self, code: int, target: Target, now: int) -> State:
+        """A step that would have published a bad reference (undone by the core): halt.
+
+        The reference halts from the last good one; the target that caused it is not tracked
+        again (a newer target resumes tracking).
+        """
+        self.faults += 1
+        self._faulted_seq = target.seq
+        self.last_error = f"{FAULTS[code]}: target seq {target.seq} was not followed"
+        self.halts += 1
+        return self._change(State.HALTING, FAULTS[code], now)
+
     def _apply_commands(self) -> None:
         with self._lock:
             commands, self._commands = self._commands, []
@@ -575,6 +598,7 @@ class Session:
             "targets": self.targets,
             "states": self.states,
             "halts": self.halts,
+            "faults": self.faults,
             "target_seq": target.seq if target is not None else None,
             "target_age_s": (now - target.arrival_ns) / 1e9 if target is not None else None,
             "pos_err": self._pos_err,

@@ -29,6 +29,7 @@ error obeys ``de/dt = -K e`` to first order: it decays at the time constants ``t
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import NamedTuple, TypeAlias
 
 import numpy as np
@@ -36,7 +37,8 @@ import pinocchio as pin
 
 from ik_service.diffik import _kernels
 from ik_service.diffik.params import SessionParams
-from ik_service.models.robot import RobotModel
+from ik_service.errors import InvalidTarget
+from ik_service.models.robot import PRISMATIC, RobotModel
 
 DEFAULT_VELOCITY = 1.0
 """Velocity limit [rad/s] or [m/s] used for a joint whose URDF gives none (0 or not finite)."""
@@ -68,6 +70,14 @@ def warmup() -> None:
                    e, J6, R, p, np.zeros(7))  # fmt: skip
 
 
+FAULTS = {
+    1: "non_finite_reference",
+    2: "reference_out_of_limits",
+    3: "reference_over_velocity_limit",
+}
+"""Why a computed reference was withheld (:attr:`StepInfo.fault`)."""
+
+
 class StepInfo(NamedTuple):
     """What one tracking step computed (at the reference before the step).
 
@@ -81,6 +91,9 @@ class StepInfo(NamedTuple):
         scale: velocity-limit scale applied (1.0 when no limit was active).
         clamped: number of joints whose velocity was clamped by a position limit (or, for the QP,
             whose bound is active).
+        fault: 0, or the :data:`FAULTS` code of a step that would have produced a non-finite or
+            out-of-limit reference: the step was undone (:attr:`DiffIK.q` and :attr:`DiffIK.dq`
+            are those before it).
 
     """
 
@@ -90,6 +103,7 @@ class StepInfo(NamedTuple):
     J: np.ndarray
     scale: float
     clamped: int
+    fault: int = 0
 
     @property
     def pose(self) -> pin.SE3:
@@ -131,6 +145,7 @@ class DiffIK:
         self.q = np.array(initial, dtype=float)
         self.dq = np.zeros(self.n)
         self._wrap = np.array([j.type == "continuous" for j in robot.joints], dtype=np.bool_)
+        _wrap_angles(self.q, self._wrap)
         self._values_are_q = robot.nq == robot.n
         self._model = self.robot.model
         self._data = self.robot.data
@@ -147,6 +162,13 @@ class DiffIK:
         self._chain = (chain.placement, chain.axis, chain.kind, chain.tip_placement, chain.index)
         self._eye6 = np.eye(6)
         self._qp_failures = 0
+        self._q_prev = np.empty(n)
+        self._dq_prev = np.empty(n)
+        self._hard_lo = robot.lower
+        self._hard_hi = robot.upper
+        self.max_distance, self.max_linear_speed, self.max_angular_speed = _input_bounds(
+            robot, self.tip
+        )
         self.params = params
         self.set_params(params)
 
@@ -175,6 +197,33 @@ class DiffIK:
         self.exact = params.exact_jacobian
         self.use_qp = params.solver == "qp"
         self.params = params
+
+    # -- input bounds ----------------------------------------------------------------------------
+
+    def check_target(self, position: np.ndarray, twist: np.ndarray | None) -> None:
+        """Refuse a target no motion of this arm could follow (see :func:`_input_bounds`).
+
+        Args:
+            position: desired tip position (3,) [m], world frame.
+            twist: optional feed-forward twist (6,) ``[v; w]`` [m/s, rad/s].
+
+        Raises:
+            InvalidTarget: naming the bound that the target exceeds.
+        """
+        d = math.hypot(*position)  # no overflow on huge finite values
+        if not d <= self.max_distance:
+            raise InvalidTarget(
+                f"target position is {d:.6g} m from the base; at most {self.max_distance:.4g} m "
+                f"(twice the reach of tip '{self.tip}' plus 1 m) is accepted"
+            )
+        if twist is not None:
+            v, w = math.hypot(*twist[:3]), math.hypot(*twist[3:])
+            if not (v <= self.max_linear_speed and w <= self.max_angular_speed):
+                raise InvalidTarget(
+                    f"twist [{v:.6g} m/s, {w:.6g} rad/s] is faster than this arm can move its tip; "
+                    f"at most {self.max_linear_speed:.4g} m/s and {self.max_angular_speed:.4g} "
+                    "rad/s are accepted"
+                )
 
     # -- ticks -----------------------------------------------------------------------------------
 
@@ -228,6 +277,16 @@ class DiffIK:
         if twist is not None and advance > 0.0:
             p_d = p_d + advance * twist[:3]
             R_d = np.ascontiguousarray(pin.exp3(advance * twist[3:]) @ R_d)
+        np.copyto(self._q_prev, self.q)
+        np.copyto(self._dq_prev, self.dq)
+        scale, clamped = self._step(R_d, p_d, twist, dt)
+        fault = self._check()
+        return StepInfo(self._R, self._p, self._e, self._J, scale, clamped, fault)
+
+    def _step(
+        self, R_d: np.ndarray, p_d: np.ndarray, twist: np.ndarray | None, dt: float
+    ) -> tuple[float, int]:
+        """The step of :meth:`track` (DLS or QP); returns (velocity scale, clamped joints)."""
         e, J, R, p = self._e, self._J, self._R, self._p
         if self.use_qp:
             _kernels.linearize_chain(*self._chain, self.q, p_d, R_d, self.exact, e, J, R, p)
@@ -238,7 +297,7 @@ class DiffIK:
             dq, clamped = self._qp(J, V, dt)
             self.dq[:] = dq
             _kernels.integrate(self.q, self.dq, dt, self.lo, self.hi, self._wrap)
-            return StepInfo(R, p, e, J, 1.0, clamped)
+            return 1.0, clamped
         has_twist = twist is not None
         scale, clamped = _kernels.track(
             *self._chain,
@@ -261,7 +320,17 @@ class DiffIK:
             p,
             self.dq,
         )
-        return StepInfo(R, p, e, J, scale, clamped)
+        return scale, clamped
+
+    def _check(self) -> int:
+        """Undo the last step if its reference is not publishable; its fault code (0: fine)."""
+        fault = int(
+            _kernels.reference_fault(self.q, self.dq, self._hard_lo, self._hard_hi, self.vmax)
+        )
+        if fault:
+            np.copyto(self.q, self._q_prev)
+            np.copyto(self.dq, self._dq_prev)
+        return fault
 
     def halt(self, dt: float) -> bool:
         """One step of the smooth halt: a linear ramp of :attr:`dq` to zero, direction kept.
@@ -288,9 +357,13 @@ class DiffIK:
         self.dq[:] = 0.0
 
     def resync(self, values: np.ndarray) -> None:
-        """Move the reference to measured joint values (while holding)."""
+        """Move the reference to measured joint values (while holding).
+
+        Continuous joints are wrapped into ``(-pi, pi]`` (a multi-turn reading is one angle).
+        """
         self.q[:] = values
         self.dq[:] = 0.0
+        _wrap_angles(self.q, self._wrap)
 
     def error(self, target: Target) -> tuple[pin.SE3, np.ndarray]:
         """Tip pose at :attr:`q` and its world-aligned split error to ``target`` (copies)."""
@@ -339,3 +412,28 @@ class DiffIK:
                 dq /= ratio
             return dq, self._clamp_position(dq, dt)
         return dq, active  # clipped: the solver's tolerance must not leak past the limits
+
+
+def _wrap_angles(q: np.ndarray, wrap: np.ndarray) -> None:
+    """Wrap ``q[wrap]`` into ``(-pi, pi]`` in place."""
+    if wrap.any():
+        q[wrap] = math.pi - np.mod(math.pi - q[wrap], 2.0 * math.pi)
+
+
+def _input_bounds(robot: RobotModel, tip: str) -> tuple[float, float, float]:
+    """Largest target distance [m] and feed-forward speeds [m/s, rad/s] a session accepts.
+
+    With ``r`` the reach of the tip (:meth:`RobotModel.reach`), ``w`` the sum of the chain's
+    revolute velocity limits and ``u`` the sum of its prismatic ones, the tip can move no faster
+    than ``w r + u`` [m/s] and turn no faster than ``w`` [rad/s]. A session accepts targets within
+    ``2 r + 1`` m of the world origin and twists up to twice those speeds plus one (unit per
+    second): generous for teleoperation, and far from anything that overflows the math.
+    """
+    chain = robot.chain(tip)
+    v = np.where((robot.velocity > 0) & np.isfinite(robot.velocity), robot.velocity, 0.0)
+    v = np.where(v > 0, v, DEFAULT_VELOCITY)[chain.index]
+    prismatic = chain.kind == PRISMATIC
+    reach = robot.reach(tip)
+    w = float(v[~prismatic].sum())
+    u = float(v[prismatic].sum())
+    return 2.0 * reach + 1.0, 2.0 * (w * reach + u) + 1.0, 2.0 * w + 1.0

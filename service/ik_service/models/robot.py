@@ -22,6 +22,10 @@ REVOLUTE, PRISMATIC = 0, 1
 _UNBOUNDED = 1e10
 TWO_PI = 2.0 * math.pi
 
+MAX_UNBOUNDED_VALUE = 1e6
+"""Largest magnitude accepted for the value of a joint without limits (a continuous joint) [rad]
+or [m]: multi-turn encoder readings fit, and nothing near overflow reaches the math."""
+
 
 @dataclass(frozen=True)
 class JointInfo:
@@ -148,8 +152,8 @@ class RobotModel:
         self.lower = np.array([j.lower for j in self.joints])
         self.upper = np.array([j.upper for j in self.joints])
         self.velocity = np.array([j.velocity for j in self.joints])
-        self._lower_tol = self.lower - 1e-9
-        self._upper_tol = self.upper + 1e-9
+        self._lower_tol = np.maximum(self.lower - 1e-9, -MAX_UNBOUNDED_VALUE)
+        self._upper_tol = np.minimum(self.upper + 1e-9, MAX_UNBOUNDED_VALUE)
         self.full_turn = np.array(
             [j.type != "prismatic" and j.upper - j.lower >= TWO_PI - 1e-9 for j in self.joints]
         )
@@ -368,6 +372,13 @@ class RobotModel:
         if not np.all(np.isfinite(arr)):
             bad = [self.joint_names[i] for i in np.flatnonzero(~np.isfinite(arr))]
             raise InvalidSeed(f"{what} is not finite for joints {bad}")
+        huge = np.flatnonzero(np.abs(arr) > MAX_UNBOUNDED_VALUE)
+        if huge.size:
+            j = self.joints[int(huge[0])]
+            raise InvalidSeed(
+                f"{what} value {arr[huge[0]]:.6g} of joint '{j.name}' is out of range; "
+                f"values of joints without limits must be within +-{MAX_UNBOUNDED_VALUE:g}"
+            )
         i = int(np.flatnonzero((arr < self._lower_tol) | (arr > self._upper_tol))[0])
         j = self.joints[i]
         raise InvalidSeed(
@@ -452,6 +463,21 @@ class RobotModel:
         )
         self._chains[tip] = chain
         return chain
+
+    def reach(self, tip: str | None = None) -> float:
+        """An upper bound of the distance from the world origin to the tip [m].
+
+        The sum, along the chain, of every joint placement's translation, the tip placement's,
+        and each prismatic joint's largest travel: no configuration puts the tip farther away.
+        """
+        chain = self.chain(tip)
+        r = float(np.linalg.norm(chain.placement[:, :3, 3], axis=1).sum())
+        r += float(np.linalg.norm(chain.tip_placement[:3, 3]))
+        for k in np.flatnonzero(chain.kind == PRISMATIC):
+            lo, hi = chain.lower[k], chain.upper[k]
+            bounded = math.isfinite(lo) and math.isfinite(hi)
+            r += max(abs(lo), abs(hi)) if bounded else MAX_UNBOUNDED_VALUE
+        return r
 
     # -- description -----------------------------------------------------------------------------
 

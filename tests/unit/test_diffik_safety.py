@@ -1,0 +1,148 @@
+"""Safety of streamed sessions against hostile or careless inputs: what reaches the robot."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from ik_service.diffik import Session, SessionParams, State
+from ik_service.diffik.session import Target
+from ik_service.diffik.tick import DiffIK, warmup
+from ik_service.models import load_preset
+from ik_service.solver.types import parse_pose, pose_to_lists
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.ns = 1_000_000_000
+
+    def __call__(self) -> int:
+        return self.ns
+
+
+@pytest.fixture(scope="module")
+def panda():
+    warmup()
+    return load_preset("panda")
+
+
+def make(robot, **params):
+    clock = Clock()
+    refs: list[dict] = []
+    statuses: list[dict] = []
+    q0 = robot.mid_values()
+    q0[3] = -1.6
+    s = Session(
+        "s1", "panda", robot, SessionParams(**params), q0,
+        publish_ref=refs.append, publish_status=statuses.append, clock=clock,
+    )  # fmt: skip
+    return s, clock, refs, statuses
+
+
+def run(s, clock, n):
+    for _ in range(n):
+        clock.ns += s.period_ns
+        s.tick()
+
+
+def legal(robot, refs, vmax):
+    for r in refs:
+        q, dq = np.array(r["position"]), np.array(r["velocity"])
+        assert np.all(np.isfinite(q)) and np.all(np.isfinite(dq)), r
+        assert robot.within_limits(q, tol=1e-9)
+        assert np.all(np.abs(dq) <= vmax * (1 + 1e-9) + 1e-12)
+
+
+def test_huge_finite_target_or_twist_is_rejected_and_never_reaches_the_reference(panda):
+    s, clock, refs, _ = make(panda)
+    p, o = pose_to_lists(panda.fk(s.core.q))
+    assert s.offer_target({"seq": 1, "pose": {"position": p, "orientation": o}})
+    run(s, clock, 5)
+    hostile = [
+        {"seq": 2, "pose": {"position": [1e308, 0.0, 0.0], "orientation": o}},
+        {"seq": 3, "pose": {"position": [0.0, -1e300, 1e300], "orientation": o}},
+        {"seq": 4, "pose": {"position": [60.0, 0.0, 0.0], "orientation": o}},  # far beyond reach
+        {"seq": 5, "pose": {"position": p, "orientation": o}, "twist": [1e308, 0, 0, 0, 0, 0]},
+        {"seq": 6, "pose": {"position": p, "orientation": o}, "twist": [0, 0, 0, 0, 0, 1e5]},
+    ]
+    for msg in hostile:
+        assert not s.offer_target(msg)
+        run(s, clock, 2)
+    assert s.rejected == len(hostile)
+    assert "m from the base" in s.status_message()["last_error"] or "twist" in s.last_error
+    assert s.state is State.TRACKING
+    # valid targets are still followed, and every reference is finite and within limits
+    near = {"position": [p[0] + 0.02, p[1], p[2]], "orientation": o}
+    for seq in range(7, 47):  # a 100 Hz stream for 0.4 s
+        assert s.offer_target({"seq": seq, "pose": near})
+        run(s, clock, 5)
+    assert s.state is State.TRACKING and refs[-1]["pos_err"] < 1e-3
+    legal(panda, refs, s.core.vmax)
+
+
+def test_a_target_within_reach_bounds_is_accepted(panda):
+    core = DiffIK(panda, SessionParams(), panda.mid_values())
+    reach = panda.reach(core.tip)
+    assert 0.8 < reach < 2.0  # a Panda reaches about 0.85 m: the bound is an upper bound
+    for q in np.random.default_rng(0).uniform(panda.lower, panda.upper, (200, 7)):
+        p = panda.fk(q, core.tip).translation
+        assert np.linalg.norm(p) <= reach + 1e-9
+        core.check_target(p, None)
+
+
+def test_a_step_that_would_publish_nan_is_withheld_halts_and_recovers(panda):
+    """The last line of defence: a target that slipped past the input checks."""
+    s, clock, refs, statuses = make(panda)
+    p, o = pose_to_lists(panda.fk(s.core.q))
+    far = {"position": [p[0] + 0.1, p[1], p[2]], "orientation": o}
+    assert s.offer_target({"seq": 1, "pose": far})
+    run(s, clock, 20)
+    moving = np.abs(np.array(refs[-1]["velocity"])).max()
+    assert moving > 0
+    # put a poisonous target straight into the slot, bypassing offer_target's checks
+    bad = parse_pose([1e308, 0.0, 0.0], o)
+    s._target = Target(2, bad, None, clock.ns, [1e308, 0.0, 0.0], o)
+    run(s, clock, 1)
+    assert s.faults == 1
+    assert s.state is State.HALTING and s.reason == "non_finite_reference"
+    assert statuses[-1]["reason"] == "non_finite_reference" and statuses[-1]["faults"] == 1
+    run(s, clock, 200)  # it halts from the last good reference, and does not track that target
+    assert s.state is State.HALTED
+    assert refs[-1]["velocity"] == [0.0] * 7
+    legal(panda, refs, s.core.vmax)
+    steps = np.abs(np.diff([r["position"] for r in refs], axis=0))
+    assert np.all(steps <= s.core.vmax * s.dt * (1 + 1e-9))
+    # the next valid target resumes tracking
+    for seq in range(3, 63):  # a 100 Hz stream for 0.6 s
+        assert s.offer_target({"seq": seq, "pose": {"position": p, "orientation": o}})
+        run(s, clock, 5)
+    assert s.state is State.TRACKING and refs[-1]["pos_err"] < 1e-3
+    legal(panda, refs, s.core.vmax)
+
+
+def test_core_undoes_a_non_finite_step(panda):
+    core = DiffIK(panda, SessionParams(), panda.mid_values())
+    q0, dq0 = core.q.copy(), core.dq.copy()
+    info = core.track(parse_pose([1e308, 0.0, 0.0], [0, 0, 0, 1]), None, 0.002)
+    assert info.fault == 1
+    np.testing.assert_array_equal(core.q, q0)
+    np.testing.assert_array_equal(core.dq, dq0)
+
+
+def test_state_values_of_unbounded_joints_are_bounded():
+    from tests.unit.urdfs import MIXED
+
+    from ik_service.errors import InvalidSeed
+    from ik_service.models import model_from_urdf
+
+    wrist = model_from_urdf("mixed", MIXED, "tool")
+    cont = [j.index for j in wrist.joints if j.type == "continuous"]
+    assert cont
+    values = wrist.mid_values()
+    values[cont[0]] = 1e308
+    with pytest.raises(InvalidSeed, match="without limits"):
+        wrist.check_values(values)
+    values[cont[0]] = 1000.0 * math.pi  # a multi-turn encoder reading is fine
+    wrist.check_values(values)
