@@ -383,6 +383,23 @@ def test_huge_finite_targets_never_reach_the_references(z, panda):
         st.halt()
 
 
+def test_a_huge_seq_does_not_lock_the_session(z, panda):
+    """seq 2^64-1 is accepted, but the owner's stream takes over once that target is stale."""
+    q0, pose0 = start_pose(panda)
+    good = lists(pose0)
+    good["position"][0] += 0.01
+    with open_session(
+        z, "panda", rate_hz=500, tau=0.05, stale_timeout=0.1, initial=initial(panda, q0)
+    ) as s:
+        st = Streamer(s, good, 100, 10)
+        poll(lambda: (s.last_ref or {}).get("state") == "tracking", 3, "tracking")
+        s.send_raw(msgpack.packb({"seq": 2**64 - 1, "pose": good}))
+        poll(lambda: (s.last_ref or {}).get("target_seq") == 2**64 - 1, 3, "the huge seq used")
+        poll(lambda: (s.last_ref or {}).get("target_seq", 2**64) < 10**6, 3, "the stream again")
+        assert s.last_ref["state"] == "tracking"
+        st.halt()
+
+
 def test_update_pause_resume_and_errors(z, panda):
     q0, pose0 = start_pose(panda)
     with open_session(z, "panda", rate_hz=200, initial=initial(panda, q0)) as s:

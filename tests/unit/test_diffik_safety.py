@@ -146,3 +146,25 @@ def test_state_values_of_unbounded_joints_are_bounded():
         wrist.check_values(values)
     values[cont[0]] = 1000.0 * math.pi  # a multi-turn encoder reading is fine
     wrist.check_values(values)
+
+
+def test_one_message_cannot_lock_a_session_with_its_seq(panda):
+    s, clock, refs, _ = make(panda, stale_timeout=0.1)
+    p, o = pose_to_lists(panda.fk(s.core.q))
+    pose = {"position": [p[0] + 0.01, p[1], p[2]], "orientation": o}
+    assert s.offer_target({"seq": 2**64 - 1, "pose": pose})
+    run(s, clock, 1)
+    # while that stream is fresh, older seqs are refused (no replays, no reordering)
+    assert not s.offer_target({"seq": 5, "pose": pose})
+    assert "not newer" in s.last_error
+    # a publisher that keeps sending is followed again once the locking target went stale
+    accepted_at = None
+    for seq in range(6, 60):  # 100 Hz for 0.54 s
+        if s.offer_target({"seq": seq, "pose": pose}):
+            accepted_at = accepted_at or seq
+        run(s, clock, 5)
+    assert accepted_at is not None and accepted_at <= 6 + 11  # within stale_timeout plus a period
+    assert refs[-1]["target_seq"] == 59 and s.state is State.TRACKING
+    assert refs[-1]["pos_err"] < 1e-3
+    # within a fresh stream the rule is unchanged: not newer is rejected
+    assert not s.offer_target({"seq": 59, "pose": pose})

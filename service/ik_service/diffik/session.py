@@ -248,8 +248,11 @@ class Session:
             if isinstance(seq, bool) or not isinstance(seq, int) or seq < 0:
                 raise InvalidTarget(f"seq must be an integer >= 0, got {seq!r}")
             last = self._last_target_seq
-            if last is not None and seq <= last:
-                raise InvalidTarget(f"seq {seq} is not newer than the last accepted seq {last}")
+            if last is not None and seq <= last and not self._stream_interrupted(now):
+                raise InvalidTarget(
+                    f"seq {seq} is not newer than the last accepted seq {last} (a stream may "
+                    "start over at any seq after a pause longer than stale_timeout)"
+                )
             pose = msg["pose"]
             position, orientation = pose["position"], pose["orientation"]
             se3 = parse_pose(position, orientation, "target pose")
@@ -267,6 +270,17 @@ class Session:
         self._target = Target(seq, se3, twist, now, list(position), list(orientation))
         self.targets += 1
         return True
+
+    def _stream_interrupted(self, now: int) -> bool:
+        """True when no target was accepted for longer than ``stale_timeout``.
+
+        The sequence rule: a target is accepted when its ``seq`` is greater than the last
+        accepted one, or when the last accepted target is stale (its stream was interrupted), so
+        a new publisher or a restarted client resynchronises with any ``seq`` once the session
+        has stopped following the old stream, and no single message can lock a session.
+        """
+        target = self._target
+        return target is None or now - target.arrival_ns > self._stale_ns
 
     def offer_state(self, msg: Mapping[str, Any]) -> bool:
         """Put a measured-joints message (``seq``, ``joints: {name, position}``) in the slot.
