@@ -25,6 +25,13 @@ class IKError(Exception):
         super().__init__(message)
         self.message = message
 
+    @classmethod
+    def relayed(cls, message: str) -> IKError:
+        """An error of this class carrying only its message (reported by another process)."""
+        exc = cls.__new__(cls)
+        IKError.__init__(exc, message)
+        return exc
+
 
 # --- core: models -------------------------------------------------------------------------------
 

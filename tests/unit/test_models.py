@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import numpy as np
@@ -17,8 +18,10 @@ from ik_service.errors import (
 )
 from ik_service.models import PRESETS, Registry, load_preset, model_from_urdf, robots_dir
 from ik_service.models.catalogue import shipped_urdfs
+from ik_service.models.urdf import UrdfLimits, check_urdf_text
 from ik_service.solver import kernel
 
+from . import urdf_hostile
 from .urdfs import MIXED, PLANAR, WHEEL
 
 
@@ -184,3 +187,53 @@ def test_so100_body_frame_named_like_locked_joint():
     assert "gripper" in so100.tips
     fid = so100.frame_id("gripper")
     assert so100.model.frames[fid].type == pin.FrameType.BODY
+
+
+# --- hostile URDFs: structure checked before Pinocchio builds anything ----------------------------
+
+
+@pytest.mark.parametrize(
+    ("text", "words"),
+    [
+        (urdf_hostile.star(4000, "fixed"), "link count is too large: 4001 > limit 1000"),
+        (urdf_hostile.chain(4000, "fixed"), "link count is too large: 4001 > limit 1000"),
+        (urdf_hostile.star(1000), "link count is too large: 1001 > limit 1000"),
+        (urdf_hostile.star(999), "degrees of freedom .* 999 > limit 64"),
+        (urdf_hostile.star(65), "degrees of freedom .* 65 > limit 64"),
+    ],
+)
+def test_huge_urdfs_are_refused_before_they_are_built(text, words):
+    with pytest.raises(TooLarge, match=words):
+        model_from_urdf("hostile", text, "l0", max_bytes=10_000_000)
+
+
+def test_deep_trees_are_refused_before_they_are_built():
+    deep = urdf_hostile.chain(400, "fixed")
+    limits = UrdfLimits(max_links=5000, max_joints=5000)
+    with pytest.raises(TooLarge, match=r"tree depth .* 257 > limit 256"):
+        check_urdf_text(deep, limits)
+    check_urdf_text(deep, dataclasses.replace(limits, max_depth=401))
+
+
+def test_locked_joints_do_not_count_as_degrees_of_freedom():
+    text = urdf_hostile.star(70)
+    lock = [f"j{i}" for i in range(10)]
+    check_urdf_text(text, UrdfLimits(), lock)
+    model = model_from_urdf("wide", text, "l20", lock + [f"j{i}" for i in range(21, 70)])
+    assert model.n == 11
+
+
+@pytest.mark.parametrize(
+    ("text", "words"),
+    [
+        (urdf_hostile.cycle(), "cycle|root"),
+        (urdf_hostile.two_roots(), "exactly one root"),
+        (urdf_hostile.arm().replace('<child link="tool"/>', '<child link="nowhere"/>'),
+         "not declared"),
+        (urdf_hostile.arm().replace('<child link="tool"/>', '<child link="l1"/>'),
+         "child of two joints"),
+    ],
+)  # fmt: skip
+def test_urdfs_that_are_not_one_tree_are_refused(text, words):
+    with pytest.raises(InvalidModel, match=words):
+        check_urdf_text(text)

@@ -11,7 +11,7 @@ from ik_service.errors import InvalidModel, ModelExists, ModelNotFound
 from ik_service.models.catalogue import urdf_path
 from ik_service.models.presets import PRESETS
 from ik_service.models.robot import RobotModel
-from ik_service.models.urdf import MAX_URDF_BYTES, build_model
+from ik_service.models.urdf import MAX_URDF_BYTES, UrdfLimits, build_model
 
 MODEL_ID = re.compile(r"^[a-z0-9_-]{1,64}$")
 """Valid model ids (they appear in zenoh key expressions)."""
@@ -47,6 +47,7 @@ def model_from_urdf(
     *,
     tips: Iterable[str] = (),
     max_bytes: int = MAX_URDF_BYTES,
+    limits: UrdfLimits | None = None,
     description: str = "",
 ) -> RobotModel:
     """Build a model from URDF text (parsed safely; meshes are never read).
@@ -57,7 +58,9 @@ def model_from_urdf(
         tip: default tip frame.
         lock: joints to lock at their neutral value (clamped into limits).
         tips: further tip frames to advertise.
-        max_bytes: size limit of the text.
+        max_bytes: size limit of the text (when ``limits`` is not given).
+        limits: structural bounds checked before the model is built (default: ``UrdfLimits``
+            with ``max_bytes``).
         description: one line for listings.
 
     Raises:
@@ -65,10 +68,11 @@ def model_from_urdf(
 
     """
     check_model_id(model_id)
-    full, _ = build_model(urdf, max_bytes)
+    lock = list(lock)
+    full, _ = build_model(urdf, limits or UrdfLimits(max_bytes=max_bytes), lock)
     all_tips = [tip, *[t for t in tips if t != tip]]
     return RobotModel.from_pinocchio(
-        model_id, full, tips=all_tips, lock=list(lock), source="urdf", description=description
+        model_id, full, tips=all_tips, lock=lock, source="urdf", description=description
     )
 
 

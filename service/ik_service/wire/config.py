@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from ik_service.errors import InvalidOptions
+from ik_service.models.urdf import UrdfLimits
 
 
 @dataclass
@@ -23,6 +24,13 @@ class Limits:
         max_models: most models held (presets plus registered ones).
         max_timeout_ms: largest ``timeout_ms`` of a solve [ms].
         max_iterations: largest ``max_iterations`` of a solve.
+        max_links: most ``<link>`` elements in a registered URDF.
+        max_joints: most ``<joint>`` elements in a registered URDF.
+        max_dof: most degrees of freedom a registered model keeps movable (after locking).
+        max_depth: deepest kinematic tree of a registered URDF (links from the root).
+        build_memory_mb: address-space cap of the child process that first builds a registered
+            model [MiB].
+        build_timeout_s: longest that child may take [s].
     """
 
     queue_size: int = 256
@@ -32,6 +40,22 @@ class Limits:
     max_models: int = 64
     max_timeout_ms: float = 10_000.0
     max_iterations: int = 10_000
+    max_links: int = 1000
+    max_joints: int = 1000
+    max_dof: int = 64
+    max_depth: int = 256
+    build_memory_mb: int = 2048
+    build_timeout_s: float = 30.0
+
+    def urdf(self) -> UrdfLimits:
+        """The bounds a registered URDF is checked against before it is built."""
+        return UrdfLimits(
+            max_bytes=self.max_urdf_bytes,
+            max_links=self.max_links,
+            max_joints=self.max_joints,
+            max_dof=self.max_dof,
+            max_depth=self.max_depth,
+        )
 
 
 @dataclass

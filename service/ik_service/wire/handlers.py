@@ -222,7 +222,7 @@ def register(
         registry: where to add it.
         model_id: the new id.
         request: a checked register request.
-        limits: size limits (``max_urdf_bytes``, ``max_models``).
+        limits: size limits (``max_urdf_bytes`` and the other URDF bounds, ``max_models``).
         check_count: enforce ``max_models`` (the service process does; workers follow it).
 
     Raises:
@@ -240,7 +240,7 @@ def register(
         request["tip"],
         request.get("lock", ()),
         tips=request.get("tips", ()),
-        max_bytes=limits.max_urdf_bytes,
+        limits=limits.urdf(),
         description=request.get("description", ""),
     )
     if check_count and len(registry) >= limits.max_models:

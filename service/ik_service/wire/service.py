@@ -56,8 +56,9 @@ import numpy as np
 import pinocchio as pin
 import zenoh
 
-from ik_service.errors import IKError, MalformedRequest, ModelNotFound, TooLarge
-from ik_service.models import Registry, RobotModel
+from ik_service.errors import Busy, IKError, MalformedRequest, ModelExists, ModelNotFound, TooLarge
+from ik_service.models import Registry, RobotModel, check_model_id
+from ik_service.models.urdf import check_urdf_text
 from ik_service.solver.types import (
     IterationRecord,
     SolveOptions,
@@ -65,9 +66,10 @@ from ik_service.solver.types import (
     Status,
     make_pose,
 )
-from ik_service.wire import codec, codes, handlers
+from ik_service.wire import builder, codec, codes, handlers
 from ik_service.wire.codes import Code
 from ik_service.wire.config import ServiceConfig
+from ik_service.wire.registrar import Registrar
 from ik_service.wire.worker import Job, SolverState, WorkerPool, trace_of
 
 log = logging.getLogger("ik_service.wire.service")
@@ -177,7 +179,7 @@ class IKService:
         self._queryables: list[Any] = []
         self._served: set[str] = set()  # keys of the per-model queryables
         self._token: Any = None
-        self._register_lock = threading.Lock()
+        self.registrar = Registrar()
         self._keys: dict[str, zenoh.KeyExpr] = {}
         self._described: dict[str, dict[str, Any]] = {}
 
@@ -186,6 +188,7 @@ class IKService:
     def start(self) -> None:
         """Start the workers, warm the fast path's solvers, open zenoh, declare, then the token."""
         self.pool.start(while_waiting=self._warm_local)
+        self.registrar.start()
         self.session = zenoh.open(self.zconf)
         self.zid = str(self.session.zid())
         self.sessions = self._session_manager()
@@ -227,6 +230,7 @@ class IKService:
         # timed out (tests/integration/test_service_topology.py covers the failover).
         self._queryables.clear()
         self._token = None
+        self.registrar.stop()
         if self.session is not None:
             self.session.close()
             self.session = None
@@ -653,35 +657,54 @@ class IKService:
         )
 
     def _on_register(self, query: zenoh.Query, model: str) -> None:
+        """Check the request here; build the model on the registrar's thread (see ``_register``)."""
         request = self._request(query, "register_request")
         if request is None:
             return
         rid = request.get("request_id")
+
+        def refuse(why: str) -> None:
+            self.reply(query, codec.error_body(rid, Busy(why)))
+
+        if not self.registrar.submit(
+            lambda: self._register(query, model, request),
+            lambda: refuse("the service is shutting down; retry on another instance"),
+        ):
+            refuse("registrations are queued up; retry in a few seconds")
+
+    def _register(self, query: zenoh.Query, model: str, request: dict[str, Any]) -> None:
+        """Register a model (registrar thread): checks, a capped child build, then in-process.
+
+        The URDF's structure is checked first (cheap, in-process), then the model is built once
+        in a child process with capped memory and time (:func:`builder.probe`), and only then
+        here, so a URDF that would crash or exhaust the builder costs the child alone.
+        """
+        rid = request.get("request_id")
         try:
-            with self._register_lock:
-                robot = handlers.register(
-                    self.registry, model, request, self.limits, check_count=True
-                )
-                msg = b"M" + msgpack.packb(
-                    [
-                        model,
-                        request["urdf"],
-                        request["tip"],
-                        list(request.get("lock", [])),
-                        list(request.get("tips", [])),
-                        request.get("description", ""),
-                    ],
-                    use_bin_type=True,
-                )
-                self.pool.register(msg)
-                if self.local is not None:
-                    try:
-                        self.local.warm(model)  # before the queryables: fast from the first query
-                    except Exception:
-                        log.exception(
-                            "fast path: cannot warm %s; its solves go to the workers", model
-                        )
-                self._declare_model(robot)
+            if model in self.registry:
+                raise ModelExists(model)
+            check_model_id(model)
+            check_urdf_text(request["urdf"], self.limits.urdf(), request.get("lock", ()))
+            builder.probe(model, request, self.limits)
+            robot = handlers.register(self.registry, model, request, self.limits, check_count=True)
+            msg = b"M" + msgpack.packb(
+                [
+                    model,
+                    request["urdf"],
+                    request["tip"],
+                    list(request.get("lock", [])),
+                    list(request.get("tips", [])),
+                    request.get("description", ""),
+                ],
+                use_bin_type=True,
+            )
+            self.pool.register(msg)
+            if self.local is not None:
+                try:
+                    self.local.warm(model)  # before the queryables: fast from the first query
+                except Exception:
+                    log.exception("fast path: cannot warm %s; its solves go to the workers", model)
+            self._declare_model(robot)
             log.info("model registered", extra={"model": model, "joints": robot.n})
             self.reply(query, handlers.info(robot, rid, self.zid))
         except IKError as exc:
