@@ -107,3 +107,18 @@ def test_urdfs_past_the_checks_cost_the_builder_child_not_the_service(services):
         assert svc.proc.poll() is None
         solve_ok(raw)
         assert {m["model"] for m in infos(raw)} == {"panda"}
+
+
+@pytest.mark.parametrize(
+    ("override", "words"),
+    [({"xyz": "1e308 0 0"}, "more than 1000 m"), ({"axis": "0 0 0"}, "is zero")],
+)
+def test_unusable_models_are_refused_at_registration(services, override, words):
+    with zenoh.open(zconf(services["strict"].endpoint)) as z:
+        raw = Raw(z)
+        r = register(raw, "unusable", urdf_hostile.arm(**override), "tool")
+        assert r["error_name"] == "INVALID_MODEL" and words in r["message"], r
+        assert "joint 'j2'" in r["message"]
+        r = raw.ask("ik/v1/unusable/svc/solve", {"v": 1, "target": TARGET})
+        assert r["error_name"] == "INVALID_GROUP_NAME"  # never registered, not FAILURE
+        solve_ok(raw)

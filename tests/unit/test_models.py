@@ -237,3 +237,35 @@ def test_locked_joints_do_not_count_as_degrees_of_freedom():
 def test_urdfs_that_are_not_one_tree_are_refused(text, words):
     with pytest.raises(InvalidModel, match=words):
         check_urdf_text(text)
+
+
+@pytest.mark.parametrize(
+    ("override", "words"),
+    [
+        ({"xyz": "1e308 0 0"}, "more than 1000 m"),
+        ({"xyz": "nan 0 0"}, "must be finite"),
+        ({"xyz": "0 0"}, "3 numbers"),
+        ({"rpy": "0 inf 0"}, "must be finite"),
+        ({"axis": "0 0 0"}, "is zero"),
+        ({"axis": "1e-9 0 0"}, "is zero"),
+        ({"axis": "x y z"}, "not a list of numbers"),
+        ({"limit": '<limit lower="1" upper="-1" effort="1" velocity="1"/>'}, "above upper"),
+        ({"limit": '<limit lower="-1" upper="1" effort="1" velocity="-3"/>'}, "negative"),
+        ({"limit": '<limit lower="-inf" upper="1" effort="1" velocity="1"/>'}, "finite"),
+    ],
+)
+def test_unusable_numbers_are_refused_naming_the_joint(override, words):
+    with pytest.raises(InvalidModel, match=words) as err:
+        model_from_urdf("bad", urdf_hostile.arm(**override), "tool")
+    assert "joint 'j2'" in err.value.message
+
+
+def test_huge_but_bounded_origins_give_a_model_whose_poses_are_checked():
+    ok = model_from_urdf("long", urdf_hostile.arm(xyz="999 0 0"), "tool")
+    ok.check_kinematics()
+    assert ok.reach() > 999
+
+
+def test_presets_pass_the_kinematics_check(registry):
+    for model in registry:
+        model.check_kinematics(samples=4)

@@ -191,3 +191,26 @@ def test_worker_state_solves_and_reports_per_target_errors() -> None:
     _, traces = msgpack.unpackb(traced[1:])
     assert traces[0]["trace"] and traces[0]["model"] == "ur5"
     assert state.handle(b"Z" + msgpack.packb([]))[:1] == b"E"
+
+
+def test_worker_that_cannot_load_a_model_answers_a_clear_error():
+    """The worker side of a registration failure: a clear code, never FAILURE with a traceback."""
+    from ik_service.wire.config import Limits
+    from ik_service.wire.worker import SolverState
+
+    from . import urdf_hostile
+
+    state = SolverState(["panda"], Limits())
+    msg = b"M" + msgpack.packb(["broken", urdf_hostile.arm(axis="0 0 0"), "tool", [], [], ""])
+    assert state.handle(msg)[:1] == b"E"
+    raw_request = msgpack.packb(
+        {
+            "v": 1,
+            "request_id": 7,
+            "target": {"position": [0.4, 0.1, 0.5], "orientation": [0, 0, 0, 1]},
+        }
+    )
+    answer = state.handle(b"S" + msgpack.packb(["broken", False, raw_request, None, 0]))
+    reply = msgpack.unpackb(answer[1:])
+    assert reply["error_name"] == "INVALID_MODEL" and "could not be loaded" in reply["message"]
+    assert reply["request_id"] == 7

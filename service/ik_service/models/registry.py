@@ -64,16 +64,19 @@ def model_from_urdf(
         description: one line for listings.
 
     Raises:
-        InvalidModel, TooLarge, JointNotFound, FrameNotFound: see the model builders.
+        InvalidModel, TooLarge, JointNotFound, FrameNotFound: see the model builders; also
+            InvalidModel when a tip's pose is not finite (:meth:`RobotModel.check_kinematics`).
 
     """
     check_model_id(model_id)
     lock = list(lock)
     full, _ = build_model(urdf, limits or UrdfLimits(max_bytes=max_bytes), lock)
     all_tips = [tip, *[t for t in tips if t != tip]]
-    return RobotModel.from_pinocchio(
+    robot = RobotModel.from_pinocchio(
         model_id, full, tips=all_tips, lock=lock, source="urdf", description=description
     )
+    robot.check_kinematics()
+    return robot
 
 
 def check_model_id(model_id: str) -> str:

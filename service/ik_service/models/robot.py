@@ -479,6 +479,31 @@ class RobotModel:
             r += max(abs(lo), abs(hi)) if bounded else MAX_UNBOUNDED_VALUE
         return r
 
+    def check_kinematics(self, samples: int = 16) -> None:
+        """Check that every tip's pose is finite and its chain well formed, or refuse the model.
+
+        Run on models built from user URDFs (after the text checks), at the mid-limit
+        configuration and at ``samples`` random ones (fixed rng seed, so it is deterministic).
+
+        Raises:
+            InvalidModel: naming the tip whose pose is not finite or whose chain has a degenerate
+                axis.
+        """
+        rng = np.random.default_rng(0)
+        configs = [self.mid_values(), *(self.random_values(rng) for _ in range(samples))]
+        for tip in self.tips:
+            chain = self.chain(tip)
+            if not np.all(np.isfinite(chain.axis)) or not np.all(np.isfinite(chain.placement)):
+                raise InvalidModel(f"the chain to tip '{tip}' has a degenerate joint axis")
+            for values in configs:
+                pose = self.fk(values, tip)
+                M = pose.homogeneous
+                if not np.all(np.isfinite(M)) or np.abs(M[:3, 3]).max() > 1e6:
+                    raise InvalidModel(
+                        f"the pose of tip '{tip}' is not finite (or over 1e6 m) at joint values "
+                        f"{np.round(values, 4).tolist()}: check the URDF's origins and axes"
+                    )
+
     # -- description -----------------------------------------------------------------------------
 
     def describe(self) -> dict[str, Any]:

@@ -7,12 +7,15 @@ itself: meshes are never needed or read.
 Before Pinocchio sees the text, :func:`check_urdf_text` checks its structure against
 :class:`UrdfLimits`: counts of links, joints and degrees of freedom (Pinocchio's data grows with
 the cube of the degrees of freedom), the depth of the kinematic tree (Pinocchio's builder recurses
-once per level), and a single root with no cycle. A URDF that passes cannot exhaust memory or the
-stack while it is built, and every failure names the offending element.
+once per level), a single root and no cycle, and every number that enters the kinematics (origins
+finite and within reach of their parent, axes finite and not zero, limits finite and ordered). A
+URDF that passes cannot exhaust memory or the stack while it is built, and every failure names the
+offending element.
 """
 
 from __future__ import annotations
 
+import math
 import re
 import xml.etree.ElementTree as ET
 from collections.abc import Iterable
@@ -41,6 +44,7 @@ class UrdfLimits:
         max_joints: number of ``<joint>`` elements (of the kinematic tree).
         max_dof: degrees of freedom left movable (after the locked joints).
         max_depth: links on the longest path from the root (the tree's depth).
+        max_offset: largest coordinate of a joint origin [m] (relative to its parent link).
     """
 
     max_bytes: int = MAX_URDF_BYTES
@@ -48,6 +52,7 @@ class UrdfLimits:
     max_joints: int = 1000
     max_dof: int = 64
     max_depth: int = 256
+    max_offset: float = 1000.0
 
 
 @dataclass(frozen=True)
@@ -74,7 +79,8 @@ def check_urdf_text(
     Raises:
         TooLarge: if the text, its links, joints, degrees of freedom or depth are over a limit.
         InvalidModel: if it declares a DOCTYPE or entities, is not well-formed XML, has no
-            ``<robot>`` root, is not one tree of links, or has a joint without a name or type.
+            ``<robot>`` root, is not one tree of links, or has a joint without a name or type, or
+            with an origin, axis or limit that is not a usable number.
 
     """
     if isinstance(limits, int):
@@ -118,6 +124,7 @@ def check_urdf_text(
         if child in parent_of:
             raise InvalidModel(f"link '{child}' is the child of two joints; a URDF is a tree")
         parent_of[child] = parent
+        _check_numbers(element, name, kind, limits.max_offset)
         if name not in locked:
             dof += _DOF.get(kind, 0)
         joints.append(UrdfJoint(name, kind))
@@ -135,6 +142,49 @@ def _link_ref(element: ET.Element, tag: str, joint: str) -> str:
     if not name:
         raise InvalidModel(f"joint '{joint}' needs <{tag} link=...>")
     return name
+
+
+def _floats(element: ET.Element | None, attr: str, default: str, what: str) -> list[float]:
+    if element is None:
+        return [float(v) for v in default.split()]
+    text = element.get(attr, default)
+    try:
+        values = [float(v) for v in text.split()]
+    except ValueError:
+        raise InvalidModel(f"{what}: {attr}='{text[:60]}' is not a list of numbers") from None
+    if len(values) != len(default.split()):
+        raise InvalidModel(f"{what}: {attr} must have {len(default.split())} numbers, got {text!r}")
+    if not all(math.isfinite(v) for v in values):
+        raise InvalidModel(f"{what}: {attr}='{text[:60]}' must be finite")
+    return values
+
+
+def _check_numbers(element: ET.Element, name: str, kind: str, max_offset: float) -> None:
+    """Origin, axis and limits of one joint: finite, bounded, not degenerate."""
+    what = f"joint '{name}'"
+    origin = element.find("origin")
+    xyz = _floats(origin, "xyz", "0 0 0", f"{what} <origin>")
+    _floats(origin, "rpy", "0 0 0", f"{what} <origin>")
+    if max(abs(v) for v in xyz) > max_offset:
+        raise InvalidModel(
+            f"{what} <origin> xyz {xyz} is more than {max_offset:g} m from its parent link"
+        )
+    if _DOF.get(kind, 0) == 1:
+        axis = _floats(element.find("axis"), "xyz", "1 0 0", f"{what} <axis>")
+        if math.sqrt(sum(v * v for v in axis)) < 1e-6:
+            raise InvalidModel(f"{what} <axis> xyz {axis} is zero; give a direction")
+    limit = element.find("limit")
+    if limit is not None:
+        values = {}
+        for attr in ("lower", "upper", "velocity", "effort"):
+            if attr in limit.attrib:
+                values[attr] = _floats(limit, attr, "0", f"{what} <limit>")[0]
+        if values.get("lower", 0.0) > values.get("upper", 0.0) and kind != "continuous":
+            raise InvalidModel(
+                f"{what} <limit> lower {values['lower']:g} is above upper {values['upper']:g}"
+            )
+        if values.get("velocity", 0.0) < 0:
+            raise InvalidModel(f"{what} <limit> velocity {values['velocity']:g} is negative")
 
 
 def _check_tree(links: list[str], parent_of: dict[str, str], max_depth: int) -> None:

@@ -36,7 +36,7 @@ from typing import Any
 import ik_schemas
 import msgpack
 
-from ik_service.errors import Busy, IKError, MalformedRequest
+from ik_service.errors import Busy, IKError, InvalidModel, MalformedRequest
 from ik_service.wire import handlers
 from ik_service.wire.codec import VERSION, encode, error_body
 from ik_service.wire.config import Limits
@@ -94,6 +94,8 @@ class SolverState:
         self.registry = Registry.with_presets(presets) if registry is None else registry
         self.limits = limits
         self.solvers: dict[str, Any] = {}
+        self.failed: dict[str, str] = {}
+        """Models whose registration failed in this process, with the reason."""
         if warm:
             for robot in list(self.registry):
                 self.warm(robot.id)
@@ -146,6 +148,10 @@ class SolverState:
             first_start: start configurations the first pass already tried; the search resumes
                 after them (``SolveOptions.first_start``).
         """
+        if model in self.failed:
+            raise InvalidModel(
+                f"model '{model}' could not be loaded by this worker: {self.failed[model]}"
+            )
         robot = self.registry.get(model)
         solver = self.solver(model)
         opts = handlers.options(request, self.limits, record=trace)
@@ -239,8 +245,10 @@ class SolverState:
                     self.limits,
                 )
                 self.warm(model_id)
-            except IKError as exc:
-                return b"E" + msgpack.packb([exc.message])
+            except Exception as exc:  # recorded: its solves get a clear error, not a traceback
+                reason = exc.message if isinstance(exc, IKError) else f"{type(exc).__name__}: {exc}"
+                self.failed[model_id] = reason
+                return b"E" + msgpack.packb([reason])
             return b"R"
         if op == b"P":
             return b"R"
