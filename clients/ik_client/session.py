@@ -355,24 +355,43 @@ class Session:
 
 
 def figure_eight(
-    center: Sequence[float], size: float, period: float, t: float
+    center: Sequence[float], size: float, period: float, t: float, ease_in: float = 0.0
 ) -> tuple[list[float], list[float]]:
     """Point of a figure eight in the y-z plane around ``center`` at time ``t``, and its velocity.
+
+    With ``ease_in > 0`` the path starts from rest: it is followed at the speed factor
+    ``s(t) = 3 x^2 - 2 x^3`` (``x = t / ease_in``) until ``ease_in``, then at full speed, so the
+    velocity and the acceleration start at zero and stay continuous (a robot's reference has
+    acceleration limits: a path that starts at speed would be a velocity step).
 
     Args:
         center: ``[x, y, z]`` [m].
         size: half-width [m] (the height is half of it).
         period: one eight [s].
         t: time [s].
+        ease_in: duration of the smooth start [s] (0: the path starts at full speed).
 
     Returns:
         (position [m], linear velocity [m/s]).
 
     """
+    if 0.0 < ease_in and t < ease_in:
+        x = max(t, 0.0) / ease_in
+        phase, rate = ease_in * (x**3 - 0.5 * x**4), 3 * x * x - 2 * x**3
+    else:
+        phase, rate = t - 0.5 * ease_in, 1.0
     w = 2.0 * math.pi / period
     c = center
-    position = [c[0], c[1] + size * math.sin(w * t), c[2] + 0.5 * size * math.sin(2 * w * t)]
-    velocity = [0.0, size * w * math.cos(w * t), size * w * math.cos(2 * w * t)]
+    position = [
+        c[0],
+        c[1] + size * math.sin(w * phase),
+        c[2] + 0.5 * size * math.sin(2 * w * phase),
+    ]
+    velocity = [
+        0.0,
+        rate * size * w * math.cos(w * phase),
+        rate * size * w * math.cos(2 * w * phase),
+    ]
     return position, velocity
 
 
@@ -385,8 +404,12 @@ def stream_figure_eight(
     target_rate: float = 100.0,
     feed_forward: bool = True,
     report: Callable[[str], None] | None = print,
+    ease_in: float = 1.0,
 ) -> dict[str, Any]:
     """Stream a figure eight around the initial tip position, reporting the error each second.
+
+    The eight starts from rest and reaches full speed after ``ease_in`` seconds
+    (:func:`figure_eight`).
 
     Returns:
         A summary: targets sent, tracking references seen, mean and max ``pos_err`` [m], the
@@ -409,7 +432,7 @@ def stream_figure_eight(
     t0 = time.monotonic()
     next_t, last_report, sent = t0, t0, 0
     while (now := time.monotonic()) - t0 < duration:
-        position, velocity = figure_eight(center, size, period, now - t0)
+        position, velocity = figure_eight(center, size, period, now - t0, ease_in)
         twist = [*velocity, 0.0, 0.0, 0.0] if feed_forward else None
         session.send_target({"position": position, "orientation": quat}, twist)
         sent += 1

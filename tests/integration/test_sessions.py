@@ -158,8 +158,9 @@ def test_error_decays_at_tau(z, panda):
     tau, rate = 0.1, 500
     q0, pose0 = start_pose(panda)
     target = lists(pose0)
-    target["position"][0] += 0.01
-    target["position"][2] -= 0.008
+    dx, dz = 0.0004, -0.00032  # small: even the first step is within the acceleration limits
+    target["position"][0] += dx
+    target["position"][2] += dz
     with open_session(z, "panda", rate_hz=rate, tau=tau, damping=1e-6, stale_timeout=1.0,
                       initial=initial(panda, q0)) as s:  # fmt: skip
         st = Streamer(s, target, rate=50, duration=5)
@@ -177,7 +178,7 @@ def test_error_decays_at_tau(z, panda):
         st.halt()
     assert first is not None
     e0 = first["pos_err"]
-    assert e0 == pytest.approx(math.hypot(0.01, 0.008), rel=1e-3)
+    assert e0 == pytest.approx(math.hypot(dx, dz), rel=1e-3)
     one_tau = got[int(tau * rate)] / e0
     five_tau = got[int(5 * tau * rate)] / e0
     assert one_tau == pytest.approx(math.exp(-1), abs=0.03)
@@ -188,16 +189,20 @@ def test_references_respect_limits_under_jumping_targets(z, panda):
     rng = np.random.default_rng(7)
     rate = 500
     with open_session(z, "panda", rate_hz=rate, tau=0.01, velocity_scale=0.5,
-                      limit_margin=0.05) as s:  # fmt: skip
+                      limit_margin=0.05, max_acceleration=1e4) as s:  # fmt: skip
         lo = np.array(s.limits["lower"], dtype=float)
         hi = np.array(s.limits["upper"], dtype=float)
         vmax = np.array(s.limits["velocity"])
+        amax = np.array(s.limits["acceleration"])
         np.testing.assert_allclose(vmax, panda.velocity * 0.5)
         np.testing.assert_allclose(lo, panda.lower + 0.05)
-        end = time.monotonic() + 1.5
-        while time.monotonic() < end:
-            s.send_target(lists(panda.fk(panda.random_values(rng))))
-            threading.Event().wait(0.02)
+        np.testing.assert_allclose(amax, panda.acceleration)  # capped by the model's limits
+        end = time.monotonic() + 2.0
+        while time.monotonic() < end:  # a new far target every 0.25 s, re-sent at 50 Hz
+            target = lists(panda.fk(panda.random_values(rng)))
+            for _ in range(12):
+                s.send_target(target)
+                threading.Event().wait(0.02)
         refs = s.drain()
     tracking = [r for r in refs if r["state"] in ("tracking", "halting")]
     assert len(tracking) > 300
@@ -212,6 +217,8 @@ def test_references_respect_limits_under_jumping_targets(z, panda):
         if prev is not None and r["seq"] == prev["seq"] + 1:
             step = np.abs(q - np.array(prev["position"]))
             assert np.all(step <= vmax / rate * (1 + 1e-6))
+            change = np.abs(dq - np.array(prev["velocity"]))
+            assert np.all(change <= amax / rate * (1 + 1e-6) + 1e-12)
         prev = r
     assert saturated > 100  # far targets are approached at the velocity limits
 
@@ -431,6 +438,32 @@ def test_update_pause_resume_and_errors(z, panda):
     assert err.value.name == "INVALID_GROUP_NAME" and "panda" in err.value.message
 
 
+def test_resume_after_a_halt_ramps_the_velocity(z, panda):
+    """Start and resume from rest toward a far target: no reference steps its velocity."""
+    q0, pose0 = start_pose(panda)
+    far = lists(pose0)
+    far["position"][0] += 0.3
+    with open_session(z, "panda", rate_hz=200, initial=initial(panda, q0)) as s:
+        amax = np.array(s.limits["acceleration"], dtype=float)
+        assert amax.shape == (7,) and np.all(amax > 0)
+        st = Streamer(s, far, 100, 10)
+        poll(lambda: (s.status or {}).get("state") == "tracking", 3, "tracking")
+        s.pause()
+        assert s.wait_status(lambda m: m["state"] == "halted" and m["paused"], 3)
+        s.drain()
+        s.resume()
+        assert s.wait_status(lambda m: m["state"] == "tracking", 3)
+        refs = [r for r in s.refs(timeout=2.0, max_count=100)]
+        st.halt()
+    assert len(refs) == 100
+    dq = np.array([r["velocity"] for r in refs])
+    seqs = [r["seq"] for r in refs]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), "a reference was lost"
+    steps = np.abs(np.diff(dq, axis=0))
+    assert np.all(steps <= amax / 200 * (1 + 1e-9) + 1e-12), np.max(steps * 200 / amax)
+    assert np.abs(dq[-1]).max() > 0.2  # it did get going again
+
+
 def test_session_limit(small_endpoint):
     opened = []
     with zenoh.open(zconf(small_endpoint)) as z:
@@ -546,8 +579,11 @@ def test_figure_eight_velocity_is_its_derivative():
     from ik_client.session import figure_eight
 
     h = 1e-6
-    for t in (0.0, 0.3, 1.7, 3.9):
-        p0, _ = figure_eight([0.5, 0.0, 0.4], 0.1, 4.0, t - h)
-        p1, _ = figure_eight([0.5, 0.0, 0.4], 0.1, 4.0, t + h)
-        _, v = figure_eight([0.5, 0.0, 0.4], 0.1, 4.0, t)
-        np.testing.assert_allclose(v, (np.array(p1) - np.array(p0)) / (2 * h), atol=1e-6)
+    for ease in (0.0, 1.0):
+        for t in (0.0, 0.3, 1.7, 3.9):
+            p0, _ = figure_eight([0.5, 0.0, 0.4], 0.1, 4.0, t - h, ease)
+            p1, _ = figure_eight([0.5, 0.0, 0.4], 0.1, 4.0, t + h, ease)
+            _, v = figure_eight([0.5, 0.0, 0.4], 0.1, 4.0, t, ease)
+            np.testing.assert_allclose(v, (np.array(p1) - np.array(p0)) / (2 * h), atol=1e-6)
+    _, v0 = figure_eight([0.5, 0.0, 0.4], 0.1, 4.0, 0.0, 1.0)
+    assert v0 == [0.0, 0.0, 0.0]  # an eased-in eight starts from rest

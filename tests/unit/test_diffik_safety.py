@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from ik_service.diffik import Session, SessionParams, State
 from ik_service.diffik.session import Target
@@ -168,3 +170,103 @@ def test_one_message_cannot_lock_a_session_with_its_seq(panda):
     assert refs[-1]["pos_err"] < 1e-3
     # within a fresh stream the rule is unchanged: not newer is rejected
     assert not s.offer_target({"seq": 59, "pose": pose})
+
+
+def velocity_changes(refs):
+    """|dq_k - dq_{k-1}| per tick (n,) for consecutive references."""
+    dq = np.array([r["velocity"] for r in refs])
+    return np.abs(np.diff(dq, axis=0))
+
+
+@pytest.mark.parametrize("solver", ["dls", "qp"])
+def test_resume_after_a_halt_ramps_the_velocity(panda, solver):
+    s, clock, refs, _ = make(panda, rate_hz=200, solver=solver)
+    p, o = pose_to_lists(panda.fk(s.core.q))
+    far = {"position": [p[0] + 0.3, p[1], p[2]], "orientation": o}
+    seq = 0
+
+    def stream(ticks):
+        nonlocal seq
+        for _ in range(ticks // 2):
+            seq += 1
+            s.offer_target({"seq": seq, "pose": far})
+            run(s, clock, 2)
+
+    stream(100)  # start: up to speed toward a far target
+    assert np.abs(np.array(refs[-1]["velocity"])).max() > 0.5 * s.core.vmax.min()
+    s.pause()
+    stream(100)
+    assert s.state is State.HALTED
+    s.resume()
+    stream(100)  # resume: a far target again, from rest
+    assert s.state is State.TRACKING
+    limit = s.core.amax * s.dt * (1 + 1e-9) + 1e-12
+    steps = velocity_changes(refs)
+    worst = np.max(steps / limit)
+    assert np.all(steps <= limit), f"velocity step {worst:.3g} x the acceleration limit"
+    # the limits are those of the model where it has them (Franka's), else v_max / halt_time
+    assert np.all(s.core.amax <= panda.acceleration)
+    default = s.core.vmax / s.params.halt_time
+    assert np.allclose(s.core.amax, np.minimum(default, panda.acceleration))
+
+
+def test_max_acceleration_parameter(panda):
+    s, *_ = make(panda, max_acceleration=2.0)
+    assert np.all(s.core.amax == 2.0)
+    s, *_ = make(panda, max_acceleration={"panda_joint1": 1.0, "panda_joint7": 1e4})
+    assert s.core.amax[0] == 1.0 and s.core.amax[6] == panda.acceleration[6]  # model caps it
+    from ik_service.errors import InvalidOptions, JointNotFound
+
+    with pytest.raises(InvalidOptions, match="max_acceleration"):
+        SessionParams(max_acceleration=-1)
+    with pytest.raises(JointNotFound):
+        make(panda, max_acceleration={"nope": 1.0})
+    s, *_ = make(panda)
+    with pytest.raises(JointNotFound):
+        s.update({"max_acceleration": {"nope": 1.0}})
+
+
+EVENTS = st.lists(
+    st.one_of(
+        st.tuples(st.just("target"), st.floats(-0.5, 0.5), st.floats(-0.5, 0.5)),
+        st.tuples(st.just("gap"), st.floats(0.0, 0.4), st.just(0.0)),
+        st.tuples(st.sampled_from(["pause", "resume"]), st.just(0.0), st.just(0.0)),
+    ),
+    min_size=1,
+    max_size=30,
+)
+
+
+@settings(
+    max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(events=EVENTS, rate=st.sampled_from([100.0, 500.0]), solver=st.sampled_from(["dls", "qp"]),
+       close=st.booleans())  # fmt: skip
+def test_no_reference_ever_steps_its_velocity(panda, events, rate, solver, close):
+    """Start, jumps, pauses, resumes, stale gaps and close: every velocity change is bounded."""
+    s, clock, refs, _ = make(panda, rate_hz=rate, solver=solver, halt_time=0.1)
+    p, o = pose_to_lists(panda.fk(s.core.q))
+    seq = 0
+    for kind, a, b in events:
+        if kind == "target":
+            seq += 1
+            s.offer_target({"seq": seq, "pose": {"position": [p[0] + a, p[1] + b, p[2]],
+                                                  "orientation": o}})  # fmt: skip
+            run(s, clock, 3)
+        elif kind == "gap":
+            run(s, clock, max(1, round(a / s.dt)))
+        elif kind == "pause":
+            s.pause()
+            run(s, clock, 1)
+        else:
+            s.resume()
+            run(s, clock, 1)
+    if close:
+        s.request_close("closed_by_client")
+        run(s, clock, round(0.5 / s.dt))
+        assert s.state is State.CLOSED and refs[-1]["velocity"] == [0.0] * 7
+    legal(panda, refs, s.core.vmax)
+    limit = s.core.amax * s.dt * (1 + 1e-9) + 1e-12
+    if len(refs) > 1:
+        steps = velocity_changes(refs)
+        assert np.all(steps <= limit), np.max(steps / limit)

@@ -62,30 +62,57 @@ def test_linearize_matches_pose_error_module(panda, wrist):
                 np.testing.assert_allclose(pose.homogeneous, ref.pose.homogeneous, atol=1e-12)
 
 
+def braking(d, a, dt):
+    """Numpy twin of the kernel's braking rate: the largest v with v dt + v^2 / (2 a) <= d."""
+    return np.where(d > 0, a * (np.sqrt(dt * dt + 2 * np.maximum(d, 0) / a) - dt), 0.0)
+
+
 @settings(max_examples=60, deadline=None)
 @given(
     seed=st.integers(0, 2**31),
     rho=st.floats(0.0, 1e-1),
     dt=st.floats(1e-3, 2e-2),
     vscale=st.floats(0.05, 1.0),
+    amax_scale=st.sampled_from([1.0, 30.0, 1e4]),
 )
-def test_kernel_matches_numpy_formula(seed, rho, dt, vscale):
+def test_kernel_matches_numpy_formula(seed, rho, dt, vscale, amax_scale):
     rng = np.random.default_rng(seed)
     n = 7
     J = rng.normal(size=(6, n))
     V = rng.normal(size=6) * 3
     vmax = rng.uniform(0.5, 3.0, n) * vscale
+    amax = rng.uniform(0.5, 2.0, n) * amax_scale
     lo, hi = -rng.uniform(0.5, 2, n), rng.uniform(0.5, 2, n)
     q = rng.uniform(lo, hi)
-    dq = np.empty(n)
-    scale, _clamped = _kernels.dls_step(J, V, rho, 1 / vmax, lo, hi, q, dt, dq)
+    prev = rng.uniform(-vmax, vmax)
+    dq = prev.copy()
+    scale, _clamped, _accel = _kernels.dls_step(J, V, rho, 1 / vmax, amax, lo, hi, q, dt, dq)
     expect = J.T @ np.linalg.solve(J @ J.T + max(rho, 1e-12) * np.eye(6), V)
     ratio = np.max(np.abs(expect) / vmax)
     if ratio > 1:
         expect = expect / ratio
     assert scale == pytest.approx(min(1.0, 1 / ratio), rel=1e-9)
-    expect = np.clip(expect, np.minimum((lo - q) / dt, 0), np.maximum((hi - q) / dt, 0))
+    change = expect - prev
+    r = np.max(np.abs(change) / (amax * dt))
+    if r > 1:
+        expect = prev + change / r
+    expect = np.clip(expect, -braking(q - lo, amax, dt), braking(hi - q, amax, dt))
     np.testing.assert_allclose(dq, expect, rtol=1e-7, atol=1e-9)
+
+
+def test_braking_rate_never_needs_more_than_amax():
+    """Following the braking bound toward a limit decelerates at most at amax and never crosses."""
+    for a, dt, d0 in [(10.0, 0.002, 0.5), (1.0, 0.02, 0.01), (50.0, 0.001, 2.0)]:
+        q, v, prev = 0.0, 0.0, 0.0
+        for _ in range(100_000):
+            v = min(_kernels.braking_rate(d0 - q, a, dt), prev + a * dt)
+            assert prev - v <= a * dt * (1 + 1e-9) + 1e-15
+            q += v * dt
+            assert q <= d0 + 1e-12
+            prev = v
+            if v == 0.0:
+                break
+        assert d0 - q < 1e-6
 
 
 @pytest.mark.parametrize("solver", ["dls", "qp"])
@@ -98,13 +125,15 @@ def test_error_decays_at_tau(panda, solver):
     q0 = panda.mid_values()
     q0[3] = -1.6
     core = DiffIK(panda, params, q0)
-    target = offset(panda.fk(q0), [0.012, -0.008, 0.008], axis=(1, 1, 0), angle=0.04)
+    # small enough that even the first step, from rest, is within the acceleration limits
+    target = offset(panda.fk(q0), [0.0002, -0.00013, 0.00013], axis=(1, 1, 0), angle=0.0006)
     e0 = np.linalg.norm(core.error(target)[1])
     dt = params.dt
     steps_per_tau = round(tau / dt)
     for k in range(1, 5 * steps_per_tau + 1):
         info = core.track(target, None, dt)
         assert info.scale == 1.0 and info.clamped == 0, "a limit became active"
+        assert info.accel_limited == 0, "an acceleration limit became active"
         if k == steps_per_tau:
             ratio = np.linalg.norm(core.error(target)[1]) / e0
             assert ratio == pytest.approx(math.exp(-1), abs=0.02)
@@ -120,18 +149,19 @@ def test_far_target_approached_at_velocity_limits(panda):
     core = DiffIK(panda, params, q0)
     target = offset(panda.fk(q0), [0.3, 0.2, -0.2], axis=(0, 0, 1), angle=1.0)
     vmax = panda.velocity * 0.5
-    saturated = 0
-    for _ in range(100):
+    saturated = ramping = 0
+    for _ in range(300):  # the first ~0.2 s ramp up at the acceleration limits
         q_before = core.q.copy()
         unconstrained = None
         info = core.track(target, None, params.dt)
         assert np.all(np.abs(core.dq) <= vmax * (1 + 1e-9))
         assert np.all(np.abs(core.q - q_before) <= params.dt * vmax * (1 + 1e-9))
-        if info.scale < 1.0 and info.clamped == 0:
+        ramping += info.accel_limited > 0
+        if info.scale < 1.0 and info.clamped == 0 and info.accel_limited == 0:
             saturated += 1
             assert np.max(np.abs(core.dq) / vmax) == pytest.approx(1.0)
         del unconstrained
-    assert saturated >= 50
+    assert saturated >= 150 and 0 < ramping <= 0.25 / params.dt
 
 
 def test_velocity_scaling_keeps_direction(panda):
@@ -156,7 +186,10 @@ def test_feed_forward_twist_moves_without_error(panda):
     core = DiffIK(panda, params, q0)
     p0 = panda.fk(q0)
     twist = np.array([0.05, 0, 0, 0, 0, 0])
+    _, _, J = core.linearize(p0)  # already moving with the twist: no acceleration in this tick
+    core.dq[:] = J.T @ np.linalg.solve(J @ J.T + params.damping * np.eye(6), twist)
     info = core.track(p0, twist, params.dt)
+    assert info.accel_limited == 0
     assert np.linalg.norm(info.e) < 1e-12
     moved = panda.fk(core.q).translation - p0.translation
     np.testing.assert_allclose(moved, twist[:3] * params.dt, atol=2e-6)
@@ -245,7 +278,9 @@ def test_halt_is_a_bounded_ramp(panda):
     q0[3] = -1.6
     core = DiffIK(panda, params, q0)
     target = offset(panda.fk(q0), [0.3, 0.0, 0.0])
-    core.track(target, None, params.dt)
+    for _ in range(150):  # up to speed (the acceleration limits ramp it in about halt_time)
+        core.track(target, None, params.dt)
+    assert np.max(np.abs(core.dq) / core.vmax) > 0.9
     speeds = [core.dq.copy()]
     ticks = 0
     while not core.halt(params.dt):
@@ -255,7 +290,7 @@ def test_halt_is_a_bounded_ramp(panda):
     assert np.all(core.dq == 0)
     assert (ticks + 1) * params.dt <= params.halt_time + 2 * params.dt
     decel = np.abs(np.diff(np.array([*speeds, core.dq]), axis=0)) / params.dt
-    assert np.all(decel <= core.decel * (1 + 1e-6) + 1e-9)
+    assert np.all(decel <= core.amax * (1 + 1e-6) + 1e-9)
     d0 = speeds[0] / np.linalg.norm(speeds[0])
     for v in speeds[1:]:
         assert v / np.linalg.norm(v) == pytest.approx(d0)
@@ -351,12 +386,18 @@ def test_qp_step_matches_qpsolvers(panda):
     params = SessionParams(rate_hz=200, tau_position=0.02, solver="qp", velocity_scale=0.3)
     for _ in range(20):
         core = DiffIK(panda, params, panda.random_values(rng))
+        core.dq[:] = rng.uniform(-core.vmax, core.vmax)  # moving: the acceleration bounds matter
         target = panda.fk(panda.random_values(rng))
-        q_before = core.q.copy()
+        q_before, dq_before, dt = core.q.copy(), core.dq.copy(), params.dt
         _, e, J = core.linearize(target)
         V = core.gain * e
-        lb = np.maximum(-core.vmax, np.minimum((core.lo - q_before) / params.dt, 0))
-        ub = np.minimum(core.vmax, np.maximum((core.hi - q_before) / params.dt, 0))
+        pl = np.maximum(-core.vmax, -braking(q_before - core.lo, core.amax, dt))
+        pu = np.minimum(core.vmax, braking(core.hi - q_before, core.amax, dt))
+        al, au = dq_before - core.amax * dt, dq_before + core.amax * dt
+        lb, ub = np.maximum(pl, al), np.minimum(pu, au)
+        conflict = lb > ub  # braking wins over the acceleration limit
+        lb = np.where(conflict, np.where(al > pu, pu, pl), lb)
+        ub = np.where(conflict, lb, ub)
         P = J.T @ J + params.damping * np.eye(7)
         expect = solve_qp(P, -(J.T @ V), lb=lb, ub=ub, solver="proxqp")
         core.track(target, None, params.dt)

@@ -14,32 +14,66 @@ from ik_service.solver.kernel import _jlog3, _log3, fk_chain
 
 
 @njit(cache=True, fastmath=False)
+def braking_rate(d: float, a: float, dt: float) -> float:  # pragma: no cover - compiled
+    """Fastest speed toward a bound ``d`` away that can still stop before it, decelerating at ``a``.
+
+    In discrete time: the largest ``v`` with ``v dt + v^2 / (2 a) <= d``, i.e.
+    ``v = a (sqrt(dt^2 + 2 d / a) - dt)`` (0 when ``d <= 0``). Moving at this speed leaves
+    ``v^2 / (2 a)`` to the bound, where the next tick's rate is at least ``v - a dt``: following
+    the bound never needs a deceleration above ``a``, and one step never crosses the bound.
+    """
+    if d <= 0.0:
+        return 0.0
+    return a * (np.sqrt(dt * dt + 2.0 * d / a) - dt)
+
+
+@njit(cache=True)
+def position_rates(
+    q: float, lo: float, hi: float, a: float, dt: float
+) -> tuple[float, float]:  # pragma: no cover - compiled
+    """The velocity band ``[lo_rate, hi_rate]`` of one joint from its position band.
+
+    A joint may move toward a bound at most at :func:`braking_rate`; a joint that starts outside
+    the band (inside the margin) may stay there but never moves further out.
+    """
+    return -braking_rate(q - lo, a, dt), braking_rate(hi - q, a, dt)
+
+
+@njit(cache=True, fastmath=False)
 def dls_step(
     J: np.ndarray,
     V: np.ndarray,
     rho: float,
     inv_vmax: np.ndarray,
+    amax: np.ndarray,
     lo: np.ndarray,
     hi: np.ndarray,
     q: np.ndarray,
     dt: float,
     dq: np.ndarray,
-) -> tuple[float, int]:  # pragma: no cover - compiled
-    """``dq = J^T (J J^T + rho I)^-1 V``, scaled to the velocity limits, clamped to the band.
+) -> tuple[float, int, int]:  # pragma: no cover - compiled
+    """``dq = J^T (J J^T + rho I)^-1 V`` within the velocity, acceleration and position limits.
+
+    1. the DLS step is scaled uniformly to the velocity limits (direction kept);
+    2. its change from the previous ``dq`` is scaled uniformly so that no joint's velocity
+       changes by more than ``amax_i dt`` (the acceleration limits);
+    3. each joint is clamped to its :func:`position_rates` (braking before the position band).
 
     Args:
         J: (6, n) Jacobian.
         V: (6,) commanded twist.
         rho: damping (>= 0; a tiny floor keeps the Cholesky factorisation defined).
         inv_vmax: (n,) 1 / velocity limits.
+        amax: (n,) acceleration limits [rad/s^2 or m/s^2].
         lo: (n,) lower end of the position band (limits with margin).
         hi: (n,) upper end of the position band.
         q: (n,) current reference.
         dt: tick period [s].
-        dq: (n,) output joint velocity.
+        dq: (n,) in: the previous joint velocity; out: the new one.
 
     Returns:
-        (velocity scale applied, number of joints clamped by the position band).
+        (velocity scale applied, number of joints clamped by the position band, number of joints
+        at their acceleration limit).
 
     """
     n = J.shape[1]
@@ -78,6 +112,7 @@ def dls_step(
         for k in range(i + 1, 6):
             s -= A[k, i] * y[k]
         y[i] = s / A[i, i]
+    prev = dq.copy()
     ratio = 0.0
     for k in range(n):
         s = 0.0
@@ -92,21 +127,34 @@ def dls_step(
         scale = 1.0 / ratio
         for k in range(n):
             dq[k] *= scale
-    clamped = 0
+    accel = limit_acceleration(dq, prev, amax, dt)
+    clamped = clamp_to_position_rates(dq, q, lo, hi, amax, dt)
+    return scale, clamped, accel
+
+
+@njit(cache=True)
+def limit_acceleration(
+    dq: np.ndarray, prev: np.ndarray, amax: np.ndarray, dt: float
+) -> int:  # pragma: no cover - compiled
+    """Scale the change ``dq - prev`` uniformly so that ``|dq_i - prev_i| <= amax_i dt``.
+
+    Returns:
+        The number of joints at their acceleration limit after scaling (0 when none was needed).
+    """
+    n = dq.shape[0]
+    ratio = 0.0
     for k in range(n):
-        lo_rate = (lo[k] - q[k]) / dt
-        if lo_rate > 0.0:
-            lo_rate = 0.0
-        hi_rate = (hi[k] - q[k]) / dt
-        if hi_rate < 0.0:
-            hi_rate = 0.0
-        if dq[k] < lo_rate:
-            dq[k] = lo_rate
-            clamped += 1
-        elif dq[k] > hi_rate:
-            dq[k] = hi_rate
-            clamped += 1
-    return scale, clamped
+        r = abs(dq[k] - prev[k]) / (amax[k] * dt)
+        if r > ratio:
+            ratio = r
+    if ratio <= 1.0:
+        return 0
+    at = 0
+    for k in range(n):
+        dq[k] = prev[k] + (dq[k] - prev[k]) / ratio
+        if abs(dq[k] - prev[k]) >= amax[k] * dt * (1.0 - 1e-12):
+            at += 1
+    return at
 
 
 @njit(cache=True)
@@ -228,6 +276,7 @@ def track(
     gain: np.ndarray,
     rho: float,
     inv_vmax: np.ndarray,
+    amax: np.ndarray,
     lo: np.ndarray,
     hi: np.ndarray,
     wrap: np.ndarray,
@@ -238,14 +287,15 @@ def track(
     R: np.ndarray,
     p: np.ndarray,
     dq: np.ndarray,
-) -> tuple[float, int]:  # pragma: no cover - compiled
+) -> tuple[float, int, int]:  # pragma: no cover - compiled
     """One whole DLS tick: linearise, ``V = gain e (+ twist)``, :func:`dls_step`, :func:`integrate`.
 
-    Arguments as in :func:`linearize_chain` and :func:`dls_step`; ``q`` is updated in place and
-    ``e``, ``J``, ``R``, ``p`` describe the reference *before* the step.
+    Arguments as in :func:`linearize_chain` and :func:`dls_step`; ``q`` and ``dq`` (the previous
+    velocity on entry) are updated in place and ``e``, ``J``, ``R``, ``p`` describe the reference
+    *before* the step.
 
     Returns:
-        (velocity scale applied, number of joints clamped by the position band).
+        As :func:`dls_step`.
 
     """
     linearize_chain(placement, axis, kind, tip, index, q, p_d, R_d, exact, e, J, R, p)
@@ -254,9 +304,9 @@ def track(
         V[i] = gain[i] * e[i]
         if has_twist:
             V[i] += twist[i]
-    scale, clamped = dls_step(J, V, rho, inv_vmax, lo, hi, q, dt, dq)
+    scale, clamped, accel = dls_step(J, V, rho, inv_vmax, amax, lo, hi, q, dt, dq)
     integrate(q, dq, dt, lo, hi, wrap)
-    return scale, clamped
+    return scale, clamped, accel
 
 
 @njit(cache=True)
@@ -298,9 +348,11 @@ def qp_problem(
     V: np.ndarray,
     rho: float,
     vmax: np.ndarray,
+    amax: np.ndarray,
     lo: np.ndarray,
     hi: np.ndarray,
     q: np.ndarray,
+    dq_prev: np.ndarray,
     dt: float,
     P: np.ndarray,
     c: np.ndarray,
@@ -310,8 +362,10 @@ def qp_problem(
     """The velocity-level QP ``min 1/2 dq^T P dq + c^T dq``, ``lb <= dq <= ub``.
 
     ``P = J^T J + rho I``, ``c = -J^T V`` (i.e. ``|J dq - V|^2 + rho |dq|^2``, halved); the bounds
-    are the velocity limits intersected with the position band of the next step (as in
-    :func:`dls_step`).
+    are the velocity limits, ``dq_prev +- amax dt`` (the acceleration limits) and the
+    :func:`position_rates` of the position band, intersected. Where the acceleration and position
+    bounds conflict (a joint that must brake harder than ``amax`` to stay in its band), the
+    position bound wins.
     """
     n = J.shape[1]
     r = rho if rho > 1e-9 else 1e-9
@@ -326,14 +380,20 @@ def qp_problem(
         for k in range(6):
             s += J[k, i] * V[k]
         c[i] = -s
-        lo_rate = (lo[i] - q[i]) / dt
-        if lo_rate > 0.0:
-            lo_rate = 0.0
-        hi_rate = (hi[i] - q[i]) / dt
-        if hi_rate < 0.0:
-            hi_rate = 0.0
-        lb[i] = lo_rate if lo_rate > -vmax[i] else -vmax[i]
-        ub[i] = hi_rate if hi_rate < vmax[i] else vmax[i]
+        lo_rate, hi_rate = position_rates(q[i], lo[i], hi[i], amax[i], dt)
+        pl = lo_rate if lo_rate > -vmax[i] else -vmax[i]
+        pu = hi_rate if hi_rate < vmax[i] else vmax[i]
+        al = dq_prev[i] - amax[i] * dt
+        au = dq_prev[i] + amax[i] * dt
+        lb[i] = pl if pl > al else al
+        ub[i] = pu if pu < au else au
+        if lb[i] > ub[i]:  # braking beats the acceleration limit: stay in the band
+            if al > pu:
+                lb[i] = pu
+                ub[i] = pu
+            else:
+                lb[i] = pl
+                ub[i] = pl
 
 
 @njit(cache=True)
@@ -379,3 +439,20 @@ def reference_fault(
         elif code == 0 and abs(dq[k]) > vmax[k] * (1.0 + 1e-9) + 1e-12:
             code = 3
     return code
+
+
+@njit(cache=True)
+def clamp_to_position_rates(
+    dq: np.ndarray, q: np.ndarray, lo: np.ndarray, hi: np.ndarray, amax: np.ndarray, dt: float
+) -> int:  # pragma: no cover - compiled
+    """Clamp ``dq`` in place to each joint's :func:`position_rates`; the number clamped."""
+    clamped = 0
+    for k in range(dq.shape[0]):
+        lo_rate, hi_rate = position_rates(q[k], lo[k], hi[k], amax[k], dt)
+        if dq[k] < lo_rate:
+            dq[k] = lo_rate
+            clamped += 1
+        elif dq[k] > hi_rate:
+            dq[k] = hi_rate
+            clamped += 1
+    return clamped

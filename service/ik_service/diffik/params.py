@@ -28,8 +28,13 @@ class SessionParams:
         velocity_scale: fraction of each joint's velocity limit that a reference may use, (0, 1].
         limit_margin: distance kept from each joint position limit [rad] or [m], >= 0.
         stale_timeout: a target older than this (service clock, from arrival) halts the session [s].
-        halt_time: the longest smooth halt from the velocity limits to rest [s]; the deceleration
-            of joint ``i`` is bounded by ``velocity_scale * v_max_i / halt_time``.
+        halt_time: the smooth halt from the velocity limits to rest takes this long at the default
+            acceleration limits [s]: the default acceleration limit of joint ``i`` is
+            ``velocity_scale * v_max_i / halt_time``.
+        max_acceleration: acceleration limits of the reference [rad/s^2] or [m/s^2]: one number for
+            every joint, or ``{joint name: value}`` for some (the others keep the default); None
+            for the default. They bound every change of velocity: at start, on resume, in halts
+            and on target jumps; the model's own limits (where known) are never exceeded.
         idle_timeout: a session that receives no target for this long closes itself [s].
         liveliness_grace: time the opening client has to declare its liveliness token [s].
         solver: ``dls`` (DLS, velocity limits by uniform scaling, position limits by clamping) or
@@ -48,6 +53,7 @@ class SessionParams:
     limit_margin: float = 0.01
     stale_timeout: float = 0.1
     halt_time: float = 0.2
+    max_acceleration: float | dict[str, float] | None = None
     idle_timeout: float = 30.0
     liveliness_grace: float = 2.0
     solver: SolverName = "dls"
@@ -71,6 +77,7 @@ class SessionParams:
         number("limit_margin", 0.0, 1.0)
         number("stale_timeout", 0.001, 60.0)
         number("halt_time", 0.001, 10.0)
+        _check_acceleration(self.max_acceleration)
         number("idle_timeout", 0.1, 86400.0)
         number("liveliness_grace", 0.1, 60.0)
         if self.solver not in ("dls", "qp"):
@@ -133,3 +140,19 @@ class SessionParams:
             "orientation": out.pop("tau_orientation"),
         }
         return out
+
+
+def _check_acceleration(value: Any) -> None:
+    """``max_acceleration``: None, a number in (0, 1e4], or a map of joint names to such numbers."""
+    items = value.items() if isinstance(value, dict) else [("max_acceleration", value)]
+    if value is None:
+        return
+    if isinstance(value, dict) and not 0 < len(value) <= 256:
+        raise InvalidOptions("max_acceleration as a map needs 1 to 256 joint names")
+    for name, v in items:
+        ok = isinstance(v, int | float) and not isinstance(v, bool)
+        if not (ok and math.isfinite(v) and 0 < v <= 1e4) or not isinstance(name, str):
+            raise InvalidOptions(
+                f"max_acceleration must be a number in (0, 10000] [rad/s^2 or m/s^2] or a map of "
+                f"joint names to such numbers; got {name}: {v!r}"
+            )

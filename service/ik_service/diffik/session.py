@@ -28,7 +28,7 @@ import numpy as np
 
 from ik_service.diffik import _kernels
 from ik_service.diffik.params import SessionParams
-from ik_service.diffik.tick import FAULTS, DiffIK, StepInfo
+from ik_service.diffik.tick import FAULTS, DiffIK, StepInfo, acceleration_limits
 from ik_service.errors import IKError, InvalidOptions, InvalidSeed, InvalidTarget
 from ik_service.models.robot import RobotModel
 from ik_service.solver.types import parse_pose
@@ -324,6 +324,7 @@ class Session:
 
         Raises:
             InvalidOptions: an unknown name, a value out of range, or a change of ``tip``.
+            JointNotFound: a ``max_acceleration`` map naming a joint the model does not have.
 
         Returns:
             The effective parameters after the update.
@@ -332,6 +333,7 @@ class Session:
         params = SessionParams.from_dict(dict(changes), base=self.params)
         if params.tip != self.params.tip:
             raise InvalidOptions("tip cannot change during a session; open a new session")
+        acceleration_limits(self.robot, params, self.core.vmax)  # joint names checked now
         self._command("update", params)
         return params
 

@@ -51,12 +51,15 @@ def warmup() -> None:
     J = np.eye(6, 7)
     z7 = np.zeros(7)
     ones = np.ones(7)
-    _kernels.dls_step(J, np.zeros(6), 1e-4, ones, -ones, ones, z7, 1e-3, np.zeros(7))
+    _kernels.dls_step(J, np.zeros(6), 1e-4, ones, ones, -ones, ones, z7, 1e-3, np.zeros(7))
+    _kernels.clamp_to_position_rates(np.zeros(7), z7, -ones, ones, ones, 1e-3)
+    _kernels.limit_acceleration(np.zeros(7), z7, ones, 1e-3)
+    _kernels.reference_fault(z7, z7, -ones, ones, ones)
     _kernels.integrate(z7.copy(), z7, 1e-3, -ones, ones, np.zeros(7, dtype=np.bool_))
     _kernels.condition(J)
     _kernels.clip_active(np.zeros(7), -ones, ones)
-    _kernels.qp_problem(J, np.zeros(6), 1e-4, ones, -ones, ones, z7, 1e-3, np.eye(7), z7.copy(),
-                        z7.copy(), z7.copy())  # fmt: skip
+    _kernels.qp_problem(J, np.zeros(6), 1e-4, ones, ones, -ones, ones, z7, z7, 1e-3, np.eye(7),
+                        z7.copy(), z7.copy(), z7.copy())  # fmt: skip
     _kernels.quaternion(np.eye(3))
     _kernels.quaternion(np.asfortranarray(np.eye(3)))
     robot_free = np.zeros((1, 4, 4))
@@ -66,8 +69,8 @@ def warmup() -> None:
     e, J6, R, p = np.zeros(6), np.zeros((6, 7)), np.eye(3), np.zeros(3)
     _kernels.linearize_chain(*args, index, z7, np.zeros(3), np.eye(3), True, e, J6, R, p)
     _kernels.track(*args, index, z7.copy(), np.zeros(3), np.eye(3), np.zeros(6), False,
-                   np.ones(6), 1e-4, ones, -ones, ones, np.zeros(7, dtype=np.bool_), 1e-3, True,
-                   e, J6, R, p, np.zeros(7))  # fmt: skip
+                   np.ones(6), 1e-4, ones, ones, -ones, ones, np.zeros(7, dtype=np.bool_), 1e-3,
+                   True, e, J6, R, p, np.zeros(7))  # fmt: skip
 
 
 FAULTS = {
@@ -91,6 +94,8 @@ class StepInfo(NamedTuple):
         scale: velocity-limit scale applied (1.0 when no limit was active).
         clamped: number of joints whose velocity was clamped by a position limit (or, for the QP,
             whose bound is active).
+        accel_limited: number of joints at their acceleration limit (DLS; 0 for the QP, whose
+            acceleration bounds count in ``clamped``).
         fault: 0, or the :data:`FAULTS` code of a step that would have produced a non-finite or
             out-of-limit reference: the step was undone (:attr:`DiffIK.q` and :attr:`DiffIK.dq`
             are those before it).
@@ -103,6 +108,7 @@ class StepInfo(NamedTuple):
     J: np.ndarray
     scale: float
     clamped: int
+    accel_limited: int = 0
     fault: int = 0
 
     @property
@@ -191,7 +197,8 @@ class DiffIK:
         )
         self.vmax = v * params.velocity_scale
         self.inv_vmax = 1.0 / self.vmax
-        self.decel = self.vmax / params.halt_time
+        self._vmax_hw = v
+        self.amax = acceleration_limits(robot, params, self.vmax)
         self.gain = np.array([1.0 / params.tau_position] * 3 + [1.0 / params.tau_orientation] * 3)
         self.rho = params.damping
         self.exact = params.exact_jacobian
@@ -279,14 +286,14 @@ class DiffIK:
             R_d = np.ascontiguousarray(pin.exp3(advance * twist[3:]) @ R_d)
         np.copyto(self._q_prev, self.q)
         np.copyto(self._dq_prev, self.dq)
-        scale, clamped = self._step(R_d, p_d, twist, dt)
+        scale, clamped, accel = self._step(R_d, p_d, twist, dt)
         fault = self._check()
-        return StepInfo(self._R, self._p, self._e, self._J, scale, clamped, fault)
+        return StepInfo(self._R, self._p, self._e, self._J, scale, clamped, accel, fault)
 
     def _step(
         self, R_d: np.ndarray, p_d: np.ndarray, twist: np.ndarray | None, dt: float
-    ) -> tuple[float, int]:
-        """The step of :meth:`track` (DLS or QP); returns (velocity scale, clamped joints)."""
+    ) -> tuple[float, int, int]:
+        """The step of :meth:`track` (DLS or QP): (velocity scale, clamped, accel-limited)."""
         e, J, R, p = self._e, self._J, self._R, self._p
         if self.use_qp:
             _kernels.linearize_chain(*self._chain, self.q, p_d, R_d, self.exact, e, J, R, p)
@@ -297,9 +304,9 @@ class DiffIK:
             dq, clamped = self._qp(J, V, dt)
             self.dq[:] = dq
             _kernels.integrate(self.q, self.dq, dt, self.lo, self.hi, self._wrap)
-            return 1.0, clamped
+            return 1.0, clamped, 0
         has_twist = twist is not None
-        scale, clamped = _kernels.track(
+        scale, clamped, accel = _kernels.track(
             *self._chain,
             self.q,
             p_d,
@@ -309,6 +316,7 @@ class DiffIK:
             self.gain,
             self.rho,
             self.inv_vmax,
+            self.amax,
             self.lo,
             self.hi,
             self._wrap,
@@ -320,12 +328,12 @@ class DiffIK:
             p,
             self.dq,
         )
-        return scale, clamped
+        return scale, clamped, accel
 
     def _check(self) -> int:
         """Undo the last step if its reference is not publishable; its fault code (0: fine)."""
         fault = int(
-            _kernels.reference_fault(self.q, self.dq, self._hard_lo, self._hard_hi, self.vmax)
+            _kernels.reference_fault(self.q, self.dq, self._hard_lo, self._hard_hi, self._vmax_hw)
         )
         if fault:
             np.copyto(self.q, self._q_prev)
@@ -335,20 +343,21 @@ class DiffIK:
     def halt(self, dt: float) -> bool:
         """One step of the smooth halt: a linear ramp of :attr:`dq` to zero, direction kept.
 
-        The ramp's deceleration is bounded per joint by ``v_max_i / halt_time``, so a halt from the
-        velocity limits takes at most ``halt_time``.
+        The ramp's deceleration is bounded per joint by its acceleration limit :attr:`amax` (by
+        default ``v_max_i / halt_time``, so a halt from the velocity limits takes ``halt_time``),
+        and each joint brakes before its position band.
 
         Returns:
             True when the reference is at rest.
 
         """
         dq = self.dq
-        t_stop = float(np.max(np.abs(dq) / self.decel))
+        t_stop = float(np.max(np.abs(dq) / self.amax))
         if t_stop <= dt:
             dq[:] = 0.0
             return True
         dq *= 1.0 - dt / t_stop
-        self._clamp_position(dq, dt)
+        _kernels.clamp_to_position_rates(dq, self.q, self.lo, self.hi, self.amax, dt)
         _kernels.integrate(self.q, dq, dt, self.lo, self.hi, self._wrap)
         return False
 
@@ -386,22 +395,14 @@ class DiffIK:
 
     # -- internals -------------------------------------------------------------------------------
 
-    def _clamp_position(self, dq: np.ndarray, dt: float) -> int:
-        """Clamp ``dq`` in place so that ``q + dt dq`` stays within the margin band."""
-        lo_rate = np.minimum((self.lo - self.q) / dt, 0.0)
-        hi_rate = np.maximum((self.hi - self.q) / dt, 0.0)
-        below = dq < lo_rate
-        above = dq > hi_rate
-        if below.any() or above.any():
-            np.clip(dq, lo_rate, hi_rate, out=dq)
-            return int(below.sum() + above.sum())
-        return 0
-
     def _qp(self, J: np.ndarray, V: np.ndarray, dt: float) -> tuple[np.ndarray, int]:
         import daqp  # imported lazily: only QP sessions pay for it
 
         P, c, lb, ub = self._qp_buf
-        _kernels.qp_problem(J, V, self.rho, self.vmax, self.lo, self.hi, self.q, dt, P, c, lb, ub)
+        _kernels.qp_problem(
+            J, V, self.rho, self.vmax, self.amax, self.lo, self.hi, self.q, self.dq, dt,
+            P, c, lb, ub,
+        )  # fmt: skip
         dq, _, flag, _ = daqp.solve(P, c, self._qp_A, ub, lb)
         active = _kernels.clip_active(dq, lb, ub) if flag >= 1 else -1
         if active < 0:
@@ -410,8 +411,29 @@ class DiffIK:
             ratio = float(np.max(np.abs(dq) * self.inv_vmax))
             if ratio > 1.0:
                 dq /= ratio
-            return dq, self._clamp_position(dq, dt)
+            _kernels.limit_acceleration(dq, self.dq, self.amax, dt)
+            return dq, _kernels.clamp_to_position_rates(dq, self.q, self.lo, self.hi, self.amax, dt)
         return dq, active  # clipped: the solver's tolerance must not leak past the limits
+
+
+def acceleration_limits(robot: RobotModel, params: SessionParams, vmax: np.ndarray) -> np.ndarray:
+    """Per-joint acceleration limits of the reference (n,) [rad/s^2 or m/s^2].
+
+    ``params.max_acceleration`` (one number for every joint, or ``{joint: value}`` for some;
+    the others keep their default) where given, else the default ``vmax_i / halt_time`` (the
+    deceleration that halts from the velocity limits in ``halt_time``); never above the model's
+    own acceleration limits (:attr:`RobotModel.acceleration`, where known).
+    """
+    a = vmax / params.halt_time
+    given = params.max_acceleration
+    if isinstance(given, dict):
+        a = a.copy()
+        for name, value in given.items():
+            a[robot.joint_index(name)] = float(value)
+    elif given is not None:
+        a = np.full(robot.n, float(given))
+    model = robot.acceleration
+    return np.where(np.isfinite(model) & (model > 0), np.minimum(a, model), a)
 
 
 def _wrap_angles(q: np.ndarray, wrap: np.ndarray) -> None:

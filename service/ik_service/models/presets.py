@@ -18,6 +18,8 @@ class Preset:
         chain: joints that the solver moves; every other joint is locked.
         tips: frames that may be targeted; the first is the default tip.
         description: one line for listings.
+        acceleration: per chain joint, the manufacturer's acceleration limit [rad/s^2] (URDFs
+            carry none), or None when not published.
 
     """
 
@@ -25,6 +27,7 @@ class Preset:
     chain: tuple[str, ...]
     tips: tuple[str, ...]
     description: str
+    acceleration: tuple[float, ...] | None = None
 
 
 _UR = (
@@ -42,6 +45,7 @@ PRESETS: dict[str, Preset] = {
         tuple(f"panda_joint{i}" for i in range(1, 8)),
         ("panda_hand_tcp", "panda_hand", "panda_link8"),
         "Franka Emika Panda, 7 DoF",
+        (15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0),  # Franka's joint-space limits
     ),
     "ur3": Preset("ur_description/urdf/ur3_robot.urdf", _UR, ("tool0", "ee_link"), "UR3, 6 DoF"),
     "ur5": Preset("ur_description/urdf/ur5_robot.urdf", _UR, ("tool0", "ee_link"), "UR5, 6 DoF"),

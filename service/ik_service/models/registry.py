@@ -36,6 +36,9 @@ def load_preset(name: str) -> RobotModel:
         keep=preset.chain,
         source=f"example-robot-data:{preset.urdf}",
         description=preset.description,
+        acceleration=dict(zip(preset.chain, preset.acceleration, strict=True))
+        if preset.acceleration
+        else None,
     )
 
 

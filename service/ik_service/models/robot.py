@@ -40,6 +40,8 @@ class JointInfo:
         index: position of the joint's value in the joint-value vector (``idx_v``).
         idx_q: first index of the joint in Pinocchio's configuration vector.
         pin_id: Pinocchio joint id.
+        acceleration: acceleration limit [rad/s^2] or [m/s^2]; NaN when the model does not know
+            it (URDF has no such field).
 
     """
 
@@ -51,6 +53,7 @@ class JointInfo:
     index: int
     idx_q: int
     pin_id: int
+    acceleration: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -135,6 +138,8 @@ class RobotModel:
     lower: np.ndarray = field(init=False, repr=False)
     upper: np.ndarray = field(init=False, repr=False)
     velocity: np.ndarray = field(init=False, repr=False)
+    acceleration: np.ndarray = field(init=False, repr=False)
+    """Per joint: acceleration limit [rad/s^2] or [m/s^2], NaN where unknown."""
     full_turn: np.ndarray = field(init=False, repr=False)
     """Per joint: a revolute joint whose range spans a full turn (a value may be shifted by 2 pi
     and stay within limits)."""
@@ -152,6 +157,7 @@ class RobotModel:
         self.lower = np.array([j.lower for j in self.joints])
         self.upper = np.array([j.upper for j in self.joints])
         self.velocity = np.array([j.velocity for j in self.joints])
+        self.acceleration = np.array([j.acceleration for j in self.joints])
         self._lower_tol = np.maximum(self.lower - 1e-9, -MAX_UNBOUNDED_VALUE)
         self._upper_tol = np.minimum(self.upper + 1e-9, MAX_UNBOUNDED_VALUE)
         self.full_turn = np.array(
@@ -173,6 +179,7 @@ class RobotModel:
         lock: tuple[str, ...] | list[str] | None = None,
         source: str = "",
         description: str = "",
+        acceleration: dict[str, float] | None = None,
     ) -> RobotModel:
         """Reduce a full Pinocchio model to its movable chain and wrap it.
 
@@ -184,6 +191,8 @@ class RobotModel:
             lock: joints to lock (every other joint stays movable).
             source: where the model came from (for descriptions).
             description: one line for listings.
+            acceleration: acceleration limits by joint name [rad/s^2] or [m/s^2] (URDF has none;
+                presets give the manufacturer's).
 
         Raises:
             JointNotFound: if ``keep`` or ``lock`` names a joint the model does not have.
@@ -224,8 +233,9 @@ class RobotModel:
             if lo > hi:
                 raise InvalidModel(f"joint '{model.names[j]}' has lower limit {lo} > upper {hi}")
             vel = float(model.velocityLimit[jm.idx_v])
+            acc = float((acceleration or {}).get(model.names[j], math.nan))
             joints.append(
-                JointInfo(model.names[j], kind, lo, hi, vel, jm.idx_v, jm.idx_q, j),
+                JointInfo(model.names[j], kind, lo, hi, vel, jm.idx_v, jm.idx_q, j, acc),
             )
         if not joints:
             raise InvalidModel("no movable joint is left after locking")
@@ -526,6 +536,7 @@ class RobotModel:
                     "lower": lim(j.lower),
                     "upper": lim(j.upper),
                     "velocity": j.velocity,
+                    "acceleration": lim(j.acceleration),
                 }
                 for j in self.joints
             ],

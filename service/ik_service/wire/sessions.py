@@ -61,6 +61,7 @@ OPEN_PARAM_FIELDS = (
     "limit_margin",
     "stale_timeout",
     "halt_time",
+    "max_acceleration",
     "idle_timeout",
     "liveliness_grace",
     "solver",
@@ -366,6 +367,7 @@ class SessionManager:
                 "lower": _finite_or_none(sess.core.lo),
                 "upper": _finite_or_none(sess.core.hi),
                 "velocity": sess.core.vmax.tolist(),
+                "acceleration": sess.core.amax.tolist(),
             },
             "state": sess.state.value,
         }
