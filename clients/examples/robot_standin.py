@@ -4,9 +4,10 @@ It models a position-controlled arm as a first-order servo per joint
 (``q_meas += (q_ref - q_meas) * dt / T``) and publishes the measured joints on the session's
 ``state`` key, which re-synchronises the reference while the session is idle.
 
-    python clients/examples/robot_standin.py --model panda --session <sid>
+    python clients/examples/robot_standin.py --model panda --session <sid> --token <token>
 
-(the session id is printed by stream_figure_eight.py). The last line is a JSON summary.
+(stream_figure_eight.py prints the session id and its token: measured joints are accepted only
+with the session's token). The last line is a JSON summary.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--connect", action="append", default=[], help="zenoh endpoint")
     ap.add_argument("--model", default="panda")
     ap.add_argument("--session", required=True, help="session id")
+    ap.add_argument("--token", required=True, help="the session's token (from its open reply)")
     ap.add_argument("--rate", type=float, default=100.0, help="measured-joint rate [Hz]")
     ap.add_argument("--servo-time", type=float, default=0.02, help="servo time constant T [s]")
     ap.add_argument("--duration", type=float, default=10.0, help="stop after this long [s]")
@@ -81,7 +83,8 @@ def main(argv: list[str] | None = None) -> int:
                     lag_max, max(abs(r - m) for m, r in zip(q, ref["position"], strict=True))
                 )
                 seq += 1
-                pub.put(msgpack.packb({"seq": seq, "joints": {"name": names, "position": q}}))
+                state = {"seq": seq, "token": args.token, "joints": {"name": names, "position": q}}
+                pub.put(msgpack.packb(state))
             next_t += dt
             closed.wait(max(0.0, next_t - time.monotonic()))
         for sub in subs:

@@ -37,7 +37,8 @@ def main(argv: list[str] | None = None) -> int:
     conf.insert_json5("connect/endpoints", json.dumps(args.connect or ["tcp/127.0.0.1:7447"]))
     with zenoh.open(conf) as z:
         with open_session(z, args.model, rate_hz=args.rate, tau=args.tau, queue_size=1) as s:
-            print(f"session {s.sid} on {args.model}", flush=True)
+            # the token lets a robot driver (robot_standin.py) publish measured joints
+            print(f"session {s.sid} on {args.model} token {s.token}", flush=True)
             summary = stream_figure_eight(
                 s,
                 duration=args.duration,

@@ -30,6 +30,7 @@ CODES: dict[str, int] = {
     "INVALID_MODEL": -1008,
     "MODEL_EXISTS": -1009,
     "INVALID_JOINT_NAME": -1010,
+    "INVALID_SESSION_TOKEN": -1011,
 }
 """Wire error names -> codes (contract v1)."""
 
@@ -178,6 +179,12 @@ class InvalidJointError(ServiceError):
     code = CODES["INVALID_JOINT_NAME"]
 
 
+class SessionTokenError(ServiceError):
+    """INVALID_SESSION_TOKEN: a session request without the token of the session's open reply."""
+
+    code = CODES["INVALID_SESSION_TOKEN"]
+
+
 _BY_CODE: dict[int, type[ServiceError]] = {
     cls.code: cls
     for cls in (
@@ -198,6 +205,7 @@ _BY_CODE: dict[int, type[ServiceError]] = {
         InvalidModelError,
         ModelExistsError,
         InvalidJointError,
+        SessionTokenError,
     )
 }
 
@@ -229,6 +237,7 @@ __all__ = [
     "ServiceError",
     "ServiceTimeoutError",
     "SessionLimitError",
+    "SessionTokenError",
     "SolveTimedOutError",
     "TooLargeError",
     "TransportError",

@@ -149,6 +149,8 @@ class Session:
         self._z = z
         self.model = model
         self.sid: str = reply["session"]
+        self.token: str = reply["token"]
+        """The session's ownership secret: every target, state, update and close carries it."""
         self.keys: dict[str, str] = dict(reply["keys"])
         self.params: dict[str, Any] = dict(reply.get("params") or {})
         joints = reply.get("joints") or {}
@@ -167,7 +169,7 @@ class Session:
         self._seq = 0
         self._state_seq = 0
         self._closed = False
-        self._token = z.liveliness().declare_token(self.keys["alive"])
+        self._alive = z.liveliness().declare_token(self.keys["alive"])
         self._ref_sub = z.declare_subscriber(self.keys["ref"], self._on_ref)
         self._status_sub = z.declare_subscriber(self.keys["status"], self._on_status)
         self._target_pub = z.declare_publisher(
@@ -200,6 +202,7 @@ class Session:
         self._seq += 1
         msg: dict[str, Any] = {
             "seq": self._seq,
+            "token": self.token,
             "pose": _pose_map(pose),
             "stamp_ns": time.time_ns(),
         }
@@ -209,8 +212,14 @@ class Session:
         return self._seq
 
     def send_raw(self, payload: bytes | Mapping[str, Any]) -> None:
-        """Publish an arbitrary target message (tests of the service's input checks)."""
-        data = payload if isinstance(payload, bytes) else msgpack.packb(dict(payload))
+        """Publish an arbitrary target message (tests of the service's input checks).
+
+        A map without a ``token`` gets the session's; bytes are sent as they are.
+        """
+        if isinstance(payload, bytes):
+            data = payload
+        else:
+            data = msgpack.packb({"token": self.token, **payload})
         self._target_pub.put(data)
 
     def send_state(self, names: Sequence[str], positions: Sequence[float]) -> int:
@@ -218,6 +227,7 @@ class Session:
         self._state_seq += 1
         msg = {
             "seq": self._state_seq,
+            "token": self.token,
             "joints": {"name": list(names), "position": [float(v) for v in positions]},
         }
         self._state_pub.put(msgpack.packb(msg))
@@ -278,7 +288,12 @@ class Session:
         self, params: Mapping[str, Any] | None = None, action: str | None = None
     ) -> dict[str, Any]:
         """Change parameters and/or ``pause``/``resume``; returns the effective parameters."""
-        body: dict[str, Any] = {"v": 1, "session": self.sid, "params": dict(params or {})}
+        body: dict[str, Any] = {
+            "v": 1,
+            "session": self.sid,
+            "token": self.token,
+            "params": dict(params or {}),
+        }
         if action is not None:
             body["action"] = action
         reply = request(self._z, f"ik/v1/{self.model}/svc/session/update", body, self._timeout)
@@ -301,7 +316,7 @@ class Session:
             request(
                 self._z,
                 f"ik/v1/{self.model}/svc/session/close",
-                {"v": 1, "session": self.sid},
+                {"v": 1, "session": self.sid, "token": self.token},
                 self._timeout,
             )
         except UnknownSessionError:
@@ -311,7 +326,7 @@ class Session:
 
     def _release(self) -> None:
         self._closed = True
-        for entity in (self._target_pub, self._state_pub, self._token):
+        for entity in (self._target_pub, self._state_pub, self._alive):
             try:
                 entity.undeclare()
             except Exception:  # the zenoh session may be closed already

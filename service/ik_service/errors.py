@@ -129,6 +129,17 @@ class UnknownSession(IKError):
         super().__init__(f"unknown session '{session}'; open sessions: {_choices(available)}")
 
 
+class SessionTokenMismatch(IKError):
+    """A session message or request without the token the session's open reply gave its owner."""
+
+    def __init__(self, session: str) -> None:
+        self.session = session
+        super().__init__(
+            f"session '{session}': missing or wrong token; only the client that opened the session "
+            "(it holds the token of the open reply) may steer, update or close it"
+        )
+
+
 class SessionLimit(IKError):
     """No more sessions can be opened on this service instance."""
 

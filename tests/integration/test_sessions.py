@@ -355,8 +355,8 @@ def test_bad_targets_counted_and_ignored(z, panda):
             },
             [1, 2, 3],
         ]
-        for msg in bad:
-            s.send_raw(msg if isinstance(msg, bytes) else msgpack.packb(msg))
+        for msg in bad:  # maps get the session's token: they must fail for what they are
+            s.send_raw(msg if isinstance(msg, bytes | dict) else msgpack.packb(msg))
         poll(lambda: (s.status or {}).get("rejected") == len(bad), 3, "rejected count")
         poll(lambda: s.last_ref["pos_err"] < 1e-4, 3, "converged on the good target")
         assert s.last_ref["state"] == "tracking"
@@ -379,7 +379,7 @@ def test_huge_finite_targets_never_reach_the_references(z, panda):
             {"seq": 10**6 + 2, "pose": good, "twist": [0, 0, 0, -1e300, 0, 0]},
         ]
         for msg in hostile:
-            s.send_raw(msgpack.packb(msg))
+            s.send_raw(msg)
         poll(lambda: (s.status or {}).get("rejected") == len(hostile), 3, "rejected count")
         refs = list(s.refs(timeout=1.0, max_count=200))
         assert len(refs) == 200
@@ -400,7 +400,7 @@ def test_a_huge_seq_does_not_lock_the_session(z, panda):
     ) as s:
         st = Streamer(s, good, 100, 10)
         poll(lambda: (s.last_ref or {}).get("state") == "tracking", 3, "tracking")
-        s.send_raw(msgpack.packb({"seq": 2**64 - 1, "pose": good}))
+        s.send_raw({"seq": 2**64 - 1, "pose": good})
         poll(lambda: (s.last_ref or {}).get("target_seq") == 2**64 - 1, 3, "the huge seq used")
         poll(lambda: (s.last_ref or {}).get("target_seq", 2**64) < 10**6, 3, "the stream again")
         assert s.last_ref["state"] == "tracking"
@@ -487,10 +487,10 @@ def test_sample_clients_figure_eight_and_standin(endpoint):
     try:
         assert fig.stdout is not None
         first = fig.stdout.readline()
-        sid = first.split()[1]
+        sid, token = first.split()[1], first.split()[-1]
         standin = subprocess.run(
             [PY, str(ex / "robot_standin.py"), "--connect", endpoint, "--session", sid,
-             "--duration", "8"],
+             "--token", token, "--duration", "8"],
             capture_output=True, text=True, timeout=30,
         )  # fmt: skip
         out, _ = fig.communicate(timeout=30)

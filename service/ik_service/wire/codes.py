@@ -34,6 +34,7 @@ class Code(enum.IntEnum):
     INVALID_MODEL = -1008
     MODEL_EXISTS = -1009
     INVALID_JOINT_NAME = -1010
+    INVALID_SESSION_TOKEN = -1011
 
 
 ERROR_CODES: dict[type[errors.IKError], Code] = {
@@ -51,6 +52,7 @@ ERROR_CODES: dict[type[errors.IKError], Code] = {
     errors.TooLarge: Code.TOO_LARGE,
     errors.UnknownSession: Code.UNKNOWN_SESSION,
     errors.SessionLimit: Code.SESSION_LIMIT,
+    errors.SessionTokenMismatch: Code.INVALID_SESSION_TOKEN,
 }
 """Exception class -> code; a subclass resolves to its nearest listed base (:func:`code_of`)."""
 

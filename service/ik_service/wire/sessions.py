@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import argparse
 import gc
+import hashlib
+import hmac
 import itertools
 import logging
 import math
@@ -83,10 +85,32 @@ def session_prefix(model: str, sid: str) -> str:
     return f"ik/v1/{model}/sess/{sid}"
 
 
-def session_keys(model: str, sid: str) -> dict[str, str]:
-    """Return the stream keys of one session (target, state, ref, status, alive)."""
+def session_keys(model: str, sid: str, token: str) -> dict[str, str]:
+    """Return the stream keys of one session (target, state, ref, status, alive).
+
+    The liveliness key ends in a digest of the session token (:func:`alive_suffix`): only who
+    holds the token, or can see liveliness declarations under ``sess/``, can name it.
+    """
     p = session_prefix(model, sid)
-    return {k: f"{p}/{k}" for k in ("target", "state", "ref", "status", "alive")}
+    keys = {k: f"{p}/{k}" for k in ("target", "state", "ref", "status")}
+    keys["alive"] = f"{p}/alive/{alive_suffix(token)}"
+    return keys
+
+
+def alive_suffix(token: str) -> str:
+    """The last chunk of a session's liveliness key: 32 hex digits of ``sha256(token)``."""
+    return hashlib.sha256(token.encode()).hexdigest()[:32]
+
+
+def new_token() -> str:
+    """A session ownership secret: 192 random bits, URL-safe base64 (32 characters)."""
+    return secrets.token_urlsafe(24)
+
+
+def token_matches(message: Any, token: str) -> bool:
+    """True when ``message`` is a map whose ``token`` equals ``token`` (constant-time)."""
+    given = message.get("token") if isinstance(message, Mapping) else None
+    return isinstance(given, str) and hmac.compare_digest(given.encode(), token.encode())
 
 
 @dataclass
@@ -95,6 +119,7 @@ class _Live:
 
     session: Session
     model: str
+    token: str
     entities: list[Any] = field(default_factory=list)
     scheduler: Scheduler | None = None
 
@@ -291,7 +316,8 @@ class SessionManager:
             sid = secrets.token_hex(6)
             while sid in self._live:
                 sid = secrets.token_hex(6)
-        keys = session_keys(model, sid)
+        token = new_token()
+        keys = session_keys(model, sid, token)
         z = self.zsession
         pub_ref = z.declare_publisher(
             keys["ref"],
@@ -324,18 +350,18 @@ class SessionManager:
                 on_closed=lambda s: self._closed(live_box[0]),
                 require_liveliness=True,
             )
-            live = _Live(sess, model, entities)
+            live = _Live(sess, model, token, entities)
             live_box.append(live)
             validate_target = self._validators["target"]
             validate_state = self._validators["state"]
 
             def on_target(sample: zenoh.Sample) -> None:
-                msg = _decode(sample, validate_target, sess)
+                msg = _decode(sample, validate_target, sess, token)
                 if msg is not None:
                     sess.offer_target(msg)
 
             def on_state(sample: zenoh.Sample) -> None:
-                msg = _decode(sample, validate_state, sess)
+                msg = _decode(sample, validate_state, sess, token)
                 if msg is not None:
                     sess.offer_state(msg)
 
@@ -358,6 +384,7 @@ class SessionManager:
         scheduler.add(sess)
         return {
             "session": sid,
+            "token": token,
             "model": model,
             "keys": keys,
             "params": sess.params.to_dict(),
@@ -373,12 +400,12 @@ class SessionManager:
         }
 
     def _close(self, model: str, req: Mapping[str, Any]) -> dict[str, Any]:
-        sess = self._find(model, req["session"])
+        sess = self._find(model, req["session"], req)
         sess.request_close("closed_by_client")
         return {"session": sess.sid, "state": "closing"}
 
     def _update(self, model: str, req: Mapping[str, Any]) -> dict[str, Any]:
-        sess = self._find(model, req["session"])
+        sess = self._find(model, req["session"], req)
         params = sess.update(req.get("params") or {})
         action = req.get("action")
         if action == "pause":
@@ -389,12 +416,21 @@ class SessionManager:
 
     # -- helpers ---------------------------------------------------------------------------------
 
-    def _find(self, model: str, sid: str) -> Session:
+    def _find(self, model: str, sid: str, request: Mapping[str, Any]) -> Session:
+        """The open session ``sid`` of ``model``, if ``request`` carries its token.
+
+        Raises:
+            UnknownSession: no such session.
+            SessionTokenMismatch: the request's token is missing or wrong (nothing changes).
+        """
         live = self._live.get(sid)
         if live is None or live.model != model:
             with self._lock:
                 mine = [s for s, lv in self._live.items() if lv.model == model]
             raise errors.UnknownSession(sid, mine)
+        if not token_matches(request, live.token):
+            live.session.reject(f"a session request without the session's token (for {sid})")
+            raise errors.SessionTokenMismatch(sid)
         return live.session
 
     def _validate(self, schema: str, request: Mapping[str, Any]) -> None:
@@ -464,12 +500,15 @@ def _undeclare_quietly(entity: Any) -> None:
         log.debug("undeclare failed", exc_info=True)
 
 
-def _decode(sample: zenoh.Sample, validate: Callable[[Any], Any], sess: Session) -> Any:
-    """Decode and validate one stream message; count and drop it when bad."""
+def _decode(sample: zenoh.Sample, validate: Callable[[Any], Any], sess: Session, token: str) -> Any:
+    """Decode, authorise and validate one stream message; count and drop it when bad."""
     try:
         msg = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
     except Exception as exc:
         sess.reject(f"undecodable message: {exc}")
+        return None
+    if not token_matches(msg, token):
+        sess.reject("message without the session's token (only its owner may send it)")
         return None
     try:
         validate(msg)
