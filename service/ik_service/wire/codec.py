@@ -33,11 +33,17 @@ def decode(payload: bytes, max_bytes: int) -> Any:
         raise Undecodable(f"payload is not msgpack: {exc}") from None
 
 
+MAX_REQUEST_ID = 128
+"""Longest string ``request_id`` echoed [characters] (the schema's bound)."""
+
+
 def request_id_of(message: Any) -> Any:
-    """The request id to echo (None when absent or not a string or integer)."""
+    """The request id to echo (None when absent, not a string or integer, or too long)."""
     if isinstance(message, dict):
         rid = message.get("request_id")
-        if isinstance(rid, str | int) and not isinstance(rid, bool):
+        if isinstance(rid, int) and not isinstance(rid, bool):
+            return rid
+        if isinstance(rid, str) and len(rid) <= MAX_REQUEST_ID:
             return rid
     return None
 

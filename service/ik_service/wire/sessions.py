@@ -46,6 +46,7 @@ from ik_service.diffik import Scheduler, Session, SessionParams
 from ik_service.diffik.tick import warmup
 from ik_service.models.registry import Registry
 from ik_service.solver.types import pose_to_lists
+from ik_service.wire.codec import request_id_of
 from ik_service.wire.codes import Code, code_of
 
 log = logging.getLogger(__name__)
@@ -237,7 +238,7 @@ class SessionManager:
             request: the decoded request (msgpack map).
 
         """
-        request_id = request.get("request_id") if isinstance(request, Mapping) else None
+        request_id = request_id_of(dict(request)) if isinstance(request, Mapping) else None
         try:
             if kind not in KINDS:
                 raise errors.MalformedRequest(
