@@ -22,7 +22,9 @@ TARGET = {"position": [0.4, 0.1, 0.5], "orientation": [1, 0, 0, 0]}
 def start_router(ep: str, log: Path) -> Proc:
     router = Proc([PY, "-m", "ik_client.router", "--listen", ep], log)
     assert router.proc.stdout is not None
-    assert b"listening" in router.proc.stdout.readline()  # printed once the session is open
+    if b"listening" not in router.proc.stdout.readline():  # printed once the session is open
+        router.stop()
+        raise AssertionError(f"the router did not start:\n{router.text()}")
     return router
 
 
