@@ -16,8 +16,8 @@ run: $(STAMP)
 	$(BIN)/ik-service $(ARGS)
 
 lint: $(STAMP)
-	$(BIN)/ruff check service clients schemas tests bench
-	$(BIN)/ruff format --check service clients schemas tests bench
+	$(BIN)/ruff check service clients schemas tests bench docker
+	$(BIN)/ruff format --check service clients schemas tests bench docker
 	$(BIN)/mypy
 
 test: lint

@@ -6,12 +6,16 @@
 
 Services (``ik-service --mode peer --connect tcp/ROUTER:7447 --listen tcp/127.0.0.1:0``) and clients
 (``ik --mode client --connect tcp/ROUTER:7447 ...``) then meet through it. It takes the same zenoh
-flags as every other tool here and runs until SIGINT or SIGTERM.
+flags as every other tool here and runs until SIGINT or SIGTERM. zenoh's own log goes to stdout
+at level ``error`` unless ``RUST_LOG`` says otherwise (for example
+``RUST_LOG=zenoh::net::routing::interceptor=trace`` shows every message an access control list
+denies; ``docker/secure/router.json5`` is such a configuration).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 import threading
@@ -39,8 +43,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    with zenoh.open(opts.to_config()) as session:
-        print(f"zenoh router {session.zid()} listening on {opts.listen}", flush=True)
+    zenoh.init_log_from_env_or("error")
+    conf = opts.to_config()
+    listen = json.loads(conf.get_json("listen/endpoints"))
+    with zenoh.open(conf) as session:
+        print(f"zenoh router {session.zid()} listening on {listen}", flush=True)
         while not stop.wait(0.5):
             pass
     return 0
