@@ -11,7 +11,9 @@
 from ik_client.client import IKClient
 from ik_client.errors import (
     CODES,
+    AccessDeniedError,
     BusyError,
+    ConnectError,
     FailureError,
     IKClientError,
     InvalidJointError,
@@ -41,7 +43,9 @@ from ik_client.zconfig import DEFAULT_ENDPOINT, ZenohOptions
 __all__ = [
     "CODES",
     "DEFAULT_ENDPOINT",
+    "AccessDeniedError",
     "BusyError",
+    "ConnectError",
     "FKResult",
     "FailureError",
     "IKClient",

@@ -11,7 +11,8 @@
     ik trace ...            (Rerun trace viewer helper, see ``ik trace --help``)
 
 Readable tables by default, ``--json`` for scripts. Exit status: 0 success, 1 no solution or a
-service error, 2 bad usage, 3 no service / timeout.
+service error, 2 bad usage, 3 no service / timeout / cannot connect, 4 access denied (a query the
+router's access control list most likely refused; see SECURITY.md).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from ik_client.client import IKClient
-from ik_client.errors import IKClientError, ServiceError, TransportError
+from ik_client.errors import AccessDeniedError, IKClientError, ServiceError, TransportError
 from ik_client.session import add_stream_parser, cmd_stream
 from ik_client.types import ModelInfo, SolveResult
 from ik_client.zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, options_from_args
@@ -297,6 +298,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BrokenPipeError:  # e.g. `ik solve ... | head -1`: the reader left, not an error
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
+    except AccessDeniedError as exc:
+        print(f"ik: {exc}", file=sys.stderr)
+        return 4
     except TransportError as exc:
         print(f"ik: {exc}", file=sys.stderr)
         return 3

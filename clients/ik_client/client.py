@@ -12,6 +12,11 @@
 Each query goes with zenoh's default target (BEST_MATCHING): when several service instances serve
 a model, their queryables are declared ``complete`` and exactly one instance gets the query; the
 client takes the first reply in any case, so a query yields exactly one answer.
+
+A query without a reply raises :class:`~ik_client.errors.NoServiceError`,
+:class:`~ik_client.errors.ServiceTimeoutError` or :class:`~ik_client.errors.AccessDeniedError`,
+and a session that cannot be opened :class:`~ik_client.errors.ConnectError`
+(:mod:`ik_client.diagnose` tells which).
 """
 
 from __future__ import annotations
@@ -25,18 +30,18 @@ from typing import Any
 import msgpack
 import zenoh
 
+from ik_client.diagnose import alive_services, connect_error, no_reply_error
 from ik_client.errors import (
     CODES,
+    AccessDeniedError,
     NoServiceError,
     ProtocolError,
-    ServiceTimeoutError,
     error_for,
 )
 from ik_client.types import FKResult, ModelInfo, Pose, SolveResult, as_joints, as_pose
 from ik_client.zconfig import DEFAULT_ENDPOINT, ZenohOptions
 
 PREFIX = "ik/v1"
-ALIVE = f"{PREFIX}/alive/service/*"
 ENCODING = zenoh.Encoding("application/msgpack")
 VERSION = 1
 
@@ -52,7 +57,8 @@ class IKClient:
     Args:
         connect: endpoints to connect to (default ``tcp/127.0.0.1:7447`` unless a config file is
             given).
-        mode: zenoh mode (``peer`` default, or ``client`` to go through a router).
+        mode: zenoh mode (``peer``, or ``client`` to go through a router); default: the config
+            file's, else ``peer``.
         listen: endpoints to listen on (none by default).
         config: zenoh json5 configuration file.
         cfg: ``KEY:VALUE`` zenoh config overrides.
@@ -65,7 +71,7 @@ class IKClient:
         self,
         connect: Sequence[str] | str | None = None,
         *,
-        mode: str = "peer",
+        mode: str | None = None,
         listen: Sequence[str] = (),
         config: str | None = None,
         cfg: Sequence[str] = (),
@@ -79,6 +85,8 @@ class IKClient:
             endpoints = (
                 list(connect) if connect is not None else ([] if config else [DEFAULT_ENDPOINT])
             )
+            if mode is None and not config:
+                mode = "peer"
             options = ZenohOptions(
                 config, mode, endpoints, list(listen), multicast_scouting, list(cfg)
             )
@@ -93,9 +101,18 @@ class IKClient:
     # -- life cycle ------------------------------------------------------------------------------
 
     def open(self, wait_s: float = 2.0) -> IKClient:
-        """Open the zenoh session and wait (up to ``wait_s``) until a service is visible."""
+        """Open the zenoh session and wait (up to ``wait_s``) until a service is visible.
+
+        Raises:
+            ConnectError: zenoh could not open the session (nothing listens, or the link was
+                refused, e.g. a client certificate the router does not accept).
+        """
         if self.session is None:
-            self.session = zenoh.open(self.options.to_config())
+            conf = self.options.to_config()
+            try:
+                self.session = zenoh.open(conf)
+            except zenoh.ZError as exc:
+                raise connect_error(conf, exc) from exc
             deadline = time.monotonic() + wait_s
             while time.monotonic() < deadline and not self.services(timeout=0.2):
                 time.sleep(0.02)
@@ -126,8 +143,7 @@ class IKClient:
 
     def services(self, timeout: float = 1.0) -> list[str]:
         """Zenoh ids of the service instances alive (their liveliness tokens)."""
-        replies = self._z().liveliness().get(ALIVE, timeout=timeout)
-        return sorted({str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None})
+        return alive_services(self._z(), timeout)
 
     def _querier(self, key: str, timeout: float) -> Any:
         q = self._queriers.get((key, timeout))
@@ -158,6 +174,8 @@ class IKClient:
 
         Raises:
             NoServiceError: nothing serves the key (no queryable, or no service at all).
+            AccessDeniedError: the query ended at once without a reply although a service is alive
+                and serves the key (how zenoh reports an ACL denial).
             ServiceTimeoutError: a service is there but did not answer within the timeout.
             ProtocolError: the reply could not be decoded or was a ``reply_err``.
             ServiceError: (a subclass per code) the service answered with an error code.
@@ -183,17 +201,8 @@ class IKClient:
         raise self._no_reply(key, querier, elapsed, timeout)
 
     def _no_reply(self, key: str, querier: Any, elapsed: float, timeout: float) -> Exception:
-        if elapsed < 0.9 * timeout or not querier.matching_status:
-            alive = self.services(timeout=min(1.0, timeout))
-            if not alive:
-                return NoServiceError(
-                    f"no IK service is reachable at {self.options.connect or 'the configured'}"
-                    " endpoints; start ik-service"
-                )
-            return NoServiceError(f"no service instance answers {key} (services alive: {alive})")
-        return ServiceTimeoutError(
-            f"{key}: a service is up but gave no answer within {timeout:g} s"
-        )
+        where = ", ".join(self.options.connect) or "the configured endpoints"
+        return no_reply_error(self._z(), key, elapsed, timeout, querier, where)
 
     @staticmethod
     def _decode(key: str, reply: Any) -> dict[str, Any]:
@@ -215,9 +224,17 @@ class IKClient:
     # -- API -------------------------------------------------------------------------------------
 
     def models(self, timeout: float = 2.0) -> list[ModelInfo]:
-        """Every model served (one entry per model id, even when several instances serve it)."""
+        """Every model served (one entry per model id, even when several instances serve it).
+
+        Raises:
+            NoServiceError: no service is alive.
+            AccessDeniedError: services are alive and declare info queryables, but the listing
+                ended at once with no reply (an ACL denial).
+        """
+        key = f"{PREFIX}/*/svc/info"
+        t0 = time.monotonic()
         replies = self._z().get(
-            f"{PREFIX}/*/svc/info",
+            key,
             payload=msgpack.packb({"v": VERSION}),
             encoding=ENCODING,
             consolidation=zenoh.ConsolidationMode.NONE,
@@ -237,8 +254,12 @@ class IKClient:
                 and r.get("model") not in found
             ):
                 found[r["model"]] = ModelInfo.from_wire(r)
-        if not found and not self.services(timeout=min(1.0, timeout)):
-            raise NoServiceError("no IK service is reachable; start ik-service")
+        if not found:
+            err = no_reply_error(self._z(), key, time.monotonic() - t0, timeout)
+            if isinstance(err, AccessDeniedError):
+                raise err
+            if isinstance(err, NoServiceError) and not self.services(min(1.0, timeout)):
+                raise err
         self._info.update(found)
         return [found[k] for k in sorted(found)]
 

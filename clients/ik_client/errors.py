@@ -51,6 +51,34 @@ class ServiceTimeoutError(TransportError):
     """A service is there but did not answer in time (too slow, or overloaded)."""
 
 
+class AccessDeniedError(TransportError):
+    """The network's access control (the zenoh router's ACL) most likely refused this request.
+
+    Raised when a query ended at once with zero replies although a service instance's liveliness
+    token is visible and a queryable matching the key is declared: that is what zenoh does when an
+    ACL denies the query (or the service's reply to it). zenoh itself sends no error, so the
+    cause is inferred; see SECURITY.md for what can and cannot be told apart.
+
+    Attributes:
+        key: the key expression queried.
+        services: zenoh ids of the service instances seen alive.
+    """
+
+    def __init__(self, message: str, key: str = "", services: tuple[str, ...] = ()) -> None:
+        super().__init__(message)
+        self.key = key
+        self.services = services
+
+
+class ConnectError(TransportError):
+    """The zenoh session could not be opened: nothing to connect to, or the link was refused.
+
+    With TLS and client certificates (or user/password), a router that refuses the credentials
+    closes the link during the handshake; zenoh reports that like an unreachable endpoint, so the
+    message says whether the endpoint accepted a TCP connection at all.
+    """
+
+
 class ProtocolError(TransportError):
     """The answer could not be decoded, or the service rejected the bytes (``reply_err``)."""
 
@@ -219,7 +247,9 @@ def error_for(reply: dict[str, Any]) -> ServiceError:
 
 __all__ = [
     "CODES",
+    "AccessDeniedError",
     "BusyError",
+    "ConnectError",
     "FailureError",
     "IKClientError",
     "InvalidJointError",

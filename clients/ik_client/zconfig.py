@@ -141,9 +141,14 @@ def zenoh_config(opts: ZenohOptions) -> zenoh.Config:
     """Build a zenoh ``Config``: file first, then mode, endpoints, scouting, then ``--cfg`` pairs.
 
     Raises:
-        ValueError: on a ``--cfg`` value without ``:`` or a value zenoh rejects.
+        ValueError: on a config file zenoh cannot read, a ``--cfg`` value without ``:`` or a
+            value zenoh rejects.
     """
-    conf = zenoh.Config.from_file(opts.config) if opts.config else zenoh.Config()
+    try:
+        conf = zenoh.Config.from_file(opts.config) if opts.config else zenoh.Config()
+    except Exception as exc:  # zenoh raises ZError
+        detail = str(exc).split(" at /", 1)[0]  # without zenoh's source location
+        raise ValueError(f"zenoh config file {opts.config}: {detail}") from exc
     if opts.mode:
         conf.insert_json5("mode", json.dumps(opts.mode))
     if opts.connect:
