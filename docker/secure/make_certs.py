@@ -21,7 +21,9 @@ Writes into ``--out`` (created with mode 0700):
 - ``router.json5``, ``service.json5``, ``observer.json5``, ``operator.json5``, ``admin.json5`` (and
   ``NAME.json5`` per extra client): the zenoh configs next to this script with the certificate
   paths pointing at ``--cert-dir`` (default: ``--out`` itself) and the router's endpoints set by
-  ``--listen`` / ``--connect``.
+  ``--listen`` / ``--connect``; written into ``--config-out`` (default: ``--out``). Render a
+  second set for another place with the same certificates, e.g. configs for the host beside those
+  for containers (``--config-out host/ --connect tls/127.0.0.1:7447``).
 
 Private keys are PKCS#8 PEM without a passphrase (zenoh reads them so), created with mode 0600
 and never overwritten; an existing CA in ``--out`` is reused, so running the script again with a
@@ -255,6 +257,11 @@ def parser() -> argparse.ArgumentParser:
         f"{TEMPLATE_CERT_DIR} when they are mounted there in a container",
     )
     p.add_argument(
+        "--config-out",
+        type=Path,
+        help="folder for the rendered configs (default: --out)",
+    )
+    p.add_argument(
         "--listen",
         action="append",
         metavar="ENDPOINT",
@@ -318,11 +325,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     for ident in idents:
         made = issue(out, ident, ca, args.days, sans, renew=args.renew)
         print(f"{'issued ' if made else 'kept   '} {ident.name}.crt (CN {ident.common_name})")
+    config_out: Path = args.config_out or out
+    config_out.mkdir(parents=True, exist_ok=True)
     for ident in idents:
         template = (HERE / f"{ident.role}.json5").read_text()
         text = render_config(template, ident, cert_dir, listen, connect)
-        _write_public(out / f"{ident.name}.json5", text.encode())
-    print(f"configs: {', '.join(f'{i.name}.json5' for i in idents)} in {out}")
+        _write_public(config_out / f"{ident.name}.json5", text.encode())
+    print(f"configs: {', '.join(f'{i.name}.json5' for i in idents)} in {config_out}")
     print(f"keep {out / 'ca.key'} safe: whoever holds it can issue any role")
     return 0
 
