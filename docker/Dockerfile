@@ -25,6 +25,14 @@ ENV NUMBA_CACHE_DIR=/home/ik/.cache/numba PYTHONUNBUFFERED=1
 RUN python -c "from ik_service.models import load_preset; from ik_service.solver import IKSolver; \
 from ik_service.diffik.tick import warmup; IKSolver(load_preset('panda')).warm_up(); warmup()"
 EXPOSE 7447
-# Inside a container the service listens on every interface of the container's own network.
+# By default the container LISTENS ON ALL INTERFACES of its network (tcp/0.0.0.0:7447) with NO
+# authentication and no access control: anyone who reaches that port may solve, open and steer
+# sessions, register models, and publish forged references. Publish the port on loopback only
+# (docker run -p 127.0.0.1:7447:7447, as docker/compose.yaml does), or run the secure profile:
+# mutual TLS and the router's access control list, certificates and configs mounted read-only at
+# /etc/ik-secure (docker/compose.secure.yaml, SECURITY.md), e.g.
+#   docker run -v "$PWD/docker/secure/certs:/etc/ik-secure:ro" ik-service \
+#       --config /etc/ik-secure/service.json5
+# (with a config file, ik-service listens only where the file says; service.json5: nowhere).
 ENTRYPOINT ["ik-service", "--service-config", "/etc/ik-service/service.toml"]
 CMD ["--listen", "tcp/0.0.0.0:7447"]

@@ -2,6 +2,9 @@
 #   docker compose -f docker/compose.yaml up --build
 # The router is zenoh's Python package in router mode (no router binary); the service and the
 # client connect to it. Scale the service (--scale ik-service=2): each query still gets one answer.
+# No authentication and no access control: the router listens on all interfaces of the compose
+# network and is published on the host's loopback only. For anything reachable by others use the
+# secure profile, docker/compose.secure.yaml (mutual TLS and an access control list; SECURITY.md).
 services:
   router:
     build: {context: .., dockerfile: docker/Dockerfile}

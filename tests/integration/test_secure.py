@@ -203,6 +203,31 @@ def test_a_client_without_a_valid_certificate_cannot_connect(
         assert [str(t.ok.key_expr) for t in tokens] == [f"ik/v1/alive/service/{secure.zid}"]
 
 
+def listening_ports(pid: int) -> set[int]:
+    """TCP ports a process listens on (Linux /proc: its socket inodes in state LISTEN)."""
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    ports = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        for line in Path(table).read_text().splitlines()[1:]:
+            f = line.split()
+            if f[3] == "0A" and f[9] in inodes:  # 0A: LISTEN
+                ports.add(int(f[1].rsplit(":", 1)[1], 16))
+    return ports
+
+
+def test_only_the_router_listens(secure: Secure) -> None:
+    """The service is a zenoh client of the router: nothing can reach it around the ACL."""
+    assert listening_ports(secure.service.proc.pid) == set()
+    assert listening_ports(secure.router.proc.pid) == {secure.port}
+
+
 # -- what each role may do ------------------------------------------------------------------------
 
 
@@ -322,13 +347,14 @@ def test_observer_targets_never_reach_the_service(secure: Secure) -> None:
             assert counted(after) == counted(before), (before, after)
             # Positive control: the same procedure from an operator certificate does arrive.
             control = ze.declare_publisher(s.keys["target"])
-            control.put(msgpack.packb(msg))
-            round_trip(ze)
-            poll(
-                lambda: counted(_status_after(s, time.time_ns())) == counted(before) + 1,
-                10,
-                "the operator's target to be counted by the service",
-            )
+            seq = iter(range(2 * 10**6, 3 * 10**6))
+
+            def control_counted() -> bool:  # targets are sent best-effort (DROP): keep sending
+                control.put(msgpack.packb({**msg, "seq": next(seq)}))
+                round_trip(ze)
+                return counted(_status_after(s, time.time_ns())) > counted(before)
+
+            poll(control_counted, 20, "the operator's target to be counted by the service")
         finally:
             s.close()
 
@@ -350,13 +376,12 @@ def test_nobody_but_the_service_reads_targets_or_session_tokens(secure: Secure) 
             s = op.open_session("panda", rate_hz=100, stale_timeout=5.0)
             try:
                 before = _status_after(s, time.time_ns())["targets"]
-                for _ in range(5):
+
+                def five_counted() -> bool:  # targets are sent best-effort (DROP): keep sending
                     s.send_target(s.pose)
-                poll(
-                    lambda: _status_after(s, time.time_ns())["targets"] >= before + 5,
-                    10,
-                    "the service to count the targets",
-                )
+                    return int(_status_after(s, time.time_ns())["targets"]) >= before + 5
+
+                poll(five_counted, 20, "the service to count five targets")
                 for z in sessions.values():
                     round_trip(z)
                     assert list(z.liveliness().get("ik/v1/*/sess/**", timeout=2)) == []

@@ -96,6 +96,18 @@ def attach_tracer(args: argparse.Namespace, service: Any) -> Any:
     return tracer
 
 
+def start_error(exc: Exception, zconf: Any) -> str:
+    """Why the start failed (a zenoh session that could not connect is explained as by ``ik``).
+
+    That is: an unreadable TLS file, a router that refused the certificate, or nothing listening.
+    """
+    if "Unable to connect" in str(exc):
+        from ik_client.diagnose import connect_error
+
+        return str(connect_error(zconf, exc))
+    return str(exc)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the service until SIGINT or SIGTERM."""
     args = parser().parse_args(argv)
@@ -127,7 +139,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         tracer = attach_tracer(args, service)
         service.start()
     except Exception as exc:
-        log.error("cannot start: %s", exc)
+        log.error("cannot start: %s", start_error(exc, zconf))
         service.close()
         if tracer is not None:
             tracer.close()
