@@ -27,15 +27,17 @@ from typing import Any
 import msgpack
 import zenoh
 
+from ik_client.diagnose import no_reply_error
 from ik_client.errors import (
     ProtocolError,
     ServiceError,
-    ServiceTimeoutError,
     UnknownSessionError,
     error_for,
 )
 
 ENCODING = zenoh.Encoding("application/msgpack")
+TIMEOUT = b"Timeout"
+"""Payload of the error reply zenoh itself delivers when a query times out."""
 Pose = Mapping[str, Sequence[float]] | tuple[Sequence[float], Sequence[float]]
 """``{"position": [x, y, z], "orientation": [qx, qy, qz, qw]}`` or ``(position, orientation)``."""
 RefCallback = Callable[[dict[str, Any]], None]
@@ -65,11 +67,17 @@ def request(
     Raises:
         ServiceError: (a typed subclass) unless the reply is SUCCESS.
         ServiceTimeoutError: no reply within ``timeout`` [s].
+        AccessDeniedError: no reply at once although the service is alive and serves ``key``
+            (how zenoh reports a query that an access control list denies).
+        NoServiceError: no service is alive, or none serves ``key``.
         ProtocolError: undecodable reply, or the service rejected the bytes.
 
     """
+    t0 = time.monotonic()
     replies = z.get(key, payload=msgpack.packb(dict(body)), encoding=ENCODING, timeout=timeout)
     for reply in replies:
+        if reply.ok is None and reply.err is not None and reply.err.payload.to_bytes() == TIMEOUT:
+            continue  # zenoh's own error reply when the query times out
         if reply.ok is None:
             err = reply.err
             text = err.payload.to_bytes() if err is not None else b""
@@ -81,7 +89,7 @@ def request(
         if out.get("error_code") != 1:
             raise error_for(out)
         return out
-    raise ServiceTimeoutError(f"no reply on {key} within {timeout} s: is the service up?")
+    raise no_reply_error(z, key, time.monotonic() - t0, timeout)
 
 
 def _pose_map(pose: Pose) -> dict[str, list[float]]:

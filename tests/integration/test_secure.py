@@ -46,11 +46,11 @@ TWO_LINK = (
 class LoggedProc(Proc):
     """A child process with stdout and stderr in one log file (zenoh logs to stdout)."""
 
-    def __init__(self, args: list[str], log: Path) -> None:
+    def __init__(self, args: list[str], log: Path, **env_vars: str) -> None:
         self.args = args
         self.log = log
         self._file = open(log, "wb")
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **env_vars)
         self.proc = subprocess.Popen(
             args, cwd=ROOT, stdout=self._file, stderr=subprocess.STDOUT, env=env
         )
@@ -114,6 +114,7 @@ def secure(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Secure]:
             [PY, "-m", "ik_service.wire.main", "--config", str(out / "service.json5"),
              "--models", "panda", "--workers", "1"],
             tmp / "service.log",
+            XDG_STATE_HOME=str(tmp / "state"),  # whatever it keeps stays in the test's folder
         )  # fmt: skip
         service.wait_for('"msg": "ready"', 120)
         yield Secure(out, port, router, service)
@@ -239,6 +240,7 @@ def test_observer_reads_info_but_cannot_solve_or_open_sessions(secure: Secure) -
             lambda: ik.solve("panda", TARGET["position"], TARGET["orientation"]),
             lambda: ik.fk("panda", [0.0, -0.3, 0.0, -2.0, 0.0, 1.8, 0.8]),
             lambda: ik.request("ik/v1/panda/svc/session/open", {}),
+            lambda: ik.open_session("panda"),
             lambda: ik.register("tl", TWO_LINK, "tool"),
         ):
             t0 = time.monotonic()
