@@ -1,9 +1,11 @@
 """The secure profile end to end: real certificates, a real router with the ACL, a real ik-service.
 
-One router (``python -m ik_client.router --config router.json5``) and one service
-(``ik-service --config service.json5``, run as ``python -m ik_service.wire.main``) are shared by
-the module; the certificates and configs come from ``docker/secure/make_certs.py``, the script a
-user runs, on a free loopback port. Each role connects with its own rendered config.
+The module shares one router and one service started with the README's three commands
+("Secure deployment"): ``make_certs.py --out secure/`` (here a tmp folder, a free port and two
+extra client certificates), ``python -m ik_client.router --config secure/router.json5`` and
+``ik-service --config secure/service.json5`` (as ``python -m ik_service.wire.main``); the README's
+``ik --config secure/operator.json5 solve ...`` runs in the CLI test. Each role connects with its
+own rendered config.
 
 Negative checks ("X never arrives") are made against a positive control taken the same way: a
 forged message that the router would forward has to arrive before a genuine one sent after it on
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+import shlex
 import socket
 import subprocess
 import time
@@ -54,6 +57,26 @@ class LoggedProc(Proc):
         self.proc = subprocess.Popen(
             args, cwd=ROOT, stdout=self._file, stderr=subprocess.STDOUT, env=env
         )
+
+
+def readme_commands() -> list[list[str]]:
+    """The commands of the README's secure-deployment block (``&`` separates two commands)."""
+    text = (ROOT / "README.md").read_text()
+    block = text.split("### Secure deployment", 1)[1].split("```sh\n", 1)[1].split("```", 1)[0]
+    out = []
+    for line in block.splitlines():
+        for part in line.split("#", 1)[0].split("&"):
+            if part.strip():
+                out.append(shlex.split(part))
+    return out
+
+
+README = readme_commands()
+
+
+def in_dir(args: list[str], folder: Path) -> list[str]:
+    """The README's arguments with its ``secure/`` folder replaced by ``folder``."""
+    return [str(folder / a.removeprefix("secure/")) if a.startswith("secure/") else a for a in args]
 
 
 def make_profile(out: Path, port: int, *extra: str) -> Path:
@@ -101,17 +124,22 @@ def secure(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Secure]:
     tmp = tmp_path_factory.mktemp("secure")
     port = free_port()
     # mallory holds an admin certificate and eve an operator one: both try to forge below.
+    make, router_cmd, service_cmd, _ik = README
+    assert make[:2] == ["python", "docker/secure/make_certs.py"] and make[2:] == [
+        "--out",
+        "secure/",
+    ]
+    assert router_cmd[:3] == ["python", "-m", "ik_client.router"]
+    assert service_cmd[0] == "ik-service"
     out = make_profile(
         tmp / "profile", port, "--client", "mallory=admin", "--client", "eve=operator"
     )
-    router = LoggedProc(
-        [PY, "-m", "ik_client.router", "--config", str(out / "router.json5")], tmp / "router.log"
-    )
+    router = LoggedProc([PY, *in_dir(router_cmd[1:], out)], tmp / "router.log")
     service = None
     try:
         poll(lambda: router.proc.poll() is None and tcp_open(port), 20, "the router's TLS port")
         service = LoggedProc(
-            [PY, "-m", "ik_service.wire.main", "--config", str(out / "service.json5"),
+            [PY, "-m", "ik_service.wire.main", *in_dir(service_cmd[1:], out),
              "--models", "panda", "--workers", "1"],
             tmp / "service.log",
             XDG_STATE_HOME=str(tmp / "state"),  # whatever it keeps stays in the test's folder
@@ -280,8 +308,10 @@ def test_cli_reports_a_denial_with_its_own_status(secure: Secure) -> None:
     )
     assert denied.returncode == 4, denied.stderr
     assert "access denied" in denied.stderr and "ik/v1/panda/svc/solve" in denied.stderr
+    ik = README[3]
+    assert ik[0] == "ik" and ik[1:3] == ["--config", "secure/operator.json5"]
     ok = subprocess.run(
-        [PY, "-m", "ik_client.cli", "--config", secure.config("operator"), *solve, "--json"],
+        [PY, "-m", "ik_client.cli", *in_dir(ik[1:], secure.dir), "--json"],
         capture_output=True,
         text=True,
         timeout=60,
