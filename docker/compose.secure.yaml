@@ -26,6 +26,9 @@ services:
     entrypoint: ["python", "-m", "ik_client.router"]
     command: ["--config", "/etc/ik-secure/router.json5"]
     ports: ["127.0.0.1:7447:7447"]
+    # refused TLS handshakes with their cause in the log (add
+    # ",zenoh::net::routing::interceptor=trace" for every message the ACL denies)
+    environment: ["RUST_LOG=warn"]
 
   ik-service:
     <<: *secure

@@ -6,10 +6,10 @@
 
 Services (``ik-service --mode peer --connect tcp/ROUTER:7447 --listen tcp/127.0.0.1:0``) and clients
 (``ik --mode client --connect tcp/ROUTER:7447 ...``) then meet through it. It takes the same zenoh
-flags as every other tool here and runs until SIGINT or SIGTERM. zenoh's own log goes to stdout at
-level ``warn`` (a refused TLS handshake shows there) unless ``RUST_LOG`` says otherwise; for
-example ``RUST_LOG=warn,zenoh::net::routing::interceptor=trace`` also shows every message an
-access control list denies (``docker/secure/router.json5`` is such a configuration).
+flags as every other tool here and runs until SIGINT or SIGTERM. zenoh's own log is off unless
+``RUST_LOG`` sets it (to stdout): ``RUST_LOG=warn`` shows refused TLS handshakes with their cause,
+``RUST_LOG=warn,zenoh::net::routing::interceptor=trace`` also every message an access control list
+denies (``docker/secure/router.json5`` is such a configuration).
 """
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    zenoh.init_log_from_env_or("warn")
+    zenoh.try_init_log_from_env()
     conf = opts.to_config()
     listen = json.loads(conf.get_json("listen/endpoints"))
     with zenoh.open(conf) as session:

@@ -134,7 +134,7 @@ def secure(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Secure]:
     out = make_profile(
         tmp / "profile", port, "--client", "mallory=admin", "--client", "eve=operator"
     )
-    router = LoggedProc([PY, *in_dir(router_cmd[1:], out)], tmp / "router.log")
+    router = LoggedProc([PY, *in_dir(router_cmd[1:], out)], tmp / "router.log", RUST_LOG="warn")
     service = None
     try:
         poll(lambda: router.proc.poll() is None and tcp_open(port), 20, "the router's TLS port")
@@ -218,6 +218,9 @@ def test_a_client_without_a_valid_certificate_cannot_connect(
         with pytest.raises(zenoh.ZError):
             zenoh.open(conf).close()
             pytest.fail(f"{what}: the router accepted the session")
+    # The router's log (RUST_LOG=warn) names the causes, as SECURITY.md says.
+    poll(lambda: "peer sent no certificates" in secure.router.text(), 10, "the router's warning")
+    assert "invalid peer certificate" in secure.router.text()
     # The client library says the endpoint is there but refused the link.
     with pytest.raises(ConnectError, match="refused the zenoh link"):
         IKClient(config=str(other / "operator.json5")).open()
