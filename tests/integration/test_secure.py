@@ -60,14 +60,14 @@ class LoggedProc(Proc):
 
 
 def readme_commands() -> list[list[str]]:
-    """The commands of the README's secure-deployment block (``&`` separates two commands)."""
-    text = (ROOT / "README.md").read_text()
-    block = text.split("### Secure deployment", 1)[1].split("```sh\n", 1)[1].split("```", 1)[0]
+    """The commands of the README's two secure-deployment blocks (a trailing ``&`` dropped)."""
+    section = (ROOT / "README.md").read_text().split("### Secure deployment", 1)[1]
+    blocks = [b.split("```", 1)[0] for b in section.split("```sh\n")[1:3]]
     out = []
-    for line in block.splitlines():
-        for part in line.split("#", 1)[0].split("&"):
-            if part.strip():
-                out.append(shlex.split(part))
+    for line in "".join(blocks).splitlines():
+        command = line.split("#", 1)[0].strip().removesuffix("&")
+        if command:
+            out.append(shlex.split(command))
     return out
 
 
@@ -123,17 +123,13 @@ class Secure:
 def secure(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Secure]:
     tmp = tmp_path_factory.mktemp("secure")
     port = free_port()
-    # mallory holds an admin certificate and eve an operator one: both try to forge below.
     make, router_cmd, service_cmd, _ik = README
-    assert make[:2] == ["python", "docker/secure/make_certs.py"] and make[2:] == [
-        "--out",
-        "secure/",
-    ]
+    assert make == ["python", "docker/secure/make_certs.py", "--out", "secure/"]
     assert router_cmd[:3] == ["python", "-m", "ik_client.router"]
     assert service_cmd[0] == "ik-service"
-    out = make_profile(
-        tmp / "profile", port, "--client", "mallory=admin", "--client", "eve=operator"
-    )
+    # mallory holds an admin certificate and eve an operator one: both try to forge below.
+    extra = ("--client", "mallory=admin", "--client", "eve=operator")
+    out = make_profile(tmp / "profile", port, *extra)
     router = LoggedProc([PY, *in_dir(router_cmd[1:], out)], tmp / "router.log", RUST_LOG="warn")
     service = None
     try:
