@@ -112,13 +112,21 @@ class Busy(IKError):
 
 
 class TooLarge(IKError):
-    """A request over a size or count limit."""
+    """A request over a size or count limit.
 
-    def __init__(self, what: str, size: int, limit: int) -> None:
+    Args:
+        what: what is too large (named in the message).
+        size: its size.
+        limit: the limit.
+        hint: how to stay within the limit (appended to the message).
+    """
+
+    def __init__(self, what: str, size: float, limit: float, hint: str = "") -> None:
         self.what = what
         self.size = size
         self.limit = limit
-        super().__init__(f"{what} is too large: {size} > limit {limit}")
+        tail = f"; {hint}" if hint else ""
+        super().__init__(f"{what} is too large: {size} > limit {limit}{tail}")
 
 
 class UnknownSession(IKError):

@@ -17,7 +17,7 @@ class Limits:
     """Limits that keep one request from hurting the others.
 
     Attributes:
-        queue_size: jobs waiting for a worker before new requests get BUSY.
+        queue_size: requests waiting for a worker before new requests get BUSY (a batch is one).
         max_payload_bytes: largest request payload [bytes].
         max_batch: most targets in one solve request.
         max_urdf_bytes: largest URDF text in a register request [bytes].
@@ -31,6 +31,20 @@ class Limits:
         build_memory_mb: address-space cap of the child process that first builds a registered
             model [MiB].
         build_timeout_s: longest that child may take [s].
+        max_restarts: largest ``max_restarts`` of a solve.
+        max_work_ms: most solver time one request may ask for: targets x ``timeout_ms`` [ms]
+            (checked before anything is queued; a larger request gets TOO_LARGE).
+        max_queued_targets: most targets of requests waiting for a worker (a batch counts its
+            targets, a single solve one) before new requests get BUSY.
+        deadline_margin_ms: a request's deadline, unless it gives ``deadline_ms``, is its arrival
+            plus targets x ``timeout_ms`` plus this margin [ms]; work that cannot start before
+            its deadline is answered TIMED_OUT without being started.
+        max_deadline_ms: largest ``deadline_ms`` a request may give [ms].
+        chunk_ms: a worker stops starting the targets of a batch chunk after this long [ms] and
+            hands the rest back to the queue; targets whose ``timeout_ms`` is longer make *long*
+            jobs, of which one client holds at most ``workers - 1`` workers at a time.
+        watchdog_margin_ms: a worker that has not answered a job within its budget plus this
+            margin [ms] is killed and replaced, and the job answered FAILURE.
     """
 
     queue_size: int = 256
@@ -46,6 +60,13 @@ class Limits:
     max_depth: int = 256
     build_memory_mb: int = 2048
     build_timeout_s: float = 30.0
+    max_restarts: int = 1_000_000
+    max_work_ms: float = 60_000.0
+    max_queued_targets: int = 50_000
+    deadline_margin_ms: float = 1_000.0
+    max_deadline_ms: float = 600_000.0
+    chunk_ms: float = 20.0
+    watchdog_margin_ms: float = 2_000.0
 
     def urdf(self) -> UrdfLimits:
         """The bounds a registered URDF is checked against before it is built."""
@@ -99,6 +120,17 @@ class ServiceConfig:
             value = getattr(self.limits, f.name)
             if not isinstance(value, int | float) or value <= 0:
                 raise InvalidOptions(f"limits.{f.name} must be a positive number, got {value!r}")
+        lim = self.limits
+        if lim.max_queued_targets < lim.max_batch:
+            raise InvalidOptions(
+                f"limits.max_queued_targets ({lim.max_queued_targets}) must be at least "
+                f"limits.max_batch ({lim.max_batch}): a largest batch must fit in the queue"
+            )
+        if lim.max_deadline_ms < lim.max_timeout_ms:
+            raise InvalidOptions(
+                f"limits.max_deadline_ms ({lim.max_deadline_ms:g}) must be at least "
+                f"limits.max_timeout_ms ({lim.max_timeout_ms:g})"
+            )
         return self
 
 

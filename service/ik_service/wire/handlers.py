@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from ik_service.errors import InvalidOptions
+from ik_service.errors import InvalidOptions, TooLarge
 from ik_service.models import Registry, RobotModel
 from ik_service.solver.types import SolveOptions, SolveResult, make_pose, pose_to_lists
 from ik_service.wire.codec import body
@@ -148,10 +148,72 @@ def _options(request: dict[str, Any], limits: Limits, record: bool) -> SolveOpti
                 f"max_iterations must be in [1, {limits.max_iterations}], got {iters}"
             )
         kw["max_iterations"] = iters
-    for name in ("mode", "max_restarts"):
-        if name in request:
-            kw[name] = request[name]
+    if "max_restarts" in request:
+        restarts = int(request["max_restarts"])
+        if restarts > limits.max_restarts:
+            raise InvalidOptions(
+                f"max_restarts must be in [0, {limits.max_restarts}], got {restarts}"
+            )
+        kw["max_restarts"] = restarts
+    if "mode" in request:
+        kw["mode"] = request["mode"]
     return SolveOptions(**kw)
+
+
+def check_work(n_targets: int, timeout_ms: float, limits: Limits) -> float:
+    """The solver time a request asks for, checked against ``limits.max_work_ms``.
+
+    Work is ``n_targets x timeout_ms``: an unreachable target spends its whole budget, so this is
+    what the request may hold the workers for.
+
+    Returns:
+        The work [ms].
+
+    Raises:
+        TooLarge: over the limit; the message says how to split the request.
+    """
+    work = n_targets * timeout_ms
+    if work <= limits.max_work_ms:
+        return work
+    per = int(limits.max_work_ms // timeout_ms)
+    if per >= 1:
+        hint = (
+            f"split it into requests of at most {per} targets at timeout_ms {timeout_ms:g}, "
+            "or lower timeout_ms"
+        )
+    else:
+        hint = f"lower timeout_ms to at most {limits.max_work_ms:g}"
+    raise TooLarge(
+        f"request work ({n_targets} targets x {timeout_ms:g} ms of solver time) [ms]",
+        round(work),
+        round(limits.max_work_ms),
+        f"{hint} (limits.max_work_ms)",
+    )
+
+
+def deadline_ms(
+    request: dict[str, Any], n_targets: int, timeout_ms: float, limits: Limits
+) -> float:
+    """How long after its arrival a request's work may still start [ms].
+
+    The request's ``deadline_ms`` if it gives one (the longest its client waits), else
+    ``n_targets x timeout_ms + limits.deadline_margin_ms`` (its work done one target after the
+    other, plus a margin). Work that could not end by then is answered TIMED_OUT, not started.
+
+    Raises:
+        InvalidOptions: a ``deadline_ms`` shorter than ``timeout_ms`` (nothing could end by it) or
+            over ``limits.max_deadline_ms``.
+    """
+    given = request.get("deadline_ms")
+    if given is None:
+        return n_targets * timeout_ms + limits.deadline_margin_ms
+    value = float(given)
+    if not (math.isfinite(value) and timeout_ms <= value <= limits.max_deadline_ms):
+        raise InvalidOptions(
+            f"deadline_ms must be in [timeout_ms ({timeout_ms:g}), {limits.max_deadline_ms:g}] ms "
+            f"(no solve could end before a shorter one), got {given!r}"
+        )
+    return value
 
 
 def seed(robot: RobotModel, request: dict[str, Any]) -> np.ndarray | None:
@@ -252,6 +314,8 @@ def register(
 
 __all__ = [
     "base_options",
+    "check_work",
+    "deadline_ms",
     "fk",
     "info",
     "joints_of",

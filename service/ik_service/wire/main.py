@@ -43,11 +43,41 @@ def parser() -> argparse.ArgumentParser:
         help="send every solve to the workers (default: single targets get a bounded in-process "
         "first pass, the seed and the seed-database neighbours, before the workers)",
     )
-    p.add_argument("--queue-size", type=int, help="jobs waiting for a worker before BUSY")
+    p.add_argument(
+        "--queue-size", type=int, help="requests waiting for a worker before BUSY (a batch is one)"
+    )
     p.add_argument("--max-batch", type=int, help="most targets in one solve request")
     p.add_argument("--max-models", type=int, help="most models held (presets + registered)")
     p.add_argument("--max-urdf-bytes", type=int, help="largest URDF text accepted [bytes]")
     p.add_argument("--max-timeout-ms", type=float, help="largest timeout_ms of a solve [ms]")
+    p.add_argument("--max-iterations", type=int, help="largest max_iterations of a solve")
+    p.add_argument("--max-restarts", type=int, help="largest max_restarts of a solve")
+    p.add_argument(
+        "--max-work-ms",
+        type=float,
+        help="most solver time one request may ask for, targets x timeout_ms [ms] (default 60000)",
+    )
+    p.add_argument(
+        "--max-queued-targets", type=int, help="most targets waiting for a worker before BUSY"
+    )
+    p.add_argument(
+        "--deadline-margin-ms",
+        type=float,
+        help="a request's default deadline: targets x timeout_ms plus this [ms] (default 1000)",
+    )
+    p.add_argument("--max-deadline-ms", type=float, help="largest deadline_ms of a request [ms]")
+    p.add_argument(
+        "--chunk-ms",
+        type=float,
+        help="time slice of a batch chunk on a worker [ms] (default 20); longer targets make "
+        "long jobs, of which one client holds at most workers - 1 workers",
+    )
+    p.add_argument(
+        "--watchdog-margin-ms",
+        type=float,
+        help="a worker that has not answered within its job's budget plus this [ms] is "
+        "replaced (default 2000)",
+    )
     p.add_argument("--log-level", choices=("debug", "info", "warning", "error"))
     try:
         from ik_service.trace import add_trace_arguments
@@ -70,7 +100,21 @@ def build(args: argparse.Namespace) -> tuple[ServiceConfig, Any]:
         cfg.log_level = args.log_level
     if args.fast_path is not None:
         cfg.fast_path = args.fast_path
-    for name in ("queue_size", "max_batch", "max_models", "max_urdf_bytes", "max_timeout_ms"):
+    for name in (
+        "queue_size",
+        "max_batch",
+        "max_models",
+        "max_urdf_bytes",
+        "max_timeout_ms",
+        "max_iterations",
+        "max_restarts",
+        "max_work_ms",
+        "max_queued_targets",
+        "deadline_margin_ms",
+        "max_deadline_ms",
+        "chunk_ms",
+        "watchdog_margin_ms",
+    ):
         value = getattr(args, name)
         if value is not None:
             setattr(cfg.limits, name, value)

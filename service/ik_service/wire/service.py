@@ -67,15 +67,18 @@ from ik_service.solver.types import (
     make_pose,
 )
 from ik_service.wire import builder, codec, codes, handlers
+from ik_service.wire.batch import BatchTask
 from ik_service.wire.codes import Code
 from ik_service.wire.config import ServiceConfig
+from ik_service.wire.fairq import SingleTask, anonymous_client, parse_pool_answer
 from ik_service.wire.registrar import Registrar
-from ik_service.wire.worker import Job, SolverState, WorkerPool, trace_of
+from ik_service.wire.worker import SolverState, WorkerPool, trace_of
 
 log = logging.getLogger("ik_service.wire.service")
 
 PREFIX = "ik/v1"
 ALIVE_PREFIX = f"{PREFIX}/alive/service"
+CLIENT_ALIVE_PREFIX = f"{PREFIX}/alive/client"
 ENDPOINTS = ("info", "fk", "solve")
 SESSION_KINDS = ("open", "close", "update")
 _ENCODING = zenoh.Encoding(codec.ENCODING)
@@ -86,6 +89,8 @@ FAST_BUDGET_MS = 0.4
 """Time budget of the first pass [ms]: no attempt starts after it (the running one finishes)."""
 FAST_MAX_ITERATIONS = 100
 """Requests with a larger ``max_iterations`` (per attempt) skip the first pass."""
+MAX_CHUNK_TARGETS = 64
+"""Most targets in one batch chunk message (the chunk's time slice usually ends it first)."""
 
 
 @dataclass
@@ -179,6 +184,7 @@ class IKService:
         self._queryables: list[Any] = []
         self._served: set[str] = set()  # keys of the per-model queryables
         self._token: Any = None
+        self._client_tokens: Any = None
         self.registrar = Registrar()
         self._keys: dict[str, zenoh.KeyExpr] = {}
         self._described: dict[str, dict[str, Any]] = {}
@@ -196,6 +202,9 @@ class IKService:
             self._declare_model(robot)
         self._queryables.append(
             self.session.declare_queryable(f"{PREFIX}/*/svc/**", self._on_fallback, complete=False)
+        )
+        self._client_tokens = self.session.liveliness().declare_subscriber(
+            f"{CLIENT_ALIVE_PREFIX}/*", self._on_client_token
         )
         self._token = self.session.liveliness().declare_token(f"{ALIVE_PREFIX}/{self.zid}")
         log.info(
@@ -230,6 +239,7 @@ class IKService:
         # timed out (tests/integration/test_service_topology.py covers the failover).
         self._queryables.clear()
         self._token = None
+        self._client_tokens = None
         self.registrar.stop()
         if self.session is not None:
             self.session.close()
@@ -375,6 +385,7 @@ class IKService:
 
     def _on_solve(self, query: zenoh.Query, model: str, key: Any) -> None:
         t0 = time.perf_counter()
+        received = time.monotonic()
         payload = query.payload
         raw = b"" if payload is None else payload.to_bytes()
         request = self._request(query, "solve_request", raw=raw, defer="targets")
@@ -383,19 +394,43 @@ class IKService:
         rid = request.get("request_id")
         trace = self.tracer is not None
         try:
-            if "targets" in request:
-                n = len(request["targets"])
-                if n > self.limits.max_batch:
-                    raise TooLarge("batch", n, self.limits.max_batch)
-                self._solve_batch(query, key, model, request, trace)
+            batch = "targets" in request
+            n = len(request["targets"]) if batch else 1
+            if n > self.limits.max_batch:
+                raise TooLarge("batch", n, self.limits.max_batch)
+            # Every limit is checked before anything is queued.
+            opts = handlers.base_options(request, self.limits, record=trace)  # no rng_seed
+            handlers.check_work(n, opts.timeout_ms, self.limits)
+            deadline = (
+                received + handlers.deadline_ms(request, n, opts.timeout_ms, self.limits) * 1e-3
+            )
+            client = self._client_of(query)
+            if batch:
+                self._solve_batch(query, key, model, request, trace, client, deadline, opts)
                 return
             if self.local is not None and self._solve_fast(
-                query, key, model, request, raw, trace, t0
+                query, key, model, request, raw, trace, t0, opts, client, deadline
             ):
                 return
-            self._forward(query, key, model, rid, raw, trace, None)
+            self._forward(query, key, model, rid, raw, trace, None, client, deadline, opts)
         except IKError as exc:
             self.reply(query, codec.error_body(rid, exc), key)
+
+    @staticmethod
+    def _client_of(query: zenoh.Query) -> str:
+        """The fairness key of a query: its querier's zenoh id if the query carries it."""
+        info = query.source_info
+        if info is None:
+            return anonymous_client()
+        return str(info.source_id.zid)
+
+    def _on_client_token(self, sample: zenoh.Sample) -> None:
+        """A client's liveliness token vanished: cancel its waiting work."""
+        try:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self.pool.cancel_client(str(sample.key_expr).rsplit("/", 1)[-1])
+        except Exception:
+            log.exception("client token handler failed")
 
     def _forward(
         self,
@@ -406,6 +441,9 @@ class IKService:
         raw: bytes,
         trace: bool,
         timeout_ms: float | None,
+        client: str,
+        deadline: float,
+        opts: SolveOptions,
         first_start: int = 0,
     ) -> None:
         """Send one solve to the worker pool.
@@ -413,13 +451,26 @@ class IKService:
         Args:
             query, key, model, rid, raw, trace: the query and its decoded parts.
             timeout_ms: the budget left, or None for the request's own.
+            client: the fairness key (:meth:`_client_of`).
+            deadline: ``time.monotonic()`` after which the solve may not end.
+            opts: the request's options.
             first_start: starts the first pass already tried (the worker resumes after them).
 
         Raises:
             Busy: if the queue is full.
         """
         msg = b"S" + msgpack.packb([model, trace, raw, timeout_ms, first_start], use_bin_type=True)
-        self.pool.submit([Job(msg, lambda answer: self._solved(query, key, rid, answer))])
+        budget = opts.timeout_ms if timeout_ms is None else timeout_ms
+        self.pool.submit(
+            SingleTask(
+                client,
+                deadline,
+                budget,
+                budget > self.limits.chunk_ms,
+                msg,
+                lambda answer: self._solved(query, key, rid, answer),
+            )
+        )
 
     def _first_pass(self, opts: SolveOptions) -> SolveOptions:
         """The bounded first pass's options: ``opts`` with fewer restarts and a shorter budget.
@@ -447,6 +498,9 @@ class IKService:
         raw: bytes,
         trace: bool,
         t0: float,
+        opts: SolveOptions,
+        client: str,
+        deadline: float,
     ) -> bool:
         """The in-process first pass (see the module docstring).
 
@@ -470,7 +524,6 @@ class IKService:
         rid = request.get("request_id")
         try:
             robot = self.registry.get(model)
-            opts = handlers.base_options(request, self.limits, record=trace)  # no rng_seed
             first = handlers.with_rng_seed(self._first_pass(opts), request.get("rng_seed"))
             seed = handlers.seed(robot, request)
             tip = robot.check_tip(request.get("tip"))
@@ -485,7 +538,19 @@ class IKService:
         ):
             left_ms = opts.timeout_ms - (time.perf_counter() - t0) * 1e3
             if left_ms > 0:
-                self._forward(query, key, model, rid, raw, trace, left_ms, res.restarts + 1)
+                self._forward(
+                    query,
+                    key,
+                    model,
+                    rid,
+                    raw,
+                    trace,
+                    left_ms,
+                    client,
+                    deadline,
+                    opts,
+                    res.restarts + 1,
+                )
                 return True
             res = dataclasses.replace(res, status=Status.TIMED_OUT)
         fields = handlers.result_fields(res)
@@ -495,10 +560,7 @@ class IKService:
             self._emit([trace_of(model, request, 0, request["target"], seed, res)])
         return True
 
-    def _solved(self, query: zenoh.Query, key: Any, rid: Any, answer: bytes | None) -> None:
-        if answer is None:
-            self.reply(query, codec.body(rid, Code.FAILURE, "worker process died; retry"), key)
-            return
+    def _solved(self, query: zenoh.Query, key: Any, rid: Any, answer: bytes) -> None:
         kind = answer[:1]
         if kind == b"R":
             self._reply_bytes(query, key, answer[1:])
@@ -508,74 +570,50 @@ class IKService:
             self._reply_bytes(query, key, reply)
             self._emit(traces)
             return
+        if kind == b"X":  # never started, or the worker died or stopped responding
+            code, message = parse_pool_answer(answer)
+            self.reply(query, codec.body(rid, Code(code), message), key)
+            return
         self.reply(query, codec.body(rid, Code.FAILURE, f"worker error: {answer[1:]!r}"), key)
 
     def _solve_batch(
-        self, query: zenoh.Query, key: Any, model: str, request: dict[str, Any], trace: bool
+        self,
+        query: zenoh.Query,
+        key: Any,
+        model: str,
+        request: dict[str, Any],
+        trace: bool,
+        client: str,
+        deadline: float,
+        opts: SolveOptions,
     ) -> None:
+        """Queue a batch as one task that hands out chunks and replies once, in request order.
+
+        See :class:`~ik_service.wire.batch.BatchTask`.
+
+        Raises:
+            Busy: if the queue cannot take it.
+        """
         targets = request["targets"]
         n = len(targets)
-        n_chunks = min(n, self.pool.size * 16)  # small chunks keep the workers evenly loaded
-        bounds = [round(i * n / n_chunks) for i in range(n_chunks + 1)]
-        parts: list[bytes | None] = [None] * n_chunks
-        counts = [bounds[i + 1] - bounds[i] for i in range(n_chunks)]
-        remaining = [n_chunks]
-        lock = threading.Lock()
-        rid = request.get("request_id")
-        base = {k: v for k, v in request.items() if k != "targets"}
-
-        solved_counts = [0] * n_chunks
-
-        def finish() -> None:
-            chunks = []
-            for i, part in enumerate(parts):
-                if part is None:
-                    err = codec.body(None, Code.FAILURE, "worker process died; retry")
-                    del err["v"], err["request_id"]
-                    part = b"".join(codec.encode(err) for _ in range(counts[i]))
-                chunks.append(part)
-            packer = msgpack.Packer(use_bin_type=True)
-            head = codec.body(rid, Code.SUCCESS, "", solved=sum(solved_counts))
-            out = bytearray(packer.pack_map_header(len(head) + 1))
-            for k, v in head.items():
-                out += packer.pack(k)
-                out += packer.pack(v)
-            out += packer.pack("results")
-            out += packer.pack_array_header(n)
-            for c in chunks:
-                out += c
-            self._reply_bytes(query, key, bytes(out))
-
-        def make_done(i: int) -> Callable[[bytes | None], None]:
-            def done(answer: bytes | None) -> None:
-                if answer is not None:
-                    kind = answer[:1]
-                    body = answer[1:]
-                    if kind == b"T":
-                        body, traces = msgpack.unpackb(body, raw=False)
-                        self._emit(traces)
-                        kind = b"C"
-                    if kind == b"C":
-                        count, solved, packed = msgpack.unpackb(body, raw=False)
-                        if count == counts[i]:
-                            parts[i] = packed
-                            solved_counts[i] = solved
-                with lock:
-                    remaining[0] -= 1
-                    last = remaining[0] == 0
-                if last:
-                    finish()
-
-            return done
-
-        jobs = []
-        for i in range(n_chunks):
-            sub = dict(base, targets=targets[bounds[i] : bounds[i + 1]])
-            msg = b"B" + msgpack.packb(
-                [model, trace, msgpack.packb(sub, use_bin_type=True), bounds[i]], use_bin_type=True
+        per_chunk = min(MAX_CHUNK_TARGETS, max(1, -(-n // (self.pool.size * 4))))
+        self.pool.submit(
+            BatchTask(
+                client=client,
+                deadline=deadline,
+                budget_ms=opts.timeout_ms,
+                long=opts.timeout_ms > self.limits.chunk_ms,
+                model=model,
+                trace=trace,
+                request={k: v for k, v in request.items() if k != "targets"},
+                targets=targets,
+                chunk_targets=per_chunk,
+                chunk_ms=self.limits.chunk_ms,
+                reply=lambda data: self._reply_bytes(query, key, data),
+                emit=self._emit,
+                requeue=self.pool.requeue,
             )
-            jobs.append(Job(msg, make_done(i)))
-        self.pool.submit(jobs)
+        )
 
     def _emit(self, traces: list[dict[str, Any]]) -> None:
         tracer = self.tracer

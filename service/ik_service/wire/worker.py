@@ -8,15 +8,17 @@ objects). Messages are ``op byte + msgpack``:
   if given, replaces the request's budget: what is left after the service's in-process first
   pass; ``first_start``: the starts that pass tried, skipped here); answer ``R`` + the encoded
   reply (``T`` + ``[reply, trace]`` when tracing).
-- ``B [model, trace, sub request]``: a chunk of a batch; answer ``C`` + ``[n, n solved,
-  concatenated encoded results]`` (``T``-wrapped when tracing).
+- ``B [model, trace, sub request, offset, slice_ms]``: a chunk of a batch (``offset``: index of
+  its first target in the batch); no target starts once ``slice_ms`` has passed (the first always
+  runs); answer ``C`` + ``[n done, n solved, concatenated encoded results of the first n]``
+  (``T``-wrapped when tracing).
 - ``M [id, urdf, tip, lock, tips, description]``: register a model; answer ``R`` or ``E [text]``.
 
-The pool keeps a FIFO of jobs bounded by ``queue_size`` (``Busy`` past it, never a silent drop).
-A job is written straight to an idle worker from the submitting thread (the zenoh callback), and one
-reader thread per worker takes the answers and starts the next job. Registrations are kept in a log
-replayed to every worker before its next job, so a model registered while a worker was busy (or
-before a crashed worker was restarted) is there when it is needed.
+The pool (:class:`WorkerPool`, service side) shares the workers fairly between clients (per-client
+queues served round-robin, deadlines, a watchdog; see its docstring and
+:mod:`ik_service.wire.fairq`). Besides the worker's answers, a job's ``done`` callback may get a
+pool-made ``X`` + ``[code, message]`` answer: never started, or its worker died or stopped
+responding.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ import multiprocessing as mp
 import threading
 import time
 import traceback
-from collections import deque
+from collections import Counter, OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
@@ -39,7 +41,9 @@ import msgpack
 from ik_service.errors import Busy, IKError, InvalidModel, MalformedRequest
 from ik_service.wire import handlers
 from ik_service.wire.codec import VERSION, encode, error_body
+from ik_service.wire.codes import Code
 from ik_service.wire.config import Limits
+from ik_service.wire.fairq import FairQueue, Job, Task, pool_answer
 
 log = logging.getLogger("ik_service.wire.worker")
 
@@ -133,6 +137,7 @@ class SolverState:
         offset: int | None = None,
         timeout_ms: float | None = None,
         first_start: int = 0,
+        slice_ms: float | None = None,
     ) -> tuple[list[Any], list[Any]]:
         """Solve every target of a request; per-target results and (optional) traces.
 
@@ -147,6 +152,8 @@ class SolverState:
                 service's in-process first pass), or None.
             first_start: start configurations the first pass already tried; the search resumes
                 after them (``SolveOptions.first_start``).
+            slice_ms: no target is started once this long [ms] has passed since the first one
+                (which always runs); the results then cover the first targets only. None: all.
         """
         if model in self.failed:
             raise InvalidModel(
@@ -167,7 +174,10 @@ class SolverState:
         results: list[Any] = []
         traces: list[Any] = []
         check_pose = ik_schemas.definition_validator("pose") if offset is not None else None
+        t0 = time.perf_counter()
         for i, t in enumerate(targets):
+            if slice_ms is not None and i > 0 and (time.perf_counter() - t0) * 1e3 >= slice_ms:
+                break
             try:
                 where = "target" if offset is None else f"targets[{offset + i}]"
                 if check_pose is not None:
@@ -212,10 +222,13 @@ class SolverState:
                 return b"T" + msgpack.packb([reply, traces], use_bin_type=True)
             return b"R" + reply
         if op == b"B":
-            model, trace, raw, offset = args
+            model, trace, raw, offset = args[:4]
+            slice_ms = args[4] if len(args) > 4 else None
             request = msgpack.unpackb(raw, raw=False)
             try:
-                results, traces = self.solve_request(model, request, trace, offset)
+                results, traces = self.solve_request(
+                    model, request, trace, offset, slice_ms=slice_ms
+                )
             except Exception as exc:
                 if not isinstance(exc, IKError):
                     log.error("batch failed: %s", traceback.format_exc())
@@ -284,20 +297,14 @@ def worker_main(
 # service side
 # ----------------------------------------------------------------------------------------------
 
-
-@dataclass
-class Job:
-    """One message for a worker and what to do with its answer.
-
-    Attributes:
-        message: op byte + msgpack (see the module docstring).
-        done: called with the worker's answer bytes, or None when the worker died.
-        internal: a registration replay (not counted against the queue bound).
-    """
-
-    message: bytes
-    done: Callable[[bytes | None], None]
-    internal: bool = False
+REGISTER_BUDGET_MS = 120_000.0
+"""Watchdog budget of a registration replayed to a worker (model build and warm-up) [ms]."""
+WATCH_PERIOD_S = 0.05
+"""How often the pool looks for expired requests and unresponsive workers [s]."""
+NOT_STARTED = (
+    "not started: the request's deadline passed while it waited for a worker (ask for less "
+    "work, give a longer deadline_ms, or retry later)"
+)
 
 
 @dataclass
@@ -309,10 +316,30 @@ class _Worker:
     synced: int = 0
     reader: threading.Thread | None = None
     restarts: int = 0
+    ready: bool = False  # started and warmed: jobs may be sent to it
+    stalled: bool = False  # killed by the watchdog: answers are ignored until its pipe ends
 
 
 class WorkerPool:
-    """A fixed number of solver processes fed from one bounded FIFO (see module docstring)."""
+    """A fixed number of solver processes shared fairly between clients.
+
+    Requests come in as tasks (:class:`~ik_service.wire.fairq.Task`) and wait in a
+    :class:`~ik_service.wire.fairq.FairQueue` (round-robin over clients; one client's long jobs
+    on at most ``workers - 1`` workers), bounded by ``limits.queue_size`` requests and
+    ``limits.max_queued_targets`` targets (``Busy`` past either, never a silent drop). A job is
+    written straight to an idle worker from the thread that frees or submits; one reader thread
+    per worker takes the answers. A watch thread, every :data:`WATCH_PERIOD_S`:
+
+    - answers the waiting requests whose deadline leaves no time for their next job (TIMED_OUT,
+      not started);
+    - kills a worker whose current job has run past its budget plus
+      ``limits.watchdog_margin_ms`` (stopped, hung or lost), answers the job FAILURE, and lets
+      the worker's reader start a replacement (as for a worker that died).
+
+    Registrations are kept in a log replayed to every worker before its next job, so a model
+    registered while a worker was busy (or before a crashed worker was restarted) is there when
+    it is needed.
+    """
 
     def __init__(
         self, workers: int, presets: list[str] | None, limits: Limits, log_level: int
@@ -323,10 +350,14 @@ class WorkerPool:
         self.log_level = log_level
         self._ctx = mp.get_context("spawn")
         self._lock = threading.Lock()
-        self._pending: deque[Job] = deque()
+        self._queue = FairQueue(long_cap=max(1, workers - 1))
+        self._long: Counter[str] = Counter()  # workers held with long jobs, per client
+        self._gone: OrderedDict[str, None] = OrderedDict()  # clients known to be gone (recent)
         self._workers = [_Worker(i) for i in range(workers)]
         self._registrations: list[bytes] = []
         self._closed = False
+        self._stop = threading.Event()
+        self._watcher: threading.Thread | None = None
 
     # -- life cycle ------------------------------------------------------------------------------
 
@@ -353,11 +384,14 @@ class WorkerPool:
             if not w.conn.poll(max(0.0, deadline - time.monotonic())):
                 raise RuntimeError(f"worker {w.index} not ready within {timeout_s:g} s")
             w.conn.recv_bytes()
+            w.ready = True
         for w in self._workers:
             w.reader = threading.Thread(
                 target=self._read, args=(w,), name=f"ik-worker-{w.index}", daemon=True
             )
             w.reader.start()
+        self._watcher = threading.Thread(target=self._watch, name="ik-pool-watch", daemon=True)
+        self._watcher.start()
 
     def _spawn(self, w: _Worker) -> None:
         parent, child = self._ctx.Pipe(duplex=True)
@@ -373,13 +407,12 @@ class WorkerPool:
         w.process, w.conn, w.synced = p, parent, 0
 
     def close(self, timeout_s: float = 5.0) -> None:
-        """Stop the workers (pending jobs are answered as if their worker died)."""
+        """Stop the workers; every request not yet answered is answered FAILURE."""
         with self._lock:
             self._closed = True
-            pending = list(self._pending)
-            self._pending.clear()
-        for job in pending:
-            job.done(None)
+            waiting = self._queue.clear()
+        self._stop.set()
+        self._drop(waiting, Code.FAILURE, "the service is shutting down; retry")
         for w in self._workers:
             if w.conn is not None:
                 w.conn.close()
@@ -392,72 +425,150 @@ class WorkerPool:
                     w.process.terminate()
                     w.process.join(timeout_s)
 
-    # -- jobs ------------------------------------------------------------------------------------
+    # -- requests --------------------------------------------------------------------------------
 
     @property
     def pending(self) -> int:
-        """Jobs waiting for a worker."""
-        return len(self._pending)
+        """Requests waiting for a worker."""
+        return len(self._queue)
 
-    def submit(self, jobs: list[Job]) -> None:
-        """Queue jobs (all or none).
+    def submit(self, task: Task) -> None:
+        """Queue a request's task; its jobs start as workers become free (see class docstring).
 
         Raises:
-            Busy: if the queue cannot take them all.
+            Busy: if the queue cannot take it (too many requests or targets waiting).
         """
         with self._lock:
             if self._closed:
                 raise Busy("the service is shutting down")
-            if len(self._pending) + len(jobs) > self.limits.queue_size + self._idle_count():
+            waiting = len(self._queue)
+            if waiting + 1 > self.limits.queue_size + self._idle_count():
                 raise Busy(
-                    f"request queue is full ({len(self._pending)} jobs waiting, limit "
+                    f"request queue is full ({waiting} requests waiting, limit "
                     f"{self.limits.queue_size}); retry later or use another instance"
                 )
-            self._pending.extend(jobs)
-            for w in self._workers:
-                if not self._pending:
-                    break
-                if not w.inflight and w.conn is not None:
-                    self._start_next(w)
+            targets = self._queue.waiting_targets()
+            if targets and targets + task.waiting() > self.limits.max_queued_targets:
+                raise Busy(
+                    f"request queue is full ({targets} targets waiting, this request "
+                    f"{task.waiting()}, limit {self.limits.max_queued_targets}); retry later, "
+                    "send fewer targets or use another instance"
+                )
+            self._queue.add(task)
+            expired = self._dispatch(time.monotonic())
+        self._drop(expired, Code.TIMED_OUT, NOT_STARTED)
+
+    def requeue(self, task: Task) -> None:
+        """Put back a task that has more to start (a batch whose chunk gave targets back)."""
+        now = time.monotonic()
+        with self._lock:
+            if self._closed:
+                reason: tuple[int, str] | None = (Code.FAILURE, "the service is shutting down")
+            elif task.client in self._gone:
+                reason = (Code.TIMED_OUT, self._gone_message(task.client))
+            elif task.expired(now):
+                reason = (Code.TIMED_OUT, NOT_STARTED)
+            else:
+                reason = None
+                self._queue.add(task)
+                expired = self._dispatch(now)
+        if reason is not None:
+            self._drop([task], *reason)
+        else:
+            self._drop(expired, Code.TIMED_OUT, NOT_STARTED)
+
+    def cancel_client(self, client: str) -> int:
+        """Drop every waiting request of a client that is gone (none of its jobs starts again).
+
+        Returns:
+            The number of targets dropped.
+        """
+        with self._lock:
+            self._gone[client] = None
+            while len(self._gone) > 4096:
+                self._gone.popitem(last=False)
+            tasks = self._queue.remove_client(client)
+            targets = sum(t.waiting() for t in tasks)
+        self._drop(tasks, Code.TIMED_OUT, self._gone_message(client))
+        if tasks:
+            log.info(
+                "client gone: its waiting work is cancelled",
+                extra={"client": client, "requests": len(tasks), "targets": targets},
+            )
+        return targets
+
+    @staticmethod
+    def _gone_message(client: str) -> str:
+        return f"cancelled: client {client} went away (its liveliness token vanished)"
+
+    @staticmethod
+    def _drop(tasks: list[Task], code: int, message: str) -> None:
+        # Outside the lock: answers every target of each task that was not started.
+        for t in tasks:
+            try:
+                t.drop(code, message)
+            except Exception:
+                log.error("dropping a request failed: %s", traceback.format_exc())
 
     def register(self, message: bytes) -> None:
         """Log a registration (``M`` message); every worker gets it before its next job."""
         with self._lock:
             self._registrations.append(message)
             for w in self._workers:
-                if not w.inflight and w.conn is not None:
-                    self._sync(w)
+                if w.ready and not w.inflight and not w.stalled:
+                    self._sync(w, time.monotonic())
+
+    # -- dispatch (with the lock held) -----------------------------------------------------------
 
     def _idle_count(self) -> int:
-        return sum(1 for w in self._workers if not w.inflight)
+        return sum(1 for w in self._workers if w.ready and not w.stalled and not w.inflight)
 
-    def _sync(self, w: _Worker) -> None:
-        # Called with the lock held: replay registrations the worker has not seen.
-        assert w.conn is not None
+    def _sync(self, w: _Worker, now: float) -> None:
+        # Replay registrations the worker has not seen.
         while w.synced < len(self._registrations):
             msg = self._registrations[w.synced]
             w.synced += 1
-            job = Job(msg, self._registration_done, internal=True)
-            w.inflight.append(job)
-            w.conn.send_bytes(msg)
+            self._send(w, Job(msg, self._registration_done, True, REGISTER_BUDGET_MS), now)
 
-    def _start_next(self, w: _Worker) -> None:
-        # Called with the lock held and w idle.
-        self._sync(w)
-        if not self._pending:
-            return
-        job = self._pending.popleft()
+    def _send(self, w: _Worker, job: Job, now: float) -> None:
+        if not w.inflight:
+            job.started = now
         w.inflight.append(job)
+        if job.long:
+            self._long[job.client] += 1
         assert w.conn is not None
         try:
             w.conn.send_bytes(job.message)
         except OSError:
             pass  # the reader sees the dead pipe and fails the job
 
+    def _release(self, job: Job) -> None:
+        if job.long:
+            self._long[job.client] -= 1
+            if self._long[job.client] <= 0:
+                del self._long[job.client]
+
+    def _dispatch(self, now: float) -> list[Task]:
+        """Start jobs on the idle workers; returns the expired tasks met (to drop unlocked)."""
+        expired: list[Task] = []
+        if self._closed:
+            return expired
+        for w in self._workers:
+            if not w.ready or w.stalled or w.inflight or w.conn is None:
+                continue
+            self._sync(w, now)
+            taken = self._queue.take(now, self._long.__getitem__, expired)
+            if taken is None:
+                break
+            self._send(w, taken[1], now)
+        return expired
+
     @staticmethod
-    def _registration_done(answer: bytes | None) -> None:
-        if answer is not None and answer[:1] == b"E":
+    def _registration_done(answer: bytes) -> None:
+        if answer[:1] == b"E":
             log.error("a worker failed to register a model: %s", msgpack.unpackb(answer[1:]))
+
+    # -- answers, watchdog, restarts -------------------------------------------------------------
 
     def _read(self, w: _Worker) -> None:
         while True:
@@ -468,43 +579,124 @@ class WorkerPool:
             except (EOFError, OSError):
                 answer = None
             if answer is None:
+                if w.process is not None:
+                    w.process.join(0.5)
                 with self._lock:
                     failed = list(w.inflight)
                     w.inflight.clear()
-                    closed = self._closed
+                    for job in failed:
+                        self._release(job)
+                    w.ready = False
+                    closed, stalled = self._closed, w.stalled
+                code = None if w.process is None else w.process.exitcode
+                reason = (
+                    "the service is shutting down"
+                    if closed
+                    else f"worker process died (exit code {code}); retry"
+                )
                 for job in failed:
-                    job.done(None)
+                    self._complete(job, pool_answer(Code.FAILURE, reason))
                 if closed:
                     return
-                log.error(
-                    "worker %d died (exit code %s); restarting it", w.index, w.process.exitcode
-                )
+                if not stalled:
+                    log.error("worker %d died (exit code %s); restarting it", w.index, code)
                 self._restart(w)
                 continue
             with self._lock:
+                if w.stalled or not w.inflight:
+                    continue  # answered by the watchdog already; the process is being killed
                 job = w.inflight.popleft()
-                if not w.inflight and not self._closed:
-                    self._start_next(w)
-            try:
-                job.done(answer)
-            except Exception:
-                log.error("job completion failed: %s", traceback.format_exc())
+                self._release(job)
+                now = time.monotonic()
+                if w.inflight:
+                    w.inflight[0].started = now
+            self._complete(job, answer)
+            with self._lock:
+                expired = self._dispatch(time.monotonic())
+            self._drop(expired, Code.TIMED_OUT, NOT_STARTED)
+
+    @staticmethod
+    def _complete(job: Job, answer: bytes) -> None:
+        try:
+            job.done(answer)
+        except Exception:
+            log.error("job completion failed: %s", traceback.format_exc())
+
+    def _watch(self) -> None:
+        margin_ms = self.limits.watchdog_margin_ms
+        while not self._stop.wait(WATCH_PERIOD_S):
+            now = time.monotonic()
+            stalled: list[tuple[_Worker, Job, list[Job]]] = []
+            with self._lock:
+                if self._closed:
+                    return
+                expired = self._queue.expire(now)
+                for w in self._workers:
+                    if not w.ready or w.stalled or not w.inflight:
+                        continue
+                    head = w.inflight[0]
+                    if now > head.started + (head.budget_ms + margin_ms) * 1e-3:
+                        jobs = list(w.inflight)
+                        w.inflight.clear()
+                        for job in jobs:
+                            self._release(job)
+                        w.stalled, w.ready = True, False
+                        stalled.append((w, head, jobs))
+            self._drop(expired, Code.TIMED_OUT, NOT_STARTED)
+            for w, head, jobs in stalled:
+                pid = w.process.pid if w.process is not None else None
+                log.error(
+                    "worker %d (pid %s) stopped responding: no answer %.2f s after its job "
+                    "started (budget %g ms + margin %g ms); killing and replacing it",
+                    w.index,
+                    pid,
+                    now - head.started,
+                    head.budget_ms,
+                    margin_ms,
+                )
+                try:
+                    w.process.kill()  # SIGKILL ends a stopped process too; the reader restarts it
+                except Exception:
+                    log.error("cannot kill worker %d: %s", w.index, traceback.format_exc())
+                reason = (
+                    f"worker process stopped responding (no answer within its budget of "
+                    f"{head.budget_ms:g} ms + {margin_ms:g} ms) and was replaced; retry"
+                )
+                for job in jobs:
+                    self._complete(job, pool_answer(Code.FAILURE, reason))
 
     def _restart(self, w: _Worker) -> None:
+        old = w.process.pid if w.process is not None else None
         w.restarts += 1
         if w.process is not None:
             w.process.join(1.0)
         self._spawn(w)
         assert w.conn is not None
         if not w.conn.poll(120.0):
-            log.error("restarted worker %d is not ready", w.index)
-        else:
+            log.error("restarted worker %d is not ready; replacing it again", w.index)
+            w.process.kill()  # its pipe ends: the reader comes back here
+            return
+        try:
             w.conn.recv_bytes()
+        except (EOFError, OSError):
+            return  # died while starting: the reader sees the pipe end
         with self._lock:
-            if self._pending and not w.inflight:
-                self._start_next(w)
-            elif not w.inflight:
-                self._sync(w)
+            w.stalled = False
+            w.ready = not self._closed
+            expired = self._dispatch(time.monotonic())
+            if w.ready and not w.inflight:
+                self._sync(w, time.monotonic())
+        self._drop(expired, Code.TIMED_OUT, NOT_STARTED)
+        log.info(
+            "worker restarted",
+            extra={
+                "worker": w.index,
+                "pid": w.process.pid,
+                "old_pid": old,
+                "restarts": w.restarts,
+                "worker_pids": self.pids(),
+            },
+        )
 
     def pids(self) -> list[int]:
         """Process ids of the workers (for tests and logs)."""
@@ -513,4 +705,13 @@ class WorkerPool:
 
 _WorkerState = SolverState  # the former name
 
-__all__ = ["Job", "SolverState", "WorkerPool", "trace_of", "worker_main"]
+__all__ = [
+    "NOT_STARTED",
+    "Job",
+    "SolverState",
+    "Task",
+    "WorkerPool",
+    "pool_answer",
+    "trace_of",
+    "worker_main",
+]
