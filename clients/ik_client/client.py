@@ -12,6 +12,12 @@
 Each query goes with zenoh's default target (BEST_MATCHING): when several service instances serve
 a model, their queryables are declared ``complete`` and exactly one instance gets the query; the
 client takes the first reply in any case, so a query yields exactly one answer.
+
+The client tells the service who it is and how long it waits, so the service can share its
+workers fairly and drop work nobody waits for: every query carries the session's zenoh id as
+``source_info``, the session holds the liveliness token ``ik/v1/alive/client/<zid>`` (when it
+vanishes, the service cancels the client's waiting work), and a solve carries ``deadline_ms``
+(most of the transport timeout).
 """
 
 from __future__ import annotations
@@ -37,8 +43,16 @@ from ik_client.zconfig import DEFAULT_ENDPOINT, ZenohOptions
 
 PREFIX = "ik/v1"
 ALIVE = f"{PREFIX}/alive/service/*"
+CLIENT_ALIVE = f"{PREFIX}/alive/client"
+DEADLINE_SHARE = 0.9
+"""A solve's ``deadline_ms``: this share of its transport timeout (the reply must get back)."""
 ENCODING = zenoh.Encoding("application/msgpack")
 VERSION = 1
+
+
+def _deadline_ms(timeout_s: float, timeout_ms: float | None) -> float:
+    """A solve's ``deadline_ms``: most of the transport timeout, never below the time budget."""
+    return max(float(timeout_ms or 5.0), round(timeout_s * 1000.0 * DEADLINE_SHARE, 3))
 
 
 def _is_timeout(reply: Any) -> bool:
@@ -87,8 +101,10 @@ class IKClient:
         self.session: zenoh.Session | None = None
         self._ids = itertools.count(1)
         self._prefix = f"{os.getpid()}-"
-        self._queriers: dict[tuple[str, float], Any] = {}
+        self._queriers: dict[tuple[str, float], tuple[Any, Any]] = {}
         self._info: dict[str, ModelInfo] = {}
+        self._token: Any = None
+        self._sn = itertools.count(1)
 
     # -- life cycle ------------------------------------------------------------------------------
 
@@ -96,6 +112,9 @@ class IKClient:
         """Open the zenoh session and wait (up to ``wait_s``) until a service is visible."""
         if self.session is None:
             self.session = zenoh.open(self.options.to_config())
+            self._token = self.session.liveliness().declare_token(
+                f"{CLIENT_ALIVE}/{self.session.zid()}"
+            )
             deadline = time.monotonic() + wait_s
             while time.monotonic() < deadline and not self.services(timeout=0.2):
                 time.sleep(0.02)
@@ -103,9 +122,10 @@ class IKClient:
 
     def close(self) -> None:
         """Close the zenoh session."""
-        for q in self._queriers.values():
+        for q, _ in self._queriers.values():
             q.undeclare()
         self._queriers.clear()
+        self._token = None
         if self.session is not None:
             self.session.close()
             self.session = None
@@ -129,11 +149,12 @@ class IKClient:
         replies = self._z().liveliness().get(ALIVE, timeout=timeout)
         return sorted({str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None})
 
-    def _querier(self, key: str, timeout: float) -> Any:
-        q = self._queriers.get((key, timeout))
-        if q is None:
+    def _querier(self, key: str, timeout: float) -> tuple[Any, Any]:
+        """A querier for ``key`` and its entity id (the ``source_info`` of its queries)."""
+        entry = self._queriers.get((key, timeout))
+        if entry is None:
             if len(self._queriers) > 256:
-                for old in self._queriers.values():
+                for old, _ in self._queriers.values():
                     old.undeclare()
                 self._queriers.clear()
             q = self._z().declare_querier(
@@ -143,8 +164,8 @@ class IKClient:
                 timeout=timeout,
                 express=True,
             )
-            self._queriers[(key, timeout)] = q
-        return q
+            entry = self._queriers[(key, timeout)] = (q, q.id)
+        return entry
 
     def request(
         self, key: str, body: dict[str, Any], timeout: float | None = None
@@ -174,9 +195,10 @@ class IKClient:
         timeout = float(self.timeout if timeout is None else timeout)
         msg = {"v": VERSION, "request_id": f"{self._prefix}{next(self._ids)}", **body}
         payload = msgpack.packb(msg, use_bin_type=True)
-        querier = self._querier(key, round(timeout, 3))
+        querier, source = self._querier(key, round(timeout, 3))
         t0 = time.monotonic()
-        for reply in querier.get(payload=payload, encoding=ENCODING):
+        info = zenoh.SourceInfo(source, next(self._sn))
+        for reply in querier.get(payload=payload, encoding=ENCODING, source_info=info):
             if not _is_timeout(reply):
                 return self._decode(key, reply)
         elapsed = time.monotonic() - t0
@@ -321,7 +343,8 @@ class IKClient:
             mode: ``speed`` or ``distance``.
             rng_seed: seed of the random restarts.
             max_iterations: iterations per attempt.
-            timeout: transport timeout [s] (default: client timeout + the time budget).
+            timeout: transport timeout [s] (default: client timeout + the time budget); the
+                service is told to give up at most of it (``deadline_ms``).
 
         Returns:
             The result; ``success`` is False (with the best approximation) for NO_IK_SOLUTION and
@@ -344,6 +367,7 @@ class IKClient:
         body["target"] = target
         if timeout is None:
             timeout = self.timeout + (timeout_ms or 5.0) / 1000.0
+        body["deadline_ms"] = _deadline_ms(timeout, timeout_ms)
         r = self.request_raw(f"{PREFIX}/{model}/svc/solve", body, timeout)
         if r["error_code"] in (CODES["SUCCESS"], CODES["NO_IK_SOLUTION"], CODES["TIMED_OUT"]):
             return SolveResult.from_wire(r)
@@ -371,7 +395,9 @@ class IKClient:
             targets: each a :class:`Pose`, ``(position, orientation)`` or a wire pose map.
             seed, tip, timeout_ms, tolerance, weights, mode, rng_seed, max_iterations: as
                 :meth:`solve`, applied to every target.
-            timeout: transport timeout [s] (default scales with the batch and the time budget).
+            timeout: transport timeout [s] (default scales with the batch and the time budget);
+                the service is told to give up at most of it (``deadline_ms``): targets it could
+                not start by then come back TIMED_OUT without a solution.
 
         Returns:
             One result per target; an invalid target gives a result with its error code.
@@ -393,6 +419,7 @@ class IKClient:
         body["targets"] = wire
         if timeout is None:
             timeout = self.timeout + len(wire) * (timeout_ms or 5.0) / 1000.0
+        body["deadline_ms"] = _deadline_ms(timeout, timeout_ms)
         r = self.request(f"{PREFIX}/{model}/svc/solve", body, timeout)
         return [SolveResult.from_wire(x) for x in r["results"]]
 

@@ -39,7 +39,7 @@ class Limits:
         deadline_margin_ms: a request's deadline, unless it gives ``deadline_ms``, is its arrival
             plus targets x ``timeout_ms`` plus this margin [ms]; work that cannot start before
             its deadline is answered TIMED_OUT without being started.
-        max_deadline_ms: largest ``deadline_ms`` a request may give [ms].
+        max_deadline_ms: a request's ``deadline_ms`` is cut to this [ms].
         chunk_ms: a worker stops starting the targets of a batch chunk after this long [ms] and
             hands the rest back to the queue; targets whose ``timeout_ms`` is longer make *long*
             jobs, of which one client holds at most ``workers - 1`` workers at a time.

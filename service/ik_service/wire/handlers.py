@@ -199,21 +199,21 @@ def deadline_ms(
     The request's ``deadline_ms`` if it gives one (the longest its client waits), else
     ``n_targets x timeout_ms + limits.deadline_margin_ms`` (its work done one target after the
     other, plus a margin). Work that could not end by then is answered TIMED_OUT, not started.
+    A ``deadline_ms`` over ``limits.max_deadline_ms`` is cut to it.
 
     Raises:
-        InvalidOptions: a ``deadline_ms`` shorter than ``timeout_ms`` (nothing could end by it) or
-            over ``limits.max_deadline_ms``.
+        InvalidOptions: a ``deadline_ms`` shorter than ``timeout_ms`` (nothing could end by it).
     """
     given = request.get("deadline_ms")
     if given is None:
         return n_targets * timeout_ms + limits.deadline_margin_ms
     value = float(given)
-    if not (math.isfinite(value) and timeout_ms <= value <= limits.max_deadline_ms):
+    if not (math.isfinite(value) and value >= timeout_ms):
         raise InvalidOptions(
-            f"deadline_ms must be in [timeout_ms ({timeout_ms:g}), {limits.max_deadline_ms:g}] ms "
-            f"(no solve could end before a shorter one), got {given!r}"
+            f"deadline_ms must be at least timeout_ms ({timeout_ms:g} ms): no solve could end "
+            f"before a shorter one; got {given!r}"
         )
-    return value
+    return min(value, limits.max_deadline_ms)
 
 
 def seed(robot: RobotModel, request: dict[str, Any]) -> np.ndarray | None:

@@ -65,7 +65,9 @@ def parser() -> argparse.ArgumentParser:
         type=float,
         help="a request's default deadline: targets x timeout_ms plus this [ms] (default 1000)",
     )
-    p.add_argument("--max-deadline-ms", type=float, help="largest deadline_ms of a request [ms]")
+    p.add_argument(
+        "--max-deadline-ms", type=float, help="a request's deadline_ms is cut to this [ms]"
+    )
     p.add_argument(
         "--chunk-ms",
         type=float,

@@ -647,7 +647,7 @@ class WorkerPool:
                 pid = w.process.pid if w.process is not None else None
                 log.error(
                     "worker %d (pid %s) stopped responding: no answer %.2f s after its job "
-                    "started (budget %g ms + margin %g ms); killing and replacing it",
+                    "started (budget %.0f ms + margin %.0f ms); killing and replacing it",
                     w.index,
                     pid,
                     now - head.started,
@@ -660,7 +660,7 @@ class WorkerPool:
                     log.error("cannot kill worker %d: %s", w.index, traceback.format_exc())
                 reason = (
                     f"worker process stopped responding (no answer within its budget of "
-                    f"{head.budget_ms:g} ms + {margin_ms:g} ms) and was replaced; retry"
+                    f"{head.budget_ms:.0f} ms + {margin_ms:.0f} ms) and was replaced; retry"
                 )
                 for job in jobs:
                     self._complete(job, pool_answer(Code.FAILURE, reason))
