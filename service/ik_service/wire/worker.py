@@ -666,6 +666,8 @@ class WorkerPool:
                     self._complete(job, pool_answer(Code.FAILURE, reason))
 
     def _restart(self, w: _Worker) -> None:
+        if self._closed:
+            return
         old = w.process.pid if w.process is not None else None
         w.restarts += 1
         if w.process is not None:
