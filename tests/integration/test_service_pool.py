@@ -158,14 +158,21 @@ def test_work_over_the_limit_is_refused_before_it_is_queued(z: zenoh.Session) ->
 
 def test_a_long_batch_does_not_starve_another_clients_solves(svc: Service) -> None:
     # The batch of the attack: 32 unreachable targets of 1500 ms each with a huge max_restarts,
-    # 48 s of solver time. With a deadline so that the test ends; the other client's solves must
-    # be answered while it is still running, each by a worker (distance mode skips the fast path).
+    # 48 s of solver time, from a client that says who it is (source_info, liveliness token) as
+    # IKClient does. Another client's solves (distance mode: always a worker, never the fast
+    # path) must be answered while it runs. Then the batch's client withdraws its token: the
+    # batch stops and is answered with what it finished.
     with zenoh.open(zconf(svc.endpoint)) as za, zenoh.open(zconf(svc.endpoint)) as zb:
         poll(lambda: list(zb.liveliness().get("ik/v1/alive/service/*", timeout=1.0)), 10, "up")
         idle(zb)
         target = easy_target(Raw(zb))
+        token = za.liveliness().declare_token(f"ik/v1/alive/client/{za.zid()}")
+        querier = za.declare_querier(SOLVE, timeout=120)
         attack = {"targets": [FAR] * 32, "timeout_ms": 1500, "max_restarts": 100_000}
-        batch = send(za, {"request_id": "batch", **attack, "deadline_ms": 8000})
+        batch = querier.get(
+            payload=msgpack.packb({"v": 1, "request_id": "batch", **attack}),
+            source_info=zenoh.SourceInfo(querier.id, 1),
+        )
         for i in range(6):
             r = Raw(zb).ask(
                 SOLVE,
@@ -173,14 +180,32 @@ def test_a_long_batch_does_not_starve_another_clients_solves(svc: Service) -> No
             )
             assert r["request_id"] == i and r["error_name"] == "SUCCESS", r
             assert batch.try_recv() is None, f"solve {i} was answered only after the batch"
+        token.undeclare()
         b = one(batch)
+        querier.undeclare()
+    ik_schemas.validator("solve_reply")(b)
+    assert b["request_id"] == "batch" and b["error_name"] == "SUCCESS" and len(b["results"]) == 32
+    started = [x for x in b["results"] if "solution" in x]
+    cancelled = [x for x in b["results"] if "solution" not in x]
+    assert len(started) >= 1 and len(cancelled) >= 20, (len(started), len(cancelled))
+    assert all(x["error_name"] == "TIMED_OUT" and x["status"] == "timed_out" for x in started)
+    assert all(
+        x["error_name"] == "TIMED_OUT" and x["message"].startswith("cancelled") for x in cancelled
+    )
+    assert f"{len(cancelled)} of 32 targets not started" in b["message"]
+
+
+def test_a_batch_stops_starting_targets_at_its_deadline(z: zenoh.Session) -> None:
+    idle(z)
+    attack = {"targets": [FAR] * 32, "timeout_ms": 1500, "max_restarts": 100_000}
+    b = one(send(z, {"request_id": "b", **attack, "deadline_ms": 4000}))
     ik_schemas.validator("solve_reply")(b)
     assert b["error_name"] == "SUCCESS" and len(b["results"]) == 32
     started = [x for x in b["results"] if "solution" in x]
     dropped = [x for x in b["results"] if "solution" not in x]
-    # at 1500 ms each, at most one worker at a time (long jobs), 8 s: about 5 of 32 ran
-    assert 1 <= len(started) <= 12, len(started)
-    assert all(x["error_name"] == "TIMED_OUT" and x["status"] == "timed_out" for x in started)
+    # one worker at a time (long jobs of one client), 1.5 s each, ending by 4 s: at most 2 ran
+    assert 1 <= len(started) <= 2 and len(dropped) == 32 - len(started), len(started)
+    assert all(x["status"] == "timed_out" and x["residual"]["position"] > 1 for x in started)
     assert all(
         x["error_name"] == "TIMED_OUT" and x["message"].startswith("not started") for x in dropped
     )

@@ -14,6 +14,13 @@ Keys (DESIGN.md, wire contract v1):
 Info and fk are answered in the zenoh callback (microseconds). A batch is split into chunks across
 the worker processes and reassembled in request order.
 
+Before anything is queued a solve is checked against every limit, its work (targets x
+``timeout_ms``) against ``max_work_ms`` included, and given a deadline (``handlers.deadline_ms``).
+The pool (:class:`~ik_service.wire.worker.WorkerPool`) serves requests round-robin per client,
+where the client is the querier's zenoh id from the query's ``source_info`` (else the request
+alone); the service subscribes to the clients' liveliness tokens ``ik/v1/alive/client/<zid>`` and
+cancels the waiting work of a client whose token vanishes.
+
 Single-target solves take a fast path first (``ServiceConfig.fast_path``, on by default): the
 service process holds its own warmed ``IKSolver`` per model (a :class:`~ik_service.wire.worker.
 SolverState` sharing the service's registry, so registered models are there too) and solves in the
