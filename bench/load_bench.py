@@ -133,6 +133,8 @@ class _Asker:
         elif first is not None:
             self.stats["replied"] += 1
             name = str(first.get("error_name"))
+            if name == "TIMED_OUT" and "solution" not in first:
+                name = "TIMED_OUT (not started)"
             self.errors[name] = self.errors.get(name, 0) + 1
         return latency, first
 
@@ -405,6 +407,10 @@ def main() -> int:
             "after_singles": rss_mid["total_mb"],
             "end": rss_end["total_mb"],
             "growth": round(growth, 4),
+            "per_pid_kb": {  # the service first, then its workers
+                "start": rss_start["per_pid_kb"],
+                "end": rss_end["per_pid_kb"],
+            },
         },
         "worker_restarts": restarts,
         "singles": phase1,
