@@ -203,8 +203,9 @@ def test_a_batch_stops_starting_targets_at_its_deadline(z: zenoh.Session) -> Non
     assert b["error_name"] == "SUCCESS" and len(b["results"]) == 32
     started = [x for x in b["results"] if "solution" in x]
     dropped = [x for x in b["results"] if "solution" not in x]
-    # one worker at a time (long jobs of one client), 1.5 s each, ending by 4 s: at most 2 ran
-    assert 1 <= len(started) <= 2 and len(dropped) == 32 - len(started), len(started)
+    # one worker at a time (long jobs of one client), 1.5 s each, and a last one with the time
+    # left before 4 s: at most 3 ran
+    assert 1 <= len(started) <= 3 and len(dropped) == 32 - len(started), len(started)
     assert all(x["status"] == "timed_out" and x["residual"]["position"] > 1 for x in started)
     assert all(
         x["error_name"] == "TIMED_OUT" and x["message"].startswith("not started") for x in dropped

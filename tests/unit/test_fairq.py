@@ -27,14 +27,17 @@ def single(client: str, name: str, answers: dict[str, bytes], deadline: float = 
         assert name not in answers, f"{name} answered twice"
         answers[name] = answer
 
-    return SingleTask(client, deadline, budget_ms, long, name.encode(), done)
+    def message(cut_ms: float | None) -> bytes:
+        return name.encode() if cut_ms is None else f"{name}@{cut_ms:g}".encode()
+
+    return SingleTask(client, deadline, budget_ms, long, message, done)
 
 
 def take_all(q: FairQueue, held: dict[str, int] | None = None) -> list[str]:
     out = []
     expired: list[Task] = []
     while (taken := q.take(NOW, lambda c: (held or {}).get(c, 0), expired)) is not None:
-        out.append(taken[1].message.decode())
+        out.append(taken[1].message.decode().split("@")[0])
     return out
 
 
@@ -68,17 +71,21 @@ def test_one_clients_long_jobs_never_take_every_worker() -> None:
     assert take_all(q, {"a": 0}) == ["long0", "long1", "long2"]
 
 
-def test_work_that_cannot_end_by_its_deadline_is_never_started() -> None:
+def test_a_solve_gets_the_time_left_and_is_not_started_with_none_left() -> None:
     q = FairQueue()
     answers: dict[str, bytes] = {}
-    q.add(single("a", "late", answers, deadline=NOW + 0.004, budget_ms=5))  # 4 ms left < 5 ms
+    q.add(single("a", "gone", answers, deadline=NOW, budget_ms=5))  # no time left
+    q.add(single("a", "short", answers, deadline=NOW + 0.004, budget_ms=5))  # 4 of its 5 ms left
     q.add(single("a", "fits", answers, deadline=NOW + 0.006, budget_ms=5))
     expired: list[Task] = []
     taken = q.take(NOW, lambda c: 0, expired)
-    assert taken is not None and taken[1].message == b"fits"
+    assert taken is not None and taken[1].message == b"short@4"  # its budget cut to what is left
+    assert taken[1].budget_ms == pytest.approx(4.0)
+    taken = q.take(NOW, lambda c: 0, expired)
+    assert taken is not None and taken[1].message == b"fits" and taken[1].budget_ms == 5.0
     assert len(expired) == 1 and len(q) == 0
     expired[0].drop(int(Code.TIMED_OUT), "not started: deadline")
-    assert parse_pool_answer(answers["late"]) == (int(Code.TIMED_OUT), "not started: deadline")
+    assert parse_pool_answer(answers["gone"]) == (int(Code.TIMED_OUT), "not started: deadline")
     q.add(single("b", "old", answers, deadline=NOW + 1.0))
     assert q.expire(NOW + 0.5) == [] and len(q.expire(NOW + 1.0)) == 1
 
@@ -133,7 +140,7 @@ def test_every_task_is_handed_out_or_answered_exactly_once(ops: list[Any]) -> No
                 assert not (job.long and held.get(task.client, 0) >= 1), "long cap broken"
                 if job.long:
                     held[task.client] = held.get(task.client, 0) + 1
-                handed.append(job.message.decode())
+                handed.append(job.message.decode().split("@")[0])
         elif op == "expire":
             for t in q.expire(now):
                 t.drop(int(Code.TIMED_OUT), "x")
@@ -232,13 +239,20 @@ def test_a_batch_chunk_whose_worker_failed_is_answered_failure_in_place() -> Non
     assert "died" in r["results"][4]["message"] and r["solved"] == 3
 
 
-def test_a_batch_chunk_slice_leaves_time_for_one_target_before_the_deadline() -> None:
-    b = FakeBatch(4, chunk=4, deadline=NOW + 0.012)  # 12 ms left, targets of 5 ms
+def test_no_batch_target_searches_past_the_deadline() -> None:
+    b = FakeBatch(8, chunk=4, deadline=NOW + 0.012)  # 12 ms left, targets of 5 ms
     job = b.task.next_job(NOW)
     assert job is not None
-    slice_ms = msgpack.unpackb(job.message[1:], raw=False)[4]
+    _, _, sub, _, slice_ms = msgpack.unpackb(job.message[1:], raw=False)
     assert slice_ms == pytest.approx(7.0)  # 12 - 5: a target started by then ends by 12 ms
+    assert msgpack.unpackb(sub, raw=False)["timeout_ms"] == 5.0
     assert job.budget_ms == pytest.approx(12.0)  # the watchdog's view: slice + one target
+    late = b.task.next_job(NOW + 0.009)  # 3 ms left: one target, with those 3 ms
+    assert late is not None
+    _, _, sub, _, slice_ms = msgpack.unpackb(late.message[1:], raw=False)
+    assert slice_ms == 0 and msgpack.unpackb(sub, raw=False)["timeout_ms"] == pytest.approx(3.0)
+    assert late.budget_ms == pytest.approx(3.0)
+    assert not b.task.expired(NOW + 0.0119) and b.task.expired(NOW + 0.012)
 
 
 # -- limits, deadlines, the worker's slice ----------------------------------------------------

@@ -7,8 +7,10 @@ to the front of the task and the task back into the pool's queue. So a chunk hol
 at most about ``slice + timeout_ms``, whatever the batch's size, and other clients get a worker
 between the chunks.
 
-When the task is dropped (its deadline passed, its client is gone, the service stops) no further
-chunk starts; chunks already running finish. The reply is sent once, when nothing is running
+No target gets more than the time left before the deadline (the slice ends early enough for a
+target to end by it, and the last one gets what is left). When the task is dropped (its deadline
+passed, its client is gone, the service stops) no further chunk starts; chunks already running
+finish. The reply is sent once, when nothing is running
 any more: the results in request order, each target that was never started (or whose worker
 failed) carrying the reason as its own error (``TIMED_OUT`` without a solution, or ``FAILURE``).
 """
@@ -97,9 +99,14 @@ class BatchTask(Task):
                 return None
             a, b = self._ranges.popleft()
             self._running += 1
-        # Stop starting targets after the slice, and early enough for one to end by the deadline.
-        slice_ms = max(0.0, min(self.chunk_ms, (self.deadline - now) * 1e3 - self.budget_ms))
         sub = dict(self.request, targets=self.targets[a:b])
+        left_ms = (self.deadline - now) * 1e3
+        if left_ms < self.budget_ms:  # one target, with the time left
+            sub["timeout_ms"] = left_ms
+            slice_ms, budget = 0.0, left_ms
+        else:  # targets started within the slice end by the deadline
+            slice_ms = min(self.chunk_ms, left_ms - self.budget_ms)
+            budget = slice_ms + self.budget_ms
         msg = b"B" + msgpack.packb(
             [self.model, self.trace, msgpack.packb(sub, use_bin_type=True), a, slice_ms],
             use_bin_type=True,
@@ -107,7 +114,7 @@ class BatchTask(Task):
         return Job(
             msg,
             lambda answer: self._done(a, b, answer),
-            budget_ms=slice_ms + self.budget_ms,
+            budget_ms=budget,
             client=self.client,
             long=self.long,
         )

@@ -14,9 +14,10 @@ holds its lock around every call). The words:
 :meth:`FairQueue.take` serves clients in round-robin order (least recently served first) and,
 within a client, its tasks in round-robin order; a *long* job (its targets' budget over the
 slice) is started only while its client holds fewer than ``long_cap`` workers with long jobs, so
-one client's long searches never take every worker. A task whose deadline leaves no time for its
-next job (``now + budget > deadline``) is never started: :meth:`FairQueue.expire` and
-:meth:`FairQueue.take` hand it back to be answered TIMED_OUT.
+one client's long searches never take every worker. Every target gets at most the time left
+before its request's deadline (a job started late has its budget cut); a task with no time left is
+never started: :meth:`FairQueue.expire` and :meth:`FairQueue.take` hand it back to be answered
+TIMED_OUT.
 """
 
 from __future__ import annotations
@@ -110,16 +111,19 @@ class Task:
         raise NotImplementedError
 
     def expired(self, now: float) -> bool:
-        """True when no job could still end by the deadline."""
-        return now + self.budget_ms * 1e-3 > self.deadline
+        """True when no time is left before the deadline."""
+        return now >= self.deadline
 
 
 class SingleTask(Task):
     """A task of exactly one job (a single solve).
 
+    The solve gets at most the time left before the deadline: started late, its budget is cut to
+    what is left (the solver answers with what it found in that time).
+
     Args:
         client, deadline, budget_ms, long: see :class:`Task`.
-        message: the job's message.
+        message: builds the job's message for a budget [ms], or for None (the full budget).
         done: its answer callback (see :class:`Job`).
     """
 
@@ -129,26 +133,31 @@ class SingleTask(Task):
         deadline: float,
         budget_ms: float,
         long: bool,
-        message: bytes,
+        message: Callable[[float | None], bytes],
         done: Callable[[bytes], None],
     ) -> None:
         super().__init__(client, deadline, budget_ms, long)
-        self._job: Job | None = Job(message, done, False, budget_ms, client, long)
+        self._message: Callable[[float | None], bytes] | None = message
         self._done = done
 
     def next_job(self, now: float) -> Job | None:
-        """The one job (then None)."""
-        job, self._job = self._job, None
-        return job
+        """The one job (then None), its budget cut to the time left."""
+        if self._message is None:
+            return None
+        left_ms = (self.deadline - now) * 1e3
+        budget = min(self.budget_ms, left_ms)
+        message = self._message(None if budget >= self.budget_ms else budget)
+        self._message = None
+        return Job(message, self._done, False, budget, self.client, self.long)
 
     def waiting(self) -> int:
         """1 until the job is handed out, then 0."""
-        return 0 if self._job is None else 1
+        return 0 if self._message is None else 1
 
     def drop(self, code: int, message: str) -> None:
         """Answer the job with ``code`` and ``message`` unless it was handed out."""
-        if self._job is not None:
-            self._job = None
+        if self._message is not None:
+            self._message = None
             self._done(pool_answer(code, message))
 
 

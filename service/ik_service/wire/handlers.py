@@ -198,7 +198,8 @@ def deadline_ms(
 
     The request's ``deadline_ms`` if it gives one (the longest its client waits), else
     ``n_targets x timeout_ms + limits.deadline_margin_ms`` (its work done one target after the
-    other, plus a margin). Work that could not end by then is answered TIMED_OUT, not started.
+    other, plus a margin). No target searches past it; work with no time left is answered
+    TIMED_OUT without being started.
     A ``deadline_ms`` over ``limits.max_deadline_ms`` is cut to it.
 
     Raises:

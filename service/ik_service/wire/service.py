@@ -466,15 +466,19 @@ class IKService:
         Raises:
             Busy: if the queue is full.
         """
-        msg = b"S" + msgpack.packb([model, trace, raw, timeout_ms, first_start], use_bin_type=True)
         budget = opts.timeout_ms if timeout_ms is None else timeout_ms
+
+        def message(cut_ms: float | None) -> bytes:  # cut_ms: the budget cut to the time left
+            ms = timeout_ms if cut_ms is None else cut_ms
+            return b"S" + msgpack.packb([model, trace, raw, ms, first_start], use_bin_type=True)
+
         self.pool.submit(
             SingleTask(
                 client,
                 deadline,
                 budget,
                 budget > self.limits.chunk_ms,
-                msg,
+                message,
                 lambda answer: self._solved(query, key, rid, answer),
             )
         )

@@ -576,7 +576,7 @@ class WorkerPool:
             assert conn is not None
             try:
                 answer: bytes | None = conn.recv_bytes()
-            except (EOFError, OSError):
+            except (EOFError, OSError, TypeError):  # TypeError: the pipe was closed under us
                 answer = None
             if answer is None:
                 if w.process is not None:
