@@ -15,13 +15,14 @@ Phases (``--duration`` seconds each, after a ``--warmup`` with the same load):
    the largest the limits allow (targets x ``timeout_ms`` = ``max_work_ms``), of unreachable
    targets (3 m away), so every target spends its whole budget: alternately *wide* (``max_batch``
    targets of ``max_work_ms / max_batch`` ms) and *long* (``max_work_ms / max_timeout_ms`` targets
-   of ``max_timeout_ms``). Each batch gives ``deadline_ms`` = the time left in the phase (so it
-   ends with the phase); its reply is matched like the others'.
+   of ``max_timeout_ms``), with the service's default limits. Each batch gives ``deadline_ms`` =
+   the time left in the phase, so it ends with the phase (``--no-deadline``: not, for a service
+   that predates the field); its reply is matched like the others'.
 
 RSS (VmRSS) of the service and its workers is read after the warm-up and at the end of each phase.
 
     python bench/load_bench.py [--clients 16] [--duration 60] [--warmup 5] [--rate 0]
-        [--workers N] [--service-arg=--chunk-ms=10 ...] [--json-out FILE]
+        [--workers N] [--service-arg=--chunk-ms=10 ...] [--no-deadline] [--json-out FILE]
 
 Prints a table, then one JSON object.
 """
@@ -177,7 +178,12 @@ def single_client(
 
 
 def batch_client(
-    endpoint: str, limits: dict[str, float], start_at: float, duration: float, out: Any
+    endpoint: str,
+    limits: dict[str, float],
+    start_at: float,
+    duration: float,
+    deadline: bool,
+    out: Any,
 ) -> None:
     """The worst-case batch client: the largest batches the limits allow, one after the other."""
     max_work, max_batch, max_timeout = (
@@ -200,12 +206,13 @@ def batch_client(
         name, n, timeout_ms = shapes[k % len(shapes)]
         if left_ms < timeout_ms + 100:
             break
-        body = {
+        body: dict[str, Any] = {
             "targets": [FAR] * n,
             "timeout_ms": timeout_ms,
             "max_restarts": 1_000_000,
-            "deadline_ms": left_ms,
         }
+        if deadline:
+            body["deadline_ms"] = left_ms
         latency, r = asker.ask(body, f"batch-{k}")
         row: dict[str, Any] = {"shape": name, "targets": n, "timeout_ms": timeout_ms}
         if r is not None:
@@ -299,6 +306,7 @@ def run_phase(
     duration: float,
     rate: float,
     limits: dict[str, float] | None,
+    deadline: bool = True,
 ) -> dict[str, Any]:
     ctx = mp.get_context("spawn")
     out = ctx.Queue()
@@ -309,7 +317,10 @@ def run_phase(
     ]
     if limits is not None:
         procs.append(
-            ctx.Process(target=batch_client, args=(svc.endpoint, limits, start_at, duration, out))
+            ctx.Process(
+                target=batch_client,
+                args=(svc.endpoint, limits, start_at, duration, deadline, out),
+            )
         )
     for p in procs:
         p.start()
@@ -352,6 +363,12 @@ def main() -> int:
     p.add_argument("--workers", type=int, help="service workers (default: the service's)")
     p.add_argument("--seed", type=int, default=21)
     p.add_argument(
+        "--no-deadline",
+        dest="deadline",
+        action="store_false",
+        help="batches without deadline_ms (for services that do not know the field)",
+    )
+    p.add_argument(
         "--service-arg",
         action="append",
         default=[],
@@ -365,7 +382,7 @@ def main() -> int:
 
     lim = Limits()
     limits = {
-        "max_work_ms": lim.max_work_ms,
+        "max_work_ms": getattr(lim, "max_work_ms", 60_000.0),
         "max_batch": lim.max_batch,
         "max_timeout_ms": lim.max_timeout_ms,
     }
@@ -374,11 +391,11 @@ def main() -> int:
     try:
         up = svc.wait_ready()
         rss_ready = svc.rss()
-        run_phase(svc, targets, args.warmup, args.rate, limits)  # warm-up, not reported
+        run_phase(svc, targets, args.warmup, args.rate, limits, args.deadline)  # not reported
         rss_start = svc.rss()
         phase1 = run_phase(svc, targets, args.duration, args.rate, None)
         rss_mid = svc.rss()
-        phase2 = run_phase(svc, targets, args.duration, args.rate, limits)
+        phase2 = run_phase(svc, targets, args.duration, args.rate, limits, args.deadline)
         rss_end = svc.rss()
         restarts = sum(1 for r in svc.records() if r.get("msg") == "worker restarted")
     finally:
