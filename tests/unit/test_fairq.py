@@ -304,3 +304,26 @@ def test_worker_stops_a_chunk_when_its_slice_has_passed() -> None:
     n, packed = chunk(0)
     assert n == 1 and len(list(msgpack.Unpacker(io.BytesIO(packed)))) == 1  # the first always runs
     assert chunk(1e6)[0] == 5
+
+
+def test_new_limits_come_from_toml_and_flags(tmp_path: Any) -> None:
+    from ik_service.wire.config import load_toml
+    from ik_service.wire.main import build, parser
+
+    f = tmp_path / "svc.toml"
+    f.write_text("[limits]\nmax_work_ms = 1000\nchunk_ms = 5\nwatchdog_margin_ms = 300\n")
+    cfg = load_toml(f)
+    assert (cfg.limits.max_work_ms, cfg.limits.chunk_ms, cfg.limits.watchdog_margin_ms) == (
+        1000,
+        5,
+        300,
+    )
+    args = parser().parse_args(
+        ["--service-config", str(f), "--max-work-ms", "2000", "--max-restarts", "50",
+         "--deadline-margin-ms", "250", "--max-deadline-ms", "30000", "--max-queued-targets",
+         "20000", "--chunk-ms", "7", "--max-iterations", "300"]
+    )  # fmt: skip
+    lim = build(args)[0].limits
+    assert (lim.max_work_ms, lim.max_restarts, lim.deadline_margin_ms) == (2000, 50, 250)
+    assert (lim.max_deadline_ms, lim.max_queued_targets, lim.chunk_ms) == (30000, 20000, 7)
+    assert (lim.max_iterations, lim.watchdog_margin_ms) == (300, 300)  # TOML, under the flags
