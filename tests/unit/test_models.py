@@ -19,7 +19,7 @@ from ik_service.errors import (
 from ik_service.models import PRESETS, Registry, load_preset, model_from_urdf, robots_dir
 from ik_service.models.catalogue import shipped_urdfs
 from ik_service.models.urdf import UrdfLimits, check_urdf_text
-from ik_service.solver import kernel
+from ik_service.numerics.chain import fk_batch
 
 from . import urdf_hostile
 from .urdfs import MIXED, PLANAR, WHEEL
@@ -73,7 +73,7 @@ def test_chain_fk_matches_pinocchio_on_presets(registry):
         for tip in model.tips:
             chain = model.chain(tip)
             configs = np.array([model.random_values(rng) for _ in range(20)])
-            P, Rs = kernel.fk_batch(
+            P, Rs = fk_batch(
                 chain.placement,
                 chain.axis,
                 chain.kind,
@@ -93,7 +93,7 @@ def test_chain_fk_matches_pinocchio_on_mixed_joints(values):
     x = np.array(values)
     x[2] = np.clip(x[2] * 0.1, -0.2, 0.3)  # prismatic range
     chain = model.chain()
-    P, Rs = kernel.fk_batch(
+    P, Rs = fk_batch(
         chain.placement, chain.axis, chain.kind, chain.tip_placement, x[chain.index][None, :]
     )
     pose = model.fk(x)

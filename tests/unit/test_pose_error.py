@@ -5,7 +5,8 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from ik_service.models import load_preset, model_from_urdf
-from ik_service.solver import kernel
+from ik_service.numerics.chain import linearize, workspace
+from ik_service.numerics.lie import log3
 from ik_service.solver.pose_error import (
     body_error,
     linearize_body,
@@ -89,19 +90,22 @@ def test_kernel_linearization_equals_pinocchio(name, seed, w_o):
     c = model.chain()
     e, J = np.empty(6), np.empty((6, model.n))
     sw = np.sqrt([1.0, w_o])
-    _E, pe, re = kernel._linearize(
+    _E, pe, re = linearize(
         c.placement,
         c.axis,
         c.kind,
         c.tip_placement,
         x[c.index],
+        np.arange(c.index.size),
         np.ascontiguousarray(target.translation),
         np.ascontiguousarray(target.rotation),
         sw,
+        True,
         e,
         J,
-        np.empty((2 * model.n + 18, 3)),
-        True,
+        np.empty((3, 3)),
+        np.empty(3),
+        workspace(c.index.size),
     )
     W = np.repeat(sw, 3)
     assert np.allclose(e, W * lin.e, atol=1e-12)
@@ -115,7 +119,7 @@ def test_log3_near_pi_is_robust():
     for axis in (np.array([1.0, 0, 0]), np.array([0, 0.6, 0.8]), np.array([-0.48, 0.6, 0.64])):
         for angle in (np.pi - 1e-7, np.pi - 1e-5, np.pi - 0.5, 1e-8, 0.3):
             w = axis / np.linalg.norm(axis) * angle
-            theta = kernel._log3(pin.exp3(w), out)
+            theta = log3(pin.exp3(w), out)
             assert theta == pytest.approx(angle, abs=1e-6)
             assert np.allclose(pin.exp3(out), pin.exp3(w), atol=1e-6)
 

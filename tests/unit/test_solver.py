@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 from ik_service.errors import FrameNotFound, InvalidOptions, InvalidSeed, InvalidTarget
 from ik_service.models import load_preset, model_from_urdf
 from ik_service.solver import kernel, reference
+from ik_service.solver.lm import LM_RECORD
 from ik_service.solver.solver import IKSolver
 from ik_service.solver.types import SolveOptions, Status, make_pose, pose_to_lists
 
@@ -121,13 +122,9 @@ def test_kernel_and_pinocchio_reference_take_the_same_iterates():
                 c.wrap,
                 np.ascontiguousarray(target.translation),
                 np.ascontiguousarray(target.rotation),
-                np.array([1.0, 1.0]),
-                np.array([1e-5, 1e-5]),
+                opts.kernel_record,
+                LM_RECORD,
                 x,
-                opts.max_iterations,
-                opts.lm_lambda,
-                opts.rho,
-                opts.alpha,
                 np.empty((0, 4)),
                 0,
                 0,

@@ -258,14 +258,15 @@ def _assert_same_columns(a: Any, b: Any) -> None:
 
 def test_tick_records_make_exactly_the_columns_of_the_dict_rows() -> None:
     from ik_service.diffik import _kernels
+    from ik_service.numerics.lie import quaternion
     from ik_service.trace.columns import TICK_FIELDS, columns_from_ticks
 
     rows, ticks, robot = _traced_session_run()
-    compiled = (list(_kernels.quaternion.signatures), list(_kernels.condition.signatures))
+    compiled = (list(quaternion.signatures), list(_kernels.condition.signatures))
     b = columns_from_ticks(ticks)
     # The logger thread must hit the kernels' compiled types: a compile would hold the GIL for
     # seconds and stall the tick thread.
-    assert compiled == (list(_kernels.quaternion.signatures), list(_kernels.condition.signatures))
+    assert compiled == (list(quaternion.signatures), list(_kernels.condition.signatures))
     assert len(rows) == len(ticks) == ticks[-1][1] and all(
         len(r) == len(TICK_FIELDS) for r in ticks
     )

@@ -1,8 +1,10 @@
 """Compiled (numba) inner loops of the tick: the DLS step with its limits, in one call.
 
-Plain numpy costs ~20 us per 6x6 solve on this machine (call overhead); the whole step here costs
-~1 us. :mod:`ik_service.diffik.tick` documents the math; the unit tests compare this kernel with a
-plain numpy version of the same formulas.
+A tick is one compiled call (:func:`track`): the linearisation and the DLS step are the shared
+ones of :mod:`ik_service.numerics`; what is particular to a physical reference lives here: the
+velocity, acceleration and position limits of the step, the integration, and the checks.
+:mod:`ik_service.diffik.tick` documents the math; the unit tests compare these kernels with plain
+numpy versions of the same formulas.
 """
 
 from __future__ import annotations
@@ -10,7 +12,9 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ik_service.solver.kernel import _jlog3, _log3, fk_chain
+from ik_service.numerics import dls
+from ik_service.numerics.chain import linearize
+from ik_service.numerics.turns import wrap_angle
 
 
 @njit(cache=True, fastmath=False)
@@ -77,49 +81,15 @@ def dls_step(
 
     """
     n = J.shape[1]
-    A = np.empty((6, 6))
-    for i in range(6):
-        for j in range(i + 1):
-            s = 0.0
-            for k in range(n):
-                s += J[i, k] * J[j, k]
-            A[i, j] = s
-    r = rho if rho > 1e-12 else 1e-12
-    for i in range(6):
-        A[i, i] += r
-    # Cholesky A = L L^T (lower triangle in place)
-    for j in range(6):
-        s = A[j, j]
-        for k in range(j):
-            s -= A[j, k] * A[j, k]
-        if s <= 0.0:
-            s = 1e-300
-        d = np.sqrt(s)
-        A[j, j] = d
-        for i in range(j + 1, 6):
-            s = A[i, j]
-            for k in range(j):
-                s -= A[i, k] * A[j, k]
-            A[i, j] = s / d
-    y = np.empty(6)
-    for i in range(6):
-        s = V[i]
-        for k in range(i):
-            s -= A[i, k] * y[k]
-        y[i] = s / A[i, i]
-    for i in range(5, -1, -1):
-        s = y[i]
-        for k in range(i + 1, 6):
-            s -= A[k, i] * y[k]
-        y[i] = s / A[i, i]
+    ws = np.empty((13, 6))
+    active = np.ones(n, dtype=np.bool_)
     prev = dq.copy()
+    r = rho if rho > 1e-12 else 1e-12  # a floor keeps J J^T + rho I positive definite
+    if not dls.dls_step(J, V, r, active, dq, ws):
+        dq[:] = 0.0  # no step (non-finite input): command rest, reached within the limits below
     ratio = 0.0
     for k in range(n):
-        s = 0.0
-        for i in range(6):
-            s += J[i, k] * y[i]
-        dq[k] = s
-        a = abs(s) * inv_vmax[k]
+        a = abs(dq[k]) * inv_vmax[k]
         if a > ratio:
             ratio = a
     scale = 1.0
@@ -162,7 +132,6 @@ def integrate(
     q: np.ndarray, dq: np.ndarray, dt: float, lo: np.ndarray, hi: np.ndarray, wrap: np.ndarray
 ) -> None:  # pragma: no cover - compiled
     """``q <- q + dt dq`` in place, kept in its band; ``wrap`` joints into ``(-pi, pi]``."""
-    two_pi = 2.0 * np.pi
     for k in range(q.shape[0]):
         old = q[k]
         new = old + dt * dq[k]
@@ -172,11 +141,7 @@ def integrate(
             new = low
         elif new > high:
             new = high
-        if wrap[k]:
-            new = new - two_pi * np.floor((new + np.pi) / two_pi)
-            if new <= -np.pi:
-                new += two_pi
-        q[k] = new
+        q[k] = wrap_angle(new) if wrap[k] else new
 
 
 @njit(cache=True)
@@ -204,61 +169,18 @@ def linearize_chain(
     R: np.ndarray,
     p: np.ndarray,
 ) -> None:  # pragma: no cover - compiled
-    """World-aligned split error, its Jacobian and the tip pose of a chain at joint values ``q``.
+    """Unweighted :func:`ik_service.numerics.chain.linearize` at the reference ``q`` (n,).
 
-    Args:
-        placement: (m, 4, 4) chain joint placements (``Chain.placement``).
-        axis: (m, 3) joint axes.
-        kind: (m,) joint kinds.
-        tip: (4, 4) tip placement.
-        index: (m,) index of each chain joint in ``q``.
-        q: (n,) joint values.
-        p_d: (3,) desired position.
-        R_d: (3, 3) desired rotation.
-        exact: multiply the rotation rows by ``Jlog3(R_d R^T)``.
-        e: (6,) output error ``[p_d - p; Log(R_d R^T)]``.
-        J: (6, n) output Jacobian (columns of joints off the chain are zero).
-        R: (3, 3) output tip rotation.
-        p: (3,) output tip position.
-
+    ``e`` (6,) ``[p_d - p; Log(R_d R^T)]``, ``J`` (6, n) its matching Jacobian (``Jlog3`` in the
+    rotation rows when ``exact``; columns off the chain zero), ``R``, ``p`` the tip pose.
     """
     m = index.shape[0]
     x = np.empty(m)
     for k in range(m):
         x[k] = q[index[k]]
-    origins = np.empty((m, 3))
-    axes_w = np.empty((m, 3))
-    ws = np.empty((7, 3))
-    fk_chain(placement, axis, kind, tip, x, R, p, origins, axes_w, ws)
-    Rerr = np.empty((3, 3))
-    for i in range(3):
-        for j in range(3):
-            Rerr[i, j] = R_d[i, 0] * R[j, 0] + R_d[i, 1] * R[j, 1] + R_d[i, 2] * R[j, 2]
-    w = np.empty(3)
-    theta = _log3(Rerr, w)
-    for i in range(3):
-        e[i] = p_d[i] - p[i]
-        e[3 + i] = w[i]
-    Jl = np.eye(3)
-    if exact:
-        _jlog3(w, theta, Jl)
-    J[:, :] = 0.0
-    for k in range(m):
-        c = index[k]
-        a0, a1, a2 = axes_w[k, 0], axes_w[k, 1], axes_w[k, 2]
-        if kind[k] == 1:
-            J[0, c] = a0
-            J[1, c] = a1
-            J[2, c] = a2
-        else:
-            d0 = p[0] - origins[k, 0]
-            d1 = p[1] - origins[k, 1]
-            d2 = p[2] - origins[k, 2]
-            J[0, c] = a1 * d2 - a2 * d1
-            J[1, c] = a2 * d0 - a0 * d2
-            J[2, c] = a0 * d1 - a1 * d0
-            for i in range(3):
-                J[3 + i, c] = Jl[i, 0] * a0 + Jl[i, 1] * a1 + Jl[i, 2] * a2
+    sw = np.ones(2)
+    ws = np.empty((2 * m + 14, 3))
+    linearize(placement, axis, kind, tip, x, index, p_d, R_d, sw, exact, e, J, R, p, ws)
 
 
 @njit(cache=True)
@@ -307,39 +229,6 @@ def track(
     scale, clamped, accel = dls_step(J, V, rho, inv_vmax, amax, lo, hi, q, dt, dq)
     integrate(q, dq, dt, lo, hi, wrap)
     return scale, clamped, accel
-
-
-@njit(cache=True)
-def quaternion(R: np.ndarray) -> tuple[float, float, float, float]:  # pragma: no cover
-    """Unit quaternion ``(x, y, z, w)`` of a rotation matrix, ``w >= 0``."""
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    if tr > 0.0:
-        s = np.sqrt(tr + 1.0) * 2.0
-        w = 0.25 * s
-        x = (R[2, 1] - R[1, 2]) / s
-        y = (R[0, 2] - R[2, 0]) / s
-        z = (R[1, 0] - R[0, 1]) / s
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2]) * 2.0
-        w = (R[2, 1] - R[1, 2]) / s
-        x = 0.25 * s
-        y = (R[0, 1] + R[1, 0]) / s
-        z = (R[0, 2] + R[2, 0]) / s
-    elif R[1, 1] > R[2, 2]:
-        s = np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2]) * 2.0
-        w = (R[0, 2] - R[2, 0]) / s
-        x = (R[0, 1] + R[1, 0]) / s
-        y = 0.25 * s
-        z = (R[1, 2] + R[2, 1]) / s
-    else:
-        s = np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1]) * 2.0
-        w = (R[1, 0] - R[0, 1]) / s
-        x = (R[0, 2] + R[2, 0]) / s
-        y = (R[1, 2] + R[2, 1]) / s
-        z = 0.25 * s
-    if w < 0.0:
-        x, y, z, w = -x, -y, -z, -w
-    return x, y, z, w
 
 
 @njit(cache=True)

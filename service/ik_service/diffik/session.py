@@ -26,11 +26,11 @@ from typing import Any
 
 import numpy as np
 
-from ik_service.diffik import _kernels
 from ik_service.diffik.params import SessionParams
 from ik_service.diffik.tick import FAULTS, DiffIK, StepInfo, acceleration_limits
 from ik_service.errors import IKError, InvalidOptions, InvalidSeed, InvalidTarget
 from ik_service.models.robot import RobotModel
+from ik_service.numerics.lie import quaternion
 from ik_service.solver.types import parse_pose
 
 Publish = Callable[[dict[str, Any]], None]
@@ -219,7 +219,7 @@ class Session:
         self._idle_pose: Any = None  # tip pose while no target was ever received (for traces)
         self.trace_header = TraceHeader(
             sid, model_id, self.core.tip, self.joint_names, now, DiffIK.condition,
-            _kernels.quaternion,
+            quaternion,
         )  # fmt: skip
         self._pos_err: float | None = None
         self._rot_err: float | None = None
@@ -524,7 +524,7 @@ class Session:
                 pose = core.pose()
                 R, p = pose.rotation, pose.translation
                 self._cond = math.nan
-            qx, qy, qz, qw = _kernels.quaternion(R)
+            qx, qy, qz, qw = quaternion(R)
             on_row(
                 {
                     "session": self.sid,

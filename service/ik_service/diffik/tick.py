@@ -39,6 +39,7 @@ from ik_service.diffik import _kernels
 from ik_service.diffik.params import SessionParams
 from ik_service.errors import InvalidTarget
 from ik_service.models.robot import PRISMATIC, RobotModel
+from ik_service.numerics.lie import quaternion
 
 DEFAULT_VELOCITY = 1.0
 """Velocity limit [rad/s] or [m/s] used for a joint whose URDF gives none (0 or not finite)."""
@@ -60,8 +61,8 @@ def warmup() -> None:
     _kernels.clip_active(np.zeros(7), -ones, ones)
     _kernels.qp_problem(J, np.zeros(6), 1e-4, ones, ones, -ones, ones, z7, z7, 1e-3, np.eye(7),
                         z7.copy(), z7.copy(), z7.copy())  # fmt: skip
-    _kernels.quaternion(np.eye(3))
-    _kernels.quaternion(np.asfortranarray(np.eye(3)))
+    quaternion(np.eye(3))
+    quaternion(np.asfortranarray(np.eye(3)))
     robot_free = np.zeros((1, 4, 4))
     robot_free[0] = np.eye(4)
     args = (robot_free, np.array([[0.0, 0.0, 1.0]]), np.zeros(1, dtype=np.int64), np.eye(4))

@@ -20,7 +20,7 @@ REVOLUTE, PRISMATIC = 0, 1
 """Joint kind codes of a :class:`Chain` (continuous joints are revolute without limits)."""
 
 _UNBOUNDED = 1e10
-TWO_PI = 2.0 * math.pi
+TWO_PI = math.tau
 
 MAX_UNBOUNDED_VALUE = 1e6
 """Largest magnitude accepted for the value of a joint without limits (a continuous joint) [rad]

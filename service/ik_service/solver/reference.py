@@ -16,7 +16,9 @@ import numpy as np
 import pinocchio as pin
 from scipy.linalg import cho_factor, cho_solve
 
-from ik_service.models.robot import TWO_PI, RobotModel
+from ik_service.models.robot import RobotModel
+from ik_service.numerics.turns import limit_values, wrap_angle
+from ik_service.solver.lm import LM
 from ik_service.solver.pose_error import Linearization, linearize_body, linearize_world
 from ik_service.solver.types import SolveOptions
 
@@ -36,19 +38,22 @@ def dls_step_joint(J: np.ndarray, e: np.ndarray, rho: float) -> np.ndarray:
 def apply_limits(
     robot: RobotModel, values: np.ndarray, wrap: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Wrap full-turn revolute joints by 2 pi into range, clamp the others.
+    """Values brought within limits (:func:`ik_service.numerics.turns.limit_values`).
 
     Returns:
         (values within limits, mask of joints that were clamped).
 
     """
-    lo, hi = robot.lower, robot.upper
-    out = values.copy()
-    shift = wrap & ((out > hi) | (out < lo))
-    out[shift] -= TWO_PI * np.floor((out[shift] - lo[shift]) / TWO_PI)
-    out = np.where(wrap, np.minimum(out, hi), out)
-    blocked = ~wrap & ((out > hi) | (out < lo))
-    return np.clip(out, lo, hi), blocked
+    out = np.array(values, dtype=float)
+    blocked = np.zeros(out.shape, dtype=np.bool_)
+    limit_values(out, robot.lower, robot.upper, wrap, blocked)
+    return out, blocked
+
+
+def _continuous(x_new: np.ndarray, x: np.ndarray, cont: np.ndarray) -> None:
+    """Continuous joints come back in ``(-pi, pi]``: keep their values continuous with ``x``."""
+    for k in np.flatnonzero(cont):
+        x_new[k] = x[k] + wrap_angle(x_new[k] - x[k])
 
 
 class AttemptResult(NamedTuple):
@@ -77,7 +82,12 @@ def lm_attempt(
     options: SolveOptions,
     wrap: np.ndarray,
 ) -> AttemptResult:
-    """One attempt from ``start`` with the algorithm of the kernel, for any options."""
+    """One attempt from ``start`` with the algorithm of the kernel, for any options.
+
+    The damping schedule (:data:`ik_service.solver.lm.LM`) and the limit rule
+    (:func:`apply_limits`) are the kernel's own; the linearisation, the step and the update are
+    Pinocchio's (``integrate`` on the configuration manifold).
+    """
     model = robot.model
     w = np.array([options.position_weight] * 3 + [options.orientation_weight] * 3)
     sw = np.sqrt(w)
@@ -112,8 +122,7 @@ def lm_attempt(
         dx = step(Jw, ew, rho)
         q_new = pin.integrate(model, robot.to_q(x), options.alpha * dx)
         x_new, blocked = apply_limits(robot, robot.to_values(q_new), wrap)
-        # Continuous joints come back in (-pi, pi]; keep their values continuous with x.
-        x_new[cont] = x[cont] + np.angle(np.exp(1j * (x_new[cont] - x[cont])))
+        _continuous(x_new, x, cont)
         if blocked.any():
             J_free = Jw.copy()
             J_free[:, blocked] = 0.0
@@ -121,17 +130,17 @@ def lm_attempt(
             dx[blocked] = 0.0
             q_new = pin.integrate(model, robot.to_q(x), options.alpha * dx)
             x_new, _ = apply_limits(robot, robot.to_values(q_new), wrap)
-            x_new[cont] = x[cont] + np.angle(np.exp(1j * (x_new[cont] - x[cont])))
+            _continuous(x_new, x, cont)
         lin_new = linearize(x_new)
         E_new = 0.5 * float(np.sum((sw * lin_new.e) ** 2))
         if E_new < E or not adaptive:
             # Fixed damping is plain DLS: every step is taken.
-            stall = stall + 1 if E_new > 0.999 * E else 0
+            stall = stall + 1 if E_new > LM.stall_ratio * E else 0
             x, lin, E = x_new, lin_new, E_new
-            lam = max(lam * 0.5, 1e-12)
+            lam = max(lam * LM.lambda_down, LM.lambda_floor)
         else:
-            lam = lam * 8.0 + 1e-6
+            lam = lam * LM.lambda_up + LM.lambda_bump
             stall += 1
-        if stall >= 8 or lam > 1e8 or not math.isfinite(E):
+        if stall >= LM.max_stalls or lam > LM.lambda_max or not math.isfinite(E):
             pe, re = _errors(lin, target)
             return AttemptResult(False, it, x, pe, re, trace)

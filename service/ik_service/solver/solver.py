@@ -7,13 +7,18 @@ import math
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import pinocchio as pin
 from scipy.spatial import cKDTree
 
-from ik_service.models.robot import TWO_PI, Chain, RobotModel
+from ik_service.models.robot import Chain, RobotModel
+from ik_service.numerics.chain import fk_batch
+from ik_service.numerics.turns import nearest_turns
 from ik_service.solver import kernel, reference
+from ik_service.solver.kernel import SearchStats
+from ik_service.solver.lm import LM_RECORD
 from ik_service.solver.types import IterationRecord, SolveOptions, SolveResult, Status
 
 _DEFAULT_OPTIONS = SolveOptions()
@@ -39,7 +44,7 @@ class SeedDatabase:
         lo = np.where(np.isfinite(chain.lower), chain.lower, -math.pi)
         hi = np.where(np.isfinite(chain.upper), chain.upper, math.pi)
         X = rng.uniform(lo, hi, size=(size, lo.size))
-        P, Rs = kernel.fk_batch(chain.placement, chain.axis, chain.kind, chain.tip_placement, X)
+        P, Rs = fk_batch(chain.placement, chain.axis, chain.kind, chain.tip_placement, X)
         quats = _rotations_to_quats(Rs)
         feats = np.concatenate(
             [
@@ -76,6 +81,19 @@ class _TipContext:
 
 
 _NO_TRACE = np.empty((0, 4))
+
+
+class _Search(NamedTuple):
+    """What one search path (compiled or Pinocchio) found."""
+
+    values: np.ndarray
+    solved: bool
+    timed_out: bool
+    iterations: int
+    attempts: int
+    records: list[IterationRecord]
+    position_residual: float
+    rotation_residual: float
 
 
 class IKSolver:
@@ -163,30 +181,26 @@ class IKSolver:
         seed_values = self._mid if seed is None else self.robot.check_values(seed, "seed")
         deadline = t0 + opts.timeout_ms * 1e-3
         if opts.error == "world" and opts.step == "task" and opts.damping == "adaptive":
-            values, solved, timed_out, iterations, attempts, records, pos_res, rot_res = (
-                self._solve_fast(ctx, target, seed_values, opts, deadline)
-            )
+            found = self._solve_fast(ctx, target, seed_values, opts, deadline)
         else:
-            values, solved, timed_out, iterations, attempts, records, pos_res, rot_res = (
-                self._solve_reference(ctx, target, seed_values, opts, deadline)
-            )
-        if solved:
+            found = self._solve_reference(ctx, target, seed_values, opts, deadline)
+        if found.solved:
             status = Status.SOLVED
-        elif timed_out:
+        elif found.timed_out:
             status = Status.TIMED_OUT
         else:
             status = Status.NO_SOLUTION
         return SolveResult(
             joint_names=list(self._names),
-            values=values,
+            values=found.values,
             status=status,
-            position_residual=pos_res,
-            rotation_residual=rot_res,
-            iterations=iterations,
-            restarts=max(attempts + opts.first_start - 1, 0),
+            position_residual=found.position_residual,
+            rotation_residual=found.rotation_residual,
+            iterations=found.iterations,
+            restarts=max(found.attempts + opts.first_start - 1, 0),
             elapsed_s=time.perf_counter() - t0,
             tip=ctx.chain.tip,
-            trace=records,
+            trace=found.records,
         )
 
     def _solve_fast(
@@ -196,71 +210,65 @@ class IKSolver:
         seed: np.ndarray,
         opts: SolveOptions,
         deadline: float,
-    ) -> tuple[np.ndarray, bool, bool, int, int, list[IterationRecord], float, float]:
+    ) -> _Search:
         chain = ctx.chain
         idx = chain.index
         full = ctx.full_chain
         target_m = np.asarray(target.homogeneous[:3], order="C")
         distance = opts.mode == "distance"
         trace = np.empty((4096, 4)) if opts.record else _NO_TRACE
-        params = np.array(opts.kernel_params)
+        params = opts.kernel_record
         seed_c = seed if full else np.ascontiguousarray(seed[idx])
         out = np.empty(idx.size)
-        stats = np.zeros(8)
         rng_seed = 0 if opts.rng_seed is None else int(opts.rng_seed) % (2**32)
         args = (chain.placement, chain.axis, chain.kind, chain.tip_placement, ctx.lim, target_m)
         # First the seed alone (most targets end here), then database neighbours and random.
         skip = opts.first_start
         if skip == 0:
-            kernel.solve_chain(
-                *args, params, seed_c[None, :], seed_c, 0, rng_seed, deadline, out, stats, trace
-            )
-            iterations, attempts = int(stats[1]), int(stats[2])
-            solved = stats[0] > 0.5
+            first = SearchStats._make(
+                kernel.solve_chain(
+                    *args, params, LM_RECORD, seed_c[None, :], seed_c, 0, rng_seed, deadline, out,
+                    trace, 0, 0,
+                )
+            )  # fmt: skip
         else:  # resume a search whose first starts were already tried
-            iterations = attempts = 0
-            solved = False
             out[:] = seed_c
-            stats[3:5] = np.inf
+            first = SearchStats(False, 0, 0, math.inf, math.inf, False, 0)
+        stats = first
+        iterations, attempts, solved = first.iterations, first.attempts, first.solved
+        trace_end = first.trace_end
         timed_out = False
         if (not solved or distance) and opts.max_restarts > 0:
             best = out.copy()
-            best_stats = stats.copy()
             db = self._database(ctx)
             # Start i + 1 is database neighbour i; random starts follow; max_restarts is the
             # index of the last start (the seed is start 0).
             every = db.nearest(target, 6) if db is not None else np.empty((0, idx.size))
-            first = max(skip, 1)
-            starts = every[first - 1 : opts.max_restarts]
-            params[9] = stats[6]
-            params[10] = stats[2]
-            n_random = max(opts.max_restarts - max(first, 1 + len(every)) + 1, 0)
-            kernel.solve_chain(
-                *args,
-                params,
-                np.ascontiguousarray(starts),
-                seed_c,
-                n_random,
-                rng_seed,
-                deadline,
-                out,
-                stats,
-                trace,
-            )
-            iterations += int(stats[1])
-            attempts += int(stats[2])
-            second_solved = stats[0] > 0.5
-            timed_out = stats[5] > 0.5
-            if solved and second_solved:
+            start = max(skip, 1)
+            starts = every[start - 1 : opts.max_restarts]
+            n_random = max(opts.max_restarts - max(start, 1 + len(every)) + 1, 0)
+            second = SearchStats._make(kernel.solve_chain(
+                *args, params, LM_RECORD, np.ascontiguousarray(starts), seed_c, n_random, rng_seed,
+                deadline, out, trace, first.trace_end, first.attempts,
+            ))  # fmt: skip
+            iterations += second.iterations
+            attempts += second.attempts
+            timed_out = second.timed_out
+            trace_end = second.trace_end
+            if solved and second.solved:
                 # distance mode: keep the nearer of the two solutions
                 keep_first = np.sum((best - seed_c) ** 2) <= np.sum((out - seed_c) ** 2)
             else:
                 keep_first = solved or (
-                    not second_solved and self._score(best_stats, opts) <= self._score(stats, opts)
+                    not second.solved
+                    and _score(first.position_error, first.rotation_error, opts)
+                    <= _score(second.position_error, second.rotation_error, opts)
                 )
             if keep_first:
-                out, stats[3:5] = best, best_stats[3:5]
-            solved = solved or second_solved
+                out = best
+            else:
+                stats = second
+            solved = solved or second.solved
         if full:
             values = out
         else:
@@ -268,26 +276,17 @@ class IKSolver:
             values[idx] = out
         records: list[IterationRecord] = []
         if opts.record:
-            rows = min(int(stats[6]), len(trace))
+            rows = min(trace_end, len(trace))
             records = [
                 IterationRecord(int(r[0]), float(r[1]), float(r[2]), float(r[3]))
                 for r in trace[:rows]
             ]
-        pos_res, rot_res = float(stats[3]), float(stats[4])
+        pos_res, rot_res = stats.position_error, stats.rotation_error
         if not math.isfinite(pos_res):  # no attempt ran (a resumed search out of starts)
             pose = self.robot.fk(values, chain.tip)
             pos_res = float(np.linalg.norm(target.translation - pose.translation))
             rot_res = float(np.linalg.norm(pin.log3(target.rotation @ pose.rotation.T)))
-        return values, solved, timed_out, iterations, attempts, records, pos_res, rot_res
-
-    @staticmethod
-    def _score(stats: np.ndarray, opts: SolveOptions) -> float:
-        s = 0.0
-        if opts.position_weight > 0:
-            s += (stats[3] / opts.position_tolerance) ** 2
-        if opts.orientation_weight > 0:
-            s += (stats[4] / opts.rotation_tolerance) ** 2
-        return float(s)
+        return _Search(values, solved, timed_out, iterations, attempts, records, pos_res, rot_res)
 
     def _solve_reference(
         self,
@@ -296,7 +295,7 @@ class IKSolver:
         seed: np.ndarray,
         opts: SolveOptions,
         deadline: float,
-    ) -> tuple[np.ndarray, bool, bool, int, int, list[IterationRecord], float, float]:
+    ) -> _Search:
         rng = np.random.default_rng(opts.rng_seed)
         best: tuple[float, np.ndarray, float, float] | None = None
         solutions: list[np.ndarray] = []
@@ -315,12 +314,13 @@ class IKSolver:
                 records.extend(IterationRecord(attempts, *r) for r in res.trace)
             attempts += 1
             iterations += res.iterations
-            stats = np.array([0, 0, 0, res.position_error, res.rotation_error])
-            score = self._score(stats, opts)
+            score = _score(res.position_error, res.rotation_error, opts)
             if best is None or score < best[0]:
                 best = (score, res.values, res.position_error, res.rotation_error)
             if res.converged:
-                solutions.append(self._nearest_equivalent(res.values, seed))
+                values = res.values.copy()
+                nearest_turns(values, seed, self.robot.lower, self.robot.upper, self._wrap)
+                solutions.append(values)
                 if opts.mode == "speed":
                     break
         if solutions:
@@ -334,16 +334,8 @@ class IKSolver:
         pos_res = float(np.linalg.norm(target.translation - p))
         rot_res = float(np.linalg.norm(pin.log3(target.rotation @ R.T)))
         solved = bool(solutions)
-        return (
-            values,
-            solved,
-            timed_out and not solved,
-            iterations,
-            attempts,
-            records,
-            pos_res,
-            rot_res,
-        )
+        timed_out = timed_out and not solved
+        return _Search(values, solved, timed_out, iterations, attempts, records, pos_res, rot_res)
 
     def _starts(
         self, ctx: _TipContext, seed: np.ndarray, rng: np.random.Generator, target: pin.SE3
@@ -362,14 +354,12 @@ class IKSolver:
             start[idx] = self.robot.random_values(rng)[idx]
             yield start
 
-    def _nearest_equivalent(self, values: np.ndarray, seed: np.ndarray) -> np.ndarray:
-        """Shift full-turn joints by multiples of 2 pi, within limits, towards the seed."""
-        out = values.copy()
-        lo, hi = self.robot.lower, self.robot.upper
-        for i in np.flatnonzero(self._wrap):
-            k = round((seed[i] - out[i]) / TWO_PI)
-            for shift in (k, k - 1, k + 1):
-                cand = out[i] + shift * TWO_PI
-                if lo[i] <= cand <= hi[i] and abs(cand - seed[i]) < abs(out[i] - seed[i]):
-                    out[i] = cand
-        return out
+
+def _score(position_error: float, rotation_error: float, opts: SolveOptions) -> float:
+    """Squared distance to success in tolerances: how approximations are ranked (both paths)."""
+    s = 0.0
+    if opts.position_weight > 0:
+        s += (position_error / opts.position_tolerance) ** 2
+    if opts.orientation_weight > 0:
+        s += (rotation_error / opts.rotation_tolerance) ** 2
+    return float(s)

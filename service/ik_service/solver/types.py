@@ -11,6 +11,8 @@ import numpy as np
 import pinocchio as pin
 
 from ik_service.errors import InvalidOptions, InvalidTarget
+from ik_service.numerics.records import record
+from ik_service.solver.kernel import KernelParams
 
 ErrorConvention = Literal["world", "body"]
 StepForm = Literal["task", "joint"]
@@ -116,8 +118,8 @@ class SolveOptions:
                 raise InvalidOptions(
                     f"{name} must be one of {list(valid)}, got {getattr(self, name)!r}"
                 )
-        # The compiled kernel's parameter vector, built once (see kernel.solve_chain).
-        kernel_params = (
+        # The compiled kernel's options, built once (see kernel.solve_chain).
+        kernel_params = KernelParams(
             self.position_weight,
             self.orientation_weight,
             self.position_tolerance,
@@ -125,14 +127,15 @@ class SolveOptions:
             self.lm_lambda,
             self.rho,
             self.alpha,
-            float(self.max_iterations),
-            1.0 if self.mode == "distance" else 0.0,
-            0.0,
-            0.0,
+            self.max_iterations,
+            self.mode == "distance",
         )
         object.__setattr__(self, "kernel_params", kernel_params)
+        object.__setattr__(self, "kernel_record", record(kernel_params))
 
-    kernel_params: tuple[float, ...] = field(init=False, repr=False, compare=False, default=())
+    kernel_params: KernelParams = field(init=False, repr=False, compare=False)
+    kernel_record: np.ndarray = field(init=False, repr=False, compare=False)
+    """:attr:`kernel_params` as the record the kernel takes."""
 
 
 @dataclass(frozen=True)
