@@ -179,8 +179,11 @@ def test_client_tells_no_service_from_a_slow_service(tmp_path: Path) -> None:
         with IKClient(svc.endpoint, timeout=0.3) as ik:
             with pytest.raises(NoServiceError, match="no service instance answers"):
                 ik.request("ik/v1/panda/nosuch", {})  # no queryable matches this key
+            # slow on purpose: an unreachable target with more restarts than 2 s can run spends
+            # its whole budget, whatever the machine's speed
+            slow = {"target": FAR, "timeout_ms": 2000, "max_restarts": 1_000_000}
             with pytest.raises(ServiceTimeoutError):
-                ik.solve("panda", FAR["position"], FAR["orientation"], timeout_ms=2000, timeout=0.3)
+                ik.request("ik/v1/panda/svc/solve", slow, timeout=0.3)
     finally:
         assert svc.stop() == 0
 
