@@ -104,7 +104,7 @@ def bench_compute(n: int) -> list[dict[str, Any]]:
                 SessionParams(rate_hz=500, stale_timeout=60, idle_timeout=1e4),
                 publish_ref=lambda m: None,
                 publish_status=lambda m: None,
-                on_row=(lambda r: None) if hook else None,
+                on_tick=(lambda r: None) if hook else None,  # the tracer's tick record
             )
             p, o = pose_to_lists(robot.fk(q0))
             times = []

@@ -1,4 +1,4 @@
-"""Tracing overhead (issue 5): the real session loop at 500 Hz with tracing off and on.
+"""Tracing overhead: the real session loop at 500 Hz with tracing off and on.
 
 Runs the real ``ik_service.diffik`` Session in the real tick Scheduler (one thread, absolute
 deadlines) on panda, with a feeder thread offering a figure-eight target at 100 Hz (as
@@ -10,12 +10,11 @@ load change on the shared machine hits both:
 - ``rows``: ``on_tick`` is a no-op: the session builds its tick record (a tuple of raw values),
   which is dropped: the session's own cost of tracing;
 - ``on``: ``on_tick=tracer.row_factory(...)`` (what the service attaches) with a real Tracer
-  writing an .rrd (logger thread every 80 ms, URDF robot, send_columns);
-- ``dict`` (with ``--dict``): the previous design, the session builds a 17-key dict row per tick
-  for ``tracer.on_row`` (same real Tracer), for a side-by-side comparison.
+  writing an .rrd (logger thread every 80 ms, URDF robot, send_columns).
 
 Measured per tick (from the scheduler's ``on_tick`` hook): the tick's compute time (the tick
-itself, including building the row and ``on_row``), the lateness of its start, and the process
+itself, including building the tick record and appending it), the lateness of its start, and the
+process
 CPU time per tick (``time.process_time``: every thread, so it includes the logger thread and
 rerun's own threads). Prints a table and a JSON line.
 
@@ -58,14 +57,9 @@ def run_one(
     robot = registry.get("panda")
     tracer = None
     hooks: dict[str, Any] = {}
-    if mode in ("on", "dict"):
-        tracer = Tracer(TraceConfig(save_dir=out_dir, run_name=tag), registry.get).start()
     if mode == "on":
-        assert tracer is not None
+        tracer = Tracer(TraceConfig(save_dir=out_dir, run_name=tag), registry.get).start()
         hooks["on_tick"] = tracer.row_factory("panda", tag)  # what the service attaches
-    elif mode == "dict":
-        assert tracer is not None
-        hooks["on_row"] = tracer.on_row
     elif mode == "rows":
         hooks["on_tick"] = _discard
     compute: list[int] = []
@@ -168,15 +162,15 @@ def _discard(record: tuple[Any, ...]) -> None:
     """An on_tick that drops the record: isolates the session's cost of building it."""
 
 
-def on_row_cost(n: int = 200_000) -> float:
-    """Cost of one on_row call [ns] (a buffer append under the lock), logger thread idle."""
+def append_cost(n: int = 200_000) -> float:
+    """Cost of one tick-record append [ns] (the hook ``row_factory`` returns), logger idle."""
     from ik_service.trace.columns import RowBuffer
 
     buf = RowBuffer(n + 1)
-    row: dict[str, Any] = {}
+    record = ()
     t0 = time.perf_counter_ns()
     for _ in range(n):
-        buf.append(row)
+        buf.append(record)
     return (time.perf_counter_ns() - t0) / n
 
 
@@ -186,9 +180,6 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=5.0, help="seconds per run")
     ap.add_argument("--rate", type=float, default=500.0, help="tick rate [Hz]")
     ap.add_argument("--json", type=Path, default=None, help="also write the JSON here")
-    ap.add_argument(
-        "--dict", action="store_true", help="also run the previous design (dict rows, on_row)"
-    )
     ap.add_argument(
         "--switch-interval",
         type=float,
@@ -202,7 +193,7 @@ def main() -> int:
     runs: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory() as tmp:
         run_one(registry, "on", 0.5, args.rate, Path(tmp), "warm")  # load rerun, numba, caches
-        modes = ["off", "rows", "on"] + (["dict"] if args.dict else [])
+        modes = ["off", "rows", "on"]
         for r in range(args.rounds):
             for mode in modes if r % 2 == 0 else modes[::-1]:
                 runs.append(
@@ -225,11 +216,7 @@ def main() -> int:
     summary["tracer_compute_p50_pct"] = 100 * (on["compute_us_p50"] / rows["compute_us_p50"] - 1)
     summary["tracer_compute_mean_pct"] = 100 * (on["compute_us_mean"] / rows["compute_us_mean"] - 1)
     summary["rows_compute_p50_pct"] = 100 * (rows["compute_us_p50"] / off["compute_us_p50"] - 1)
-    if "dict" in summary:
-        summary["dict_compute_p50_pct"] = 100 * (
-            summary["dict"]["compute_us_p50"] / off["compute_us_p50"] - 1
-        )
-    summary["on_row_ns"] = on_row_cost()
+    summary["append_ns"] = append_cost()
     summary["config"] = {
         "rounds": args.rounds,
         "duration_s": args.duration,
@@ -251,11 +238,6 @@ def main() -> int:
             f" {s['lateness_us_p50']:8.1f}u"
             f" {s['lateness_us_p99']:8.1f}u {s['cpu_us_per_tick']:8.1f}u {s['overruns']:8.0f}"
         )
-    if "dict" in summary:
-        print(
-            f"previous design (dict rows, on_row) vs off: tick compute p50"
-            f" {summary['dict_compute_p50_pct']:+.1f} %"
-        )
     print(
         f"session tick record (rows vs off): tick compute p50"
         f" {summary['rows_compute_p50_pct']:+.1f} %;"
@@ -266,7 +248,7 @@ def main() -> int:
         f"overhead (on vs off): tick compute p50 {summary['overhead_compute_p50_pct']:+.1f} %,"
         " mean "
         f"{summary['overhead_compute_mean_pct']:+.1f} %; process CPU per tick "
-        f"{summary['overhead_cpu_per_tick_pct']:+.1f} %; on_row {summary['on_row_ns']:.0f} ns; "
+        f"{summary['overhead_cpu_per_tick_pct']:+.1f} %; append {summary['append_ns']:.0f} ns; "
         f"flush {on['flush_ms_mean']:.2f} ms every 80 ms; rows dropped {on['rows_dropped']:.0f}"
     )
     loads = [x["load1"] for x in runs]

@@ -16,10 +16,6 @@ from ik_service.errors import InvalidOptions
 from ik_service.models import load_preset
 from ik_service.solver.types import pose_to_lists
 
-ROW_KEYS = {
-    "session", "model", "tick", "t", "stamp_ns", "state", "pos_err", "rot_err", "q", "dq",
-    "joint_names", "lateness_s", "target_age_s", "cond", "target", "achieved", "tip",
-}  # fmt: skip
 REF_KEYS = {
     "session",
     "seq",
@@ -45,7 +41,7 @@ class Clock:
 
 
 class Harness:
-    def __init__(self, robot, require_liveliness=False, on_row=None, **params) -> None:
+    def __init__(self, robot, require_liveliness=False, on_tick=None, **params) -> None:
         self.clock = Clock()
         self.refs: list[dict] = []
         self.statuses: list[dict] = []
@@ -58,7 +54,7 @@ class Harness:
         self.s = Session(
             "s1", "panda", robot, self.params, q0,
             publish_ref=self.refs.append, publish_status=self.statuses.append,
-            on_row=on_row, on_closed=self.closed.append, clock=self.clock,
+            on_tick=on_tick, on_closed=self.closed.append, clock=self.clock,
             require_liveliness=require_liveliness,
         )  # fmt: skip
         self.seq = 0
@@ -268,24 +264,32 @@ def test_explicit_close_from_idle_is_immediate(panda):
     assert h.s.state is State.CLOSED and h.statuses[-1]["reason"] == "closed_by_client"
 
 
-def test_rows_have_exactly_the_tracer_keys(panda):
-    rows: list[dict] = []
-    h = Harness(panda, on_row=rows.append)
+def test_tick_records_carry_what_the_tracer_logs(panda):
+    from ik_service.trace.columns import TICK_FIELDS, columns_from_ticks
+
+    records: list[tuple] = []
+    h = Harness(panda, on_tick=records.append)
     h.tick(2)
     h.target((0.01, 0, 0))
     h.tick(3)
-    assert all(set(r) == ROW_KEYS for r in rows)
-    idle, tracking = rows[0], rows[-1]
-    assert idle["target"] is None and idle["target_age_s"] is None and idle["state"] == "idle"
-    assert tracking["state"] == "tracking" and tracking["tip"] == "panda_hand_tcp"
-    assert tracking["target"]["position"][0] == pytest.approx(h.home[0][0] + 0.01)
-    assert len(tracking["q"]) == len(tracking["dq"]) == len(tracking["joint_names"]) == 7
-    assert isinstance(tracking["tick"], int) and isinstance(tracking["stamp_ns"], int)
-    assert 1 < tracking["cond"] < 1e6
-    assert len(tracking["achieved"]["orientation"]) == 4
-    assert tracking["t"] == pytest.approx(5 * h.s.dt)
-    for key in ("pos_err", "rot_err", "lateness_s", "t", "cond", "target_age_s"):
-        assert isinstance(tracking[key], float)
+    assert len(records) == 5 and all(len(r) == len(TICK_FIELDS) for r in records)
+    assert all(r[0] is h.s.trace_header for r in records)
+    assert all(isinstance(r[1], int) and isinstance(r[3], int) for r in records)  # tick, stamp
+    cols = columns_from_ticks(records)
+    # idle first (no target, no target age), then tracking the target offered
+    assert cols.state_rows == [0, 2] and cols.states == ["idle", "tracking"]
+    assert cols.target_rows.tolist() == cols.age_rows.tolist() == [2, 3, 4]
+    assert cols.tip == "panda_hand_tcp" and len(cols.joint_names) == 7
+    assert cols.target_pos[-1, 0] == pytest.approx(h.home[0][0] + 0.01)
+    assert cols.q.shape == cols.dq.shape == (5, 7)
+    np.testing.assert_array_equal(cols.q, [r["position"] for r in h.refs])
+    assert cols.tick.dtype == cols.stamp_ns.dtype == np.int64
+    assert 1 < cols.cond[-1] < 1e6
+    assert cols.achieved_quat.shape == (5, 4)
+    np.testing.assert_allclose(np.linalg.norm(cols.achieved_quat, axis=1), 1.0)
+    assert cols.t[-1] == pytest.approx(5 * h.s.dt)
+    for name in ("pos_err", "rot_err", "lateness_s", "t", "cond", "target_age_s"):
+        assert getattr(cols, name).dtype == np.float64, name
 
 
 def test_bad_initial_or_tip_rejected(panda):

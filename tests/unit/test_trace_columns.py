@@ -1,51 +1,54 @@
-"""The control-loop side of tracing: the row buffer and the row -> column conversion."""
+"""The control-loop side of tracing: the record buffer and the tick record -> column conversion."""
 
 from __future__ import annotations
 
 import itertools
 import math
 import threading
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
+import pinocchio as pin
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ik_service.trace import ROW_KEYS, RowBuffer, columns_from_rows
-from ik_service.trace.columns import group_by_session
+from ik_service.diffik.session import TraceHeader
+from ik_service.diffik.tick import DiffIK
+from ik_service.numerics.lie import quaternion
+from ik_service.trace import TICK_FIELDS, RowBuffer, columns_from_ticks
+from ik_service.trace.columns import group_ticks_by_session
 
 STATES = ["idle", "tracking", "halting", "halted"]
+OPENED_NS = 5_000_000_000
 
 
-def make_row(
-    i: int, n: int = 3, sid: str = "s1", state: str = "tracking", with_target: bool = True
-) -> dict[str, Any]:
-    return {
-        "session": sid,
-        "model": "m",
-        "tick": i,
-        "t": 0.002 * i,
-        "stamp_ns": 1_000_000_000 + 2_000_000 * i,
-        "state": state,
-        "pos_err": 0.1 / (i + 1),
-        "rot_err": 0.2 / (i + 1),
-        "q": [0.01 * i + j for j in range(n)],
-        "dq": [-0.01 * i - j for j in range(n)],
-        "joint_names": [f"j{j}" for j in range(n)],
-        "lateness_s": 1e-5 * i,
-        "target_age_s": 0.001 * i if with_target else None,
-        "cond": 10.0 + i,
-        "target": {"position": [i, 0.0, 1.0], "orientation": [0.0, 0.0, 0.0, 1.0]}
-        if with_target
-        else None,
-        "achieved": {"position": [i, 0.5, 1.0], "orientation": [0.0, 0.0, 1.0, 0.0]},
-        "tip": "tip",
-    }
+def header(n: int = 3, sid: str = "s1") -> TraceHeader:
+    return TraceHeader(
+        sid, "m", "tip", [f"j{j}" for j in range(n)], OPENED_NS, DiffIK.condition,
+        quaternion,
+    )  # fmt: skip
 
 
-def test_row_keys_match_the_session_contract() -> None:
-    assert set(make_row(0)) == set(ROW_KEYS)
+def make_record(
+    h: TraceHeader, i: int, state: str = "tracking", with_target: bool = True
+) -> tuple[Any, ...]:
+    """Tick ``i`` of a session, in the form ``Session(on_tick=...)`` hands over."""
+    n = len(h.joint_names)
+    target = SimpleNamespace(position=[i, 0.0, 1.0], orientation=[0.0, 0.0, 0.0, 1.0])
+    achieved = pin.SE3(np.diag([-1.0, -1.0, 1.0]), np.array([i, 0.5, 1.0]))  # half turn about z
+    return (
+        h, i, OPENED_NS + 2_000_000 * i, 1_000_000_000 + 2_000_000 * i, state,
+        0.1 / (i + 1) if with_target else None, 0.2 / (i + 1) if with_target else None,
+        [0.01 * i + j for j in range(n)], [-0.01 * i - j for j in range(n)], 10_000 * i,
+        0.001 * i if with_target else None, 10.0 + i, target if with_target else None, achieved,
+    )  # fmt: skip
+
+
+def test_record_layout_is_the_session_contract() -> None:
+    assert len(make_record(header(), 0)) == len(TICK_FIELDS) == 14
+    assert TICK_FIELDS[0] == "header" and TICK_FIELDS[-1] == "achieved"
 
 
 @settings(max_examples=60, deadline=None)
@@ -54,68 +57,53 @@ def test_row_keys_match_the_session_contract() -> None:
     plan=st.lists(st.tuples(st.sampled_from(STATES), st.booleans()), min_size=1, max_size=40),
     previous=st.sampled_from([None, *STATES]),
 )
-def test_columns_hold_exactly_the_rows(
+def test_columns_hold_exactly_the_records(
     n_joints: int, plan: list[tuple[str, bool]], previous: str | None
 ) -> None:
-    rows = [make_row(i, n_joints, state=s, with_target=tgt) for i, (s, tgt) in enumerate(plan)]
-    cols = columns_from_rows(rows, previous)
-    assert len(cols) == len(rows)
-    np.testing.assert_array_equal(cols.tick, [r["tick"] for r in rows])
-    np.testing.assert_allclose(cols.pos_err, [r["pos_err"] for r in rows])
-    np.testing.assert_allclose(cols.rot_err, [r["rot_err"] for r in rows])
-    np.testing.assert_allclose(cols.q, [r["q"] for r in rows])
-    np.testing.assert_allclose(cols.dq, [r["dq"] for r in rows])
-    assert cols.q.shape == (len(rows), n_joints)
-    with_target = [i for i, r in enumerate(rows) if r["target"] is not None]
+    h = header(n_joints)
+    recs = [make_record(h, i, s, tgt) for i, (s, tgt) in enumerate(plan)]
+    cols = columns_from_ticks(recs, previous)
+    assert len(cols) == len(recs)
+    np.testing.assert_array_equal(cols.tick, [r[1] for r in recs])
+    np.testing.assert_allclose(cols.t, [0.002 * i for i in range(len(recs))], rtol=1e-12)
+    np.testing.assert_allclose(cols.lateness_s, [1e-5 * i for i in range(len(recs))])
+    nan = math.nan
+    np.testing.assert_allclose(cols.pos_err, [nan if r[5] is None else r[5] for r in recs])
+    np.testing.assert_allclose(cols.rot_err, [nan if r[6] is None else r[6] for r in recs])
+    np.testing.assert_allclose(cols.q, [r[7] for r in recs])
+    np.testing.assert_allclose(cols.dq, [r[8] for r in recs])
+    assert cols.q.shape == (len(recs), n_joints)
+    with_target = [i for i, r in enumerate(recs) if r[12] is not None]
     np.testing.assert_array_equal(cols.target_rows, with_target)
     np.testing.assert_array_equal(cols.age_rows, with_target)
     np.testing.assert_allclose(
         cols.target_pos.reshape(-1, 3),
-        [rows[i]["target"]["position"] for i in with_target] or np.empty((0, 3)),
+        [recs[i][12].position for i in with_target] or np.empty((0, 3)),
     )
-    np.testing.assert_allclose(cols.achieved_quat, [r["achieved"]["orientation"] for r in rows])
+    np.testing.assert_allclose(cols.achieved_pos, [r[13].translation for r in recs])
+    np.testing.assert_allclose(cols.achieved_quat, [[0.0, 0.0, 1.0, 0.0]] * len(recs))
     # State changes: exactly the rows whose state differs from the one before (or from `previous`).
-    expected = [
-        i for i, r in enumerate(rows) if r["state"] != (rows[i - 1]["state"] if i else previous)
-    ]
+    expected = [i for i, r in enumerate(recs) if r[4] != (recs[i - 1][4] if i else previous)]
     assert cols.state_rows == expected
-    assert cols.states == [rows[i]["state"] for i in expected]
-    assert (
-        cols.last_state in (None, rows[-1]["state"])
-        and (cols.last_state or previous) == rows[-1]["state"]
-    )
+    assert cols.states == [recs[i][4] for i in expected]
+    assert cols.last_state in (None, recs[-1][4]) and (cols.last_state or previous) == recs[-1][4]
 
 
-def test_malformed_rows_are_rejected_with_the_key_named() -> None:
-    with pytest.raises(ValueError, match="at least one row"):
-        columns_from_rows([])
-    bad = make_row(0)
-    del bad["cond"]
-    with pytest.raises(ValueError, match="cond"):
-        columns_from_rows([bad])
-    short = make_row(1)
-    short["q"] = [0.0]
-    with pytest.raises(ValueError, match=r"'q' must .*3"):
-        columns_from_rows([make_row(0), short])
-    nan_tick = make_row(1)
-    nan_tick["pos_err"] = "x"
-    with pytest.raises(ValueError, match="pos_err"):
-        columns_from_rows([nan_tick])
-    with pytest.raises(ValueError, match="more than one session"):
-        columns_from_rows([make_row(0, sid="a"), make_row(1, sid="b")])
-
-
-def test_nan_errors_pass_through() -> None:
-    row = make_row(0)
-    row["pos_err"] = math.nan
-    assert math.isnan(columns_from_rows([row]).pos_err[0])
+def test_missing_errors_are_nan_and_nan_passes_through() -> None:
+    h = header()
+    no_target = make_record(h, 0, "idle", with_target=False)
+    nan_error = (*make_record(h, 1)[:5], math.nan, *make_record(h, 1)[6:])
+    cols = columns_from_ticks([no_target, nan_error])
+    assert np.isnan(cols.pos_err).all() and np.isnan(cols.rot_err[0]) and cols.rot_err[1] > 0
 
 
 def test_group_by_session_keeps_order() -> None:
-    rows = [make_row(i, sid="ab"[i % 2]) for i in range(10)]
-    groups = group_by_session(rows)
-    assert [r["tick"] for r in groups["a"]] == [0, 2, 4, 6, 8]
-    assert [r["tick"] for r in groups["b"]] == [1, 3, 5, 7, 9]
+    a, b = header(sid="a"), header(sid="b")
+    recs = [make_record(a if i % 2 == 0 else b, i) for i in range(10)]
+    groups, bad = group_ticks_by_session(recs)
+    assert bad == 0 and list(groups) == ["a", "b"]
+    assert [r[1] for r in groups["a"]] == [0, 2, 4, 6, 8]
+    assert [r[1] for r in groups["b"]] == [1, 3, 5, 7, 9]
 
 
 def test_buffer_drops_and_counts_beyond_capacity() -> None:
@@ -151,35 +139,34 @@ def test_buffer_loses_nothing_under_a_concurrent_drain() -> None:
     assert buf.dropped == 0
 
 
-def test_lazy_values_are_converted_by_the_logger_side() -> None:
-    """cond may be the Jacobian, poses may be pin.SE3: same columns as the processed forms."""
-    import pinocchio as pin
-
+def test_raw_values_are_converted_by_the_logger_side() -> None:
+    """cond may be the Jacobian's bytes, poses (R bytes, p bytes) or a pin.SE3: one conversion."""
     rng = np.random.default_rng(5)
-    eager, lazy = [], []
+    h = header(7)
+    recs, jacobians, poses = [], [], []
     for i in range(20):
         J = rng.normal(size=(6, 7))
         pose = pin.SE3.Random()
-        quat = pin.Quaternion(pose.rotation).coeffs().tolist()
-        row = make_row(i, 7)
-        row["cond"] = float(np.linalg.cond(J))
-        row["achieved"] = {"position": pose.translation.tolist(), "orientation": quat}
-        row["target"] = row["achieved"] if i % 3 else None
-        eager.append(row)
-        lazy.append(dict(row, cond=J, achieved=pose.copy(), target=pose.copy() if i % 3 else None))
-    lazy[4]["cond"] = None
-    eager[4]["cond"] = math.nan
-    lazy[5]["cond"] = np.float32(7.0)
-    eager[5]["cond"] = 7.0
-    a, b = columns_from_rows(eager), columns_from_rows(lazy)
-    np.testing.assert_allclose(b.cond, a.cond, rtol=1e-9, equal_nan=True)
-    np.testing.assert_allclose(b.achieved_pos, a.achieved_pos)
-    np.testing.assert_allclose(b.achieved_quat, a.achieved_quat, atol=1e-12)
-    np.testing.assert_array_equal(b.target_rows, a.target_rows)
-    np.testing.assert_allclose(b.target_quat, a.target_quat, atol=1e-12)
-    bad = dict(lazy[0], cond=np.zeros(3))
+        raw = (np.ascontiguousarray(pose.rotation).tobytes(), pose.translation.tobytes())
+        cond: Any = J.tobytes() if i % 3 == 0 else None  # None: unchanged since the last one
+        recs.append((*make_record(h, i)[:11], cond, None, raw if i % 2 else pose.copy()))
+        jacobians.append(J)
+        poses.append(pose)
+    recs[4] = (*recs[4][:11], math.nan, *recs[4][12:])  # no Jacobian at this tick
+    recs[5] = (*recs[5][:11], 7.0, *recs[5][12:])  # a number
+    cols = columns_from_ticks(recs)
+    expected, last = [], math.nan
+    for i, J in enumerate(jacobians):
+        last = {4: math.nan, 5: 7.0}.get(i, float(np.linalg.cond(J)) if i % 3 == 0 else last)
+        expected.append(last)
+    np.testing.assert_allclose(cols.cond, expected, rtol=1e-8, equal_nan=True)
+    np.testing.assert_allclose(cols.achieved_pos, [p.translation for p in poses], rtol=0, atol=0)
+    for got, pose in zip(cols.achieved_quat, poses, strict=True):
+        ref = pin.Quaternion(pose.rotation).coeffs()  # x, y, z, w; q and -q: one rotation
+        assert min(np.abs(got - ref).max(), np.abs(got + ref).max()) < 1e-12 and got[3] >= 0
+    bad = (*recs[0][:11], np.zeros((6, 3)).tobytes(), *recs[0][12:])
     with pytest.raises(ValueError, match="cond"):
-        columns_from_rows([bad])
+        columns_from_ticks([bad])
 
 
 # -- tick records (the session loop's fast path) ---------------------------------------------------
@@ -193,8 +180,13 @@ class _Clock:
         return self.ns
 
 
-def _traced_session_run() -> tuple[list[dict[str, Any]], list[tuple[Any, ...]], Any]:
-    """A real panda session through every state, with both hooks: (dict rows, tick records)."""
+def _traced_session_run() -> tuple[list[dict[str, Any]], list[tuple[Any, ...]], Any, list[int]]:
+    """A real panda session through every state.
+
+    Returns:
+        The published references, the tick records, the robot, the lateness of each tick [ns].
+
+    """
     from ik_service.diffik import Session, SessionParams
     from ik_service.diffik.tick import warmup
     from ik_service.models import load_preset
@@ -204,13 +196,14 @@ def _traced_session_run() -> tuple[list[dict[str, Any]], list[tuple[Any, ...]], 
     robot = load_preset("panda")
     clock = _Clock()
     wall = iter(range(10**18, 10**18 + 10**9, 1_000_003))
-    rows: list[dict[str, Any]] = []
+    refs: list[dict[str, Any]] = []
     ticks: list[tuple[Any, ...]] = []
+    lateness: list[int] = []
     params = SessionParams(rate_hz=500, stale_timeout=0.05, halt_time=0.02, idle_timeout=60)
     s = Session(
         "s1", "panda", robot, params, None,
-        publish_ref=lambda m: None, publish_status=lambda m: None,
-        on_row=rows.append, on_tick=ticks.append, clock=clock, wall_clock=lambda: next(wall),
+        publish_ref=refs.append, publish_status=lambda m: None,
+        on_tick=ticks.append, clock=clock, wall_clock=lambda: next(wall),
     )  # fmt: skip
     p, o = pose_to_lists(robot.fk(robot.mid_values()))
     seq = [0]
@@ -225,7 +218,8 @@ def _traced_session_run() -> tuple[list[dict[str, Any]], list[tuple[Any, ...]], 
                      "orientation": o}, "twist": [0.0, 0.01, 0.0, 0.0, 0.0, 0.0]}
                 )  # fmt: skip
             clock.ns += s.period_ns
-            s.tick(lateness_ns=late_ns + 1_000 * k)
+            lateness.append(late_ns + 1_000 * k)
+            s.tick(lateness_ns=lateness[-1])
 
     step(3)  # idle, no target yet: no error, no Jacobian
     s.offer_state({"seq": 1, "joints": {"name": robot.joint_names,
@@ -241,37 +235,53 @@ def _traced_session_run() -> tuple[list[dict[str, Any]], list[tuple[Any, ...]], 
     s.request_close("done")
     step(30)  # halting, halted, then the close record without a Jacobian
     assert s.closed
-    return rows, ticks, robot
+    return refs, ticks, robot, lateness
 
 
-def _assert_same_columns(a: Any, b: Any) -> None:
-    import dataclasses
-
-    for f in dataclasses.fields(a):
-        x, y = getattr(a, f.name), getattr(b, f.name)
-        if isinstance(x, np.ndarray):
-            assert x.dtype == y.dtype and x.shape == y.shape, f.name
-            np.testing.assert_array_equal(x, y, err_msg=f.name)  # bit for bit (NaN == NaN)
-        else:
-            assert x == y, f.name
-
-
-def test_tick_records_make_exactly_the_columns_of_the_dict_rows() -> None:
+def test_tick_records_make_the_columns_of_what_the_session_published() -> None:
     from ik_service.diffik import _kernels
-    from ik_service.numerics.lie import quaternion
-    from ik_service.trace.columns import TICK_FIELDS, columns_from_ticks
 
-    rows, ticks, robot = _traced_session_run()
+    refs, ticks, robot, lateness = _RUN
     compiled = (list(quaternion.signatures), list(_kernels.condition.signatures))
     b = columns_from_ticks(ticks)
     # The logger thread must hit the kernels' compiled types: a compile would hold the GIL for
     # seconds and stall the tick thread.
     assert compiled == (list(quaternion.signatures), list(_kernels.condition.signatures))
-    assert len(rows) == len(ticks) == ticks[-1][1] and all(
+    assert len(refs) == len(ticks) == ticks[-1][1] and all(
         len(r) == len(TICK_FIELDS) for r in ticks
     )
-    a = columns_from_rows(rows)
-    _assert_same_columns(a, b)
+    # The plots hold exactly what the references carried, tick by tick.
+    np.testing.assert_array_equal(b.tick, [r["seq"] for r in refs])
+    np.testing.assert_array_equal(b.stamp_ns, [r["stamp_ns"] for r in refs])
+    np.testing.assert_array_equal(b.q, [r["position"] for r in refs])
+    np.testing.assert_array_equal(b.dq, [r["velocity"] for r in refs])
+    nan = math.nan
+    np.testing.assert_array_equal(
+        b.pos_err, [nan if r["pos_err"] is None else r["pos_err"] for r in refs]
+    )
+    np.testing.assert_array_equal(
+        b.rot_err, [nan if r["rot_err"] is None else r["rot_err"] for r in refs]
+    )
+    aged = [i for i, r in enumerate(refs) if r["target_age_s"] is not None]
+    np.testing.assert_array_equal(b.age_rows, aged)
+    np.testing.assert_array_equal(b.target_age_s, [refs[i]["target_age_s"] for i in aged])
+    changes = [i for i, r in enumerate(refs) if i == 0 or r["state"] != refs[i - 1]["state"]]
+    assert b.state_rows == changes and b.states == [refs[i]["state"] for i in changes]
+    np.testing.assert_allclose(np.diff(b.t), 0.002, rtol=1e-9)  # the fake clock: one period a tick
+    # every tick publishes until the close (the last steps after it tick a closed session)
+    np.testing.assert_array_equal(b.lateness_s, np.asarray(lateness[: len(b)]) / 1e9)
+    # The tip pose: Pinocchio's FK at the joints the tick linearised at (a tracking tick before its
+    # step, the previous reference; any other tick at its own reference).
+    for i, r in enumerate(refs):
+        if r["state"] == "tracking":
+            q_at = np.asarray(refs[i - 1]["position"])
+        else:
+            q_at = np.asarray(r["position"])
+        pose = robot.fk(q_at)
+        np.testing.assert_allclose(b.achieved_pos[i], pose.translation, atol=1e-9, err_msg=str(i))
+        ref_quat = pin.Quaternion(pose.rotation).coeffs()
+        assert min(np.abs(b.achieved_quat[i] - ref_quat).max(),
+                   np.abs(b.achieved_quat[i] + ref_quat).max()) < 1e-9  # fmt: skip
     # The run covered what the fast path defers: NaN errors, states, missing targets, cond carry.
     assert {"idle", "tracking", "halting", "halted"} <= set(b.states)
     assert np.isnan(b.pos_err[:6]).all() and np.isnan(b.cond[:6]).all()
@@ -286,8 +296,6 @@ def test_tick_records_make_exactly_the_columns_of_the_dict_rows() -> None:
 @given(cuts=st.lists(st.integers(1, 10_000), max_size=8))
 def test_tick_records_split_into_flushes_give_the_same_columns(cuts: list[int]) -> None:
     """The logger drains at arbitrary ticks: state and cond carry over between batches."""
-    from ik_service.trace.columns import columns_from_ticks
-
     ticks = _RUN[1]
     whole = columns_from_ticks(ticks)
     bounds = [0, *sorted({c % (len(ticks) - 1) + 1 for c in cuts}), len(ticks)]
@@ -308,8 +316,6 @@ def test_tick_records_split_into_flushes_give_the_same_columns(cuts: list[int]) 
 
 
 def test_malformed_tick_records_are_rejected_with_the_field_named() -> None:
-    from ik_service.trace.columns import columns_from_ticks, group_ticks_by_session
-
     ticks = _RUN[1]
     with pytest.raises(ValueError, match="at least one record"):
         columns_from_ticks([])
@@ -317,6 +323,8 @@ def test_malformed_tick_records_are_rejected_with_the_field_named() -> None:
         columns_from_ticks([ticks[0][:-1]])
     with pytest.raises(ValueError, match="'q'"):
         columns_from_ticks([(*ticks[0][:7], [0.0], *ticks[0][8:])])
+    with pytest.raises(ValueError, match="'pos_err'"):
+        columns_from_ticks([(*ticks[10][:5], "x", *ticks[10][6:])])
     with pytest.raises(ValueError, match="'achieved'"):
         columns_from_ticks([(*ticks[0][:-1], "nope")])
     with pytest.raises(ValueError, match="'target'"):

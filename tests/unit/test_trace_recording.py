@@ -8,6 +8,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -17,8 +18,11 @@ import rerun as rr
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from ik_service.diffik.session import TraceHeader
+from ik_service.diffik.tick import DiffIK
 from ik_service.models import Registry, model_from_urdf
 from ik_service.models.robot import RobotModel
+from ik_service.numerics.lie import quaternion
 from ik_service.solver.types import IterationRecord, SolveResult, Status
 from ik_service.trace import TraceConfig
 from ik_service.trace.tracer import Tracer
@@ -41,7 +45,7 @@ TWO_LINK = """<?xml version="1.0"?>
 """
 
 
-_PANDA = Registry.with_presets(["panda"]).get("panda")
+OPENED_NS = 7_000_000_000
 
 
 @pytest.fixture(scope="module")
@@ -51,40 +55,63 @@ def registry() -> Registry:
     return reg
 
 
-def rows_for(robot: RobotModel, sid: str, n: int, rng: np.random.Generator) -> list[dict[str, Any]]:
-    """Session-like rows: a random walk of the joints, the tip pose from Pinocchio's FK."""
+def records_for(
+    robot: RobotModel, sid: str, n: int, rng: np.random.Generator
+) -> tuple[list[tuple[Any, ...]], list[dict[str, Any]]]:
+    """Session-like tick records: a random walk of the joints, the tip pose from Pinocchio's FK.
+
+    Returns the records (``TICK_FIELDS`` tuples, as ``Session(on_tick=...)`` hands them over) and
+    the values they encode, one dict per tick, for the assertions.
+    """
+    header = TraceHeader(
+        sid, robot.id, robot.default_tip, robot.joint_names, OPENED_NS, DiffIK.condition,
+        quaternion,
+    )  # fmt: skip
     q = robot.mid_values()
-    rows = []
+    records, rows = [], []
     for k in range(n):
         q = np.clip(q + rng.normal(0.0, 0.01, robot.n), robot.lower, robot.upper)
         pose = robot.fk(q)
         quat = pin.Quaternion(pose.rotation).coeffs().tolist()
         has_target = k >= 5
         state = "idle" if k < 5 else ("tracking" if k < n - 10 else "halting")
-        rows.append(
-            {
-                "session": sid,
-                "model": robot.id,
-                "tick": k + 1,
-                "t": 0.002 * k,
-                "stamp_ns": time.time_ns(),
-                "state": state,
-                "pos_err": float(rng.uniform(0, 0.05)) if has_target else math.nan,
-                "rot_err": float(rng.uniform(0, 0.1)) if has_target else math.nan,
-                "q": q.tolist(),
-                "dq": rng.normal(0.0, 0.1, robot.n).tolist(),
-                "joint_names": robot.joint_names,
-                "lateness_s": float(rng.uniform(0, 1e-4)),
-                "target_age_s": 0.002 * (k - 5) if has_target else None,
-                "cond": float(rng.uniform(1, 100)),
-                "target": {"position": (pose.translation + 0.01).tolist(), "orientation": quat}
-                if has_target
-                else None,
-                "achieved": {"position": pose.translation.tolist(), "orientation": quat},
-                "tip": robot.default_tip,
-            }
+        target = (
+            SimpleNamespace(position=(pose.translation + 0.01).tolist(), orientation=quat)
+            if has_target
+            else None
         )
-    return rows
+        row = {
+            "tick": k + 1,
+            "t": 0.002 * k,
+            "stamp_ns": time.time_ns(),
+            "state": state,
+            "pos_err": float(rng.uniform(0, 0.05)) if has_target else math.nan,
+            "rot_err": float(rng.uniform(0, 0.1)) if has_target else math.nan,
+            "q": q.tolist(),
+            "dq": rng.normal(0.0, 0.1, robot.n).tolist(),
+            "lateness_ns": int(rng.integers(0, 100_000)),
+            "target_age_s": 0.002 * (k - 5) if has_target else None,
+            "cond": float(rng.uniform(1, 100)),
+            "achieved": {"position": pose.translation.tolist(), "orientation": quat},
+        }
+        rows.append(row)
+        records.append(
+            (
+                header, row["tick"], OPENED_NS + 2_000_000 * k, row["stamp_ns"], state,
+                row["pos_err"] if has_target else None, row["rot_err"] if has_target else None,
+                row["q"], row["dq"], row["lateness_ns"], row["target_age_s"], row["cond"], target,
+                pose.copy(),
+            )
+        )  # fmt: skip
+    return records, rows
+
+
+def feed(tracer: Tracer, records: list[tuple[Any, ...]]) -> None:
+    """Hand records to the tracer as the session manager wires it: ``Session(on_tick=hook)``."""
+    header = records[0][0]
+    hook = tracer.row_factory(header.model, header.session)
+    for r in records:
+        hook(r)
 
 
 def chunks_of(path: Path) -> dict[str, list[Any]]:
@@ -114,19 +141,18 @@ def rerun_cli() -> str:
     return str(exe) if exe.exists() else (shutil.which("rerun") or "rerun")
 
 
-def test_session_rows_and_solves_round_trip_through_an_rrd(
+def test_session_records_and_solves_round_trip_through_an_rrd(
     registry: Registry, tmp_path: Path
 ) -> None:
     rng = np.random.default_rng(7)
     panda = registry.get("panda")
-    rows = rows_for(panda, "s1", 150, rng)
+    records, rows = records_for(panda, "s1", 150, rng)
     cfg = TraceConfig(save_dir=tmp_path, run_name="run", flush_interval_s=0.05)
     with Tracer(cfg, registry.get) as tracer:
-        # Feed from another thread in several bursts, as a session loop would, while the logger
-        # thread flushes in between.
-        for start in range(0, len(rows), 40):
-            for r in rows[start : start + 40]:
-                tracer.on_row(r)
+        # Feed in several bursts, as a session loop would, while the logger thread flushes in
+        # between.
+        for start in range(0, len(records), 40):
+            feed(tracer, records[start : start + 40])
             assert tracer.flush()
         trace = [
             IterationRecord(a, 10.0 ** -(i % 6), 2 * 10.0 ** -(i % 6), 1e-3 * (i + 1))
@@ -224,16 +250,15 @@ def test_uploaded_model_gets_a_skeleton_and_per_session_files(
 ) -> None:
     rng = np.random.default_rng(3)
     robot = registry.get("twolink")
-    rows = rows_for(robot, "u1", 30, rng)
+    records, rows = records_for(robot, "u1", 30, rng)
     cfg = TraceConfig(save_dir=tmp_path, per_session=True, run_name="run", flush_interval_s=5.0)
     with Tracer(cfg, registry.get) as tracer:
-        for r in rows[:-1]:
-            tracer.on_row(r)
+        feed(tracer, records[:-1])
         tracer.end_session("u1")
-        assert tracer.flush()  # logs the rows, the end is deferred by one flush
-        tracer.on_row(rows[-1])  # the race: a last row drained after the end was announced
+        assert tracer.flush()  # logs the records, the end is deferred by one flush
+        feed(tracer, records[-1:])  # the race: a last record drained after the end was announced
         assert tracer.flush()  # logs it, then closes the file
-        tracer.on_row(dict(rows[-1], tick=999))  # after the close: counted, not logged
+        feed(tracer, [(records[-1][0], 999, *records[-1][2:])])  # after the close: not logged
         assert tracer.flush()
     assert tracer.stats().late_rows == 1
     assert tracer.stats().rows_logged == len(rows)
@@ -251,13 +276,13 @@ def test_uploaded_model_gets_a_skeleton_and_per_session_files(
 
 def test_malformed_rows_are_counted_not_fatal(registry: Registry, tmp_path: Path) -> None:
     rng = np.random.default_rng(1)
-    good = rows_for(registry.get("panda"), "ok", 5, rng)
-    bad = dict(good[0], session="bad", q=[1.0])
+    good, _ = records_for(registry.get("panda"), "ok", 5, rng)
+    bad_record = records_for(registry.get("panda"), "bad", 1, rng)[0][0]
+    bad = (*bad_record[:7], [1.0], *bad_record[8:])  # q of the wrong length
     with Tracer(TraceConfig(save_dir=tmp_path, run_name="run"), registry.get) as tracer:
-        tracer.on_row(bad)
+        feed(tracer, [bad])
         assert tracer.flush()
-        for r in good:
-            tracer.on_row(r)
+        feed(tracer, good)
         assert tracer.flush()
         tracer.log_solve(
             "nosuchmodel", 0, SolveResult([], np.zeros(0), Status.SOLVED, 0, 0, 0, 0, 0, "x")
@@ -281,7 +306,7 @@ def test_joint_transforms_match_rerun_urdf_joint_model(seed: int) -> None:
     from ik_service.trace import adapter
     from ik_service.trace.tracer import urdf_file_of
 
-    panda = _PANDA
+    panda = Registry.with_presets(["panda"]).get("panda")
     urdf = urdf_file_of(panda)
     assert urdf is not None
     rec = rr.RecordingStream("test", recording_id="x")  # buffered, never sent anywhere
@@ -308,24 +333,33 @@ def test_joint_transforms_match_rerun_urdf_joint_model(seed: int) -> None:
 
 
 def test_session_tick_records_round_trip_through_an_rrd(registry: Registry, tmp_path: Path) -> None:
-    """The session's fast path (``on_tick=tracer.row_factory(...)``) logs what its rows hold.
+    """The session's fast path (``on_tick=tracer.row_factory(...)``) logs what the session sent.
 
     A real session feeds tick records to a real Tracer (flushing between bursts, so state and
-    condition number carry over batches) and, for comparison, dict rows to a list; the .rrd read
-    back must hold the dict rows' values.
+    condition number carry over batches); the .rrd read back must hold the errors, joints and
+    states of the references it published, the lateness it was given, and the tip pose at the
+    joints each tick linearised at (Pinocchio's FK).
     """
     from ik_service.diffik import Session, SessionParams
     from ik_service.solver.types import pose_to_lists
+    from ik_service.trace.columns import columns_from_ticks
 
     panda = registry.get("panda")
-    rows: list[dict[str, Any]] = []
+    refs: list[dict[str, Any]] = []
+    records: list[tuple[Any, ...]] = []
     clock = [1_000_000_000]
     cfg = TraceConfig(save_dir=tmp_path, run_name="run", flush_interval_s=5.0)
     with Tracer(cfg, registry.get) as tracer:
+        hook = tracer.row_factory("panda", "f1")
+
+        def on_tick(record: tuple[Any, ...]) -> None:
+            records.append(record)
+            hook(record)
+
         s = Session(
             "f1", "panda", panda, SessionParams(rate_hz=500, stale_timeout=0.04, halt_time=0.02),
-            publish_ref=lambda m: None, publish_status=lambda m: None, on_row=rows.append,
-            on_tick=tracer.row_factory("panda", "f1"), clock=lambda: clock[0],
+            publish_ref=refs.append, publish_status=lambda m: None, on_tick=on_tick,
+            clock=lambda: clock[0],
         )  # fmt: skip
         p, o = pose_to_lists(panda.fk(panda.mid_values()))
         for k in range(150):
@@ -339,27 +373,42 @@ def test_session_tick_records_round_trip_through_an_rrd(registry: Registry, tmp_
             if k % 37 == 36:
                 assert tracer.flush()
     stats = tracer.stats()
-    assert stats.rows_received == stats.rows_logged == len(rows) == 150
+    assert stats.rows_received == stats.rows_logged == len(refs) == len(records) == 150
     assert stats.errors == 0 and stats.rows_dropped == 0
 
     chunks = chunks_of(tmp_path / "run.rrd")
     root = "/sessions/f1"
     ticks, pos = column(chunks, f"{root}/error/position", "Scalars:scalars", "tick")
-    assert ticks == [r["tick"] for r in rows] == list(range(1, 151))
-    np.testing.assert_array_equal([v[0] for v in pos], [r["pos_err"] for r in rows])
+    assert ticks == [r["seq"] for r in refs] == list(range(1, 151))
+    nan = math.nan
+    np.testing.assert_array_equal(
+        [v[0] for v in pos], [nan if r["pos_err"] is None else r["pos_err"] for r in refs]
+    )
     _, cond = column(chunks, f"{root}/cond", "Scalars:scalars", "tick")
-    np.testing.assert_array_equal([v[0] for v in cond], [r["cond"] for r in rows])
-    assert np.isfinite([r["cond"] for r in rows[5:100]]).all()
+    expected_cond = columns_from_ticks(records).cond
+    np.testing.assert_array_equal([v[0] for v in cond], expected_cond)
+    assert np.isfinite(expected_cond[5:100]).all()
     _, q = column(chunks, f"{root}/joints/q", "Scalars:scalars", "tick")
-    np.testing.assert_array_equal(q, [r["q"] for r in rows])
+    np.testing.assert_array_equal(q, [r["position"] for r in refs])
     _, late = column(chunks, f"{root}/timing/lateness", "Scalars:scalars", "tick")
-    np.testing.assert_array_equal([v[0] for v in late], [r["lateness_s"] for r in rows])
+    np.testing.assert_array_equal([v[0] for v in late], np.arange(150) * 1_000 / 1e9)
     _, states = column(chunks, f"{root}/state", "TextLog:text", "tick")
     assert [x[0].split(": ")[1] for x in states] == ["idle", "tracking", "halting", "halted"]
+    changes = [
+        r["state"] for i, r in enumerate(refs) if i == 0 or r["state"] != refs[i - 1]["state"]
+    ]
+    assert changes == ["idle", "tracking", "halting", "halted"]
     tf_ticks, ach = column(chunks, f"{root}/achieved", "Transform3D:translation", "tick")
-    by_tick = {r["tick"]: r for r in rows}
     got = [(t, a[0]) for t, a in zip(tf_ticks, ach, strict=True) if a is not None]
     assert len(got) >= 150 // 10
+
+    def linearised_at(tick: int) -> np.ndarray:
+        """A tracking tick linearises before its step (the previous reference), others after."""
+        i = tick - 1
+        if refs[i]["state"] != "tracking":
+            return np.asarray(refs[i]["position"])
+        return np.asarray(refs[i - 1]["position"]) if i else panda.mid_values()
+
     np.testing.assert_allclose(
-        [a for _, a in got], [by_tick[t]["achieved"]["position"] for t, _ in got], atol=1e-6
+        [a for _, a in got], [panda.fk(linearised_at(t)).translation for t, _ in got], atol=1e-6
     )

@@ -76,11 +76,6 @@ class Target:
     position: list[float]
     orientation: list[float]
 
-    @property
-    def trace(self) -> dict[str, list[float]]:
-        """``{"position", "orientation"}`` as sent (for trace rows)."""
-        return {"position": self.position, "orientation": self.orientation}
-
 
 @dataclass(frozen=True, eq=False)
 class TraceHeader:
@@ -99,8 +94,7 @@ class TraceHeader:
         opened_ns: service clock at open [ns] (a record's ``now_ns`` minus this is session time).
         condition: ``J (6, n) -> float``: the condition number of a Jacobian
             (:meth:`DiffIK.condition <ik_service.diffik.tick.DiffIK.condition>`).
-        quaternion: ``R (3, 3) -> (x, y, z, w)``: the unit quaternion of a rotation, ``w >= 0``
-            (what the session's dict rows use).
+        quaternion: ``R (3, 3) -> (x, y, z, w)``: the unit quaternion of a rotation, ``w >= 0``.
 
     """
 
@@ -135,7 +129,6 @@ class Session:
         *,
         publish_ref: Publish,
         publish_status: Publish,
-        on_row: Callable[[dict[str, Any]], None] | None = None,
         on_tick: TickSink | None = None,
         on_closed: Callable[[Session], None] | None = None,
         require_liveliness: bool = False,
@@ -152,12 +145,9 @@ class Session:
             initial: initial joint values; default the mid-limit configuration.
             publish_ref: called with each reference message (a dict, wire form).
             publish_status: called with each status message.
-            on_row: optional tracer hook, called with one plain dict per tick (the keys of
-                ``ik_service.trace.columns.ROW_KEYS``; about 5 us per tick to build: kept for
-                other consumers, the tracer uses ``on_tick``).
             on_tick: optional tracer hook (``Tracer.row_factory``), called with one tick record
                 per tick: a tuple of raw values the tick already computed, no conversion
-                (:class:`TraceHeader`; about 0.5 us per tick).
+                (:class:`TraceHeader`).
             on_closed: called once, after the final status, when the session closes.
             require_liveliness: close the session if :meth:`client_alive` is not called with True
                 within ``params.liveliness_grace``.
@@ -182,7 +172,6 @@ class Session:
         self.reason = "opened"
         self._publish_ref = publish_ref
         self._publish_status = publish_status
-        self.on_row = on_row
         self.on_tick = on_tick
         self._on_closed = on_closed
         self._clock = clock
@@ -214,7 +203,6 @@ class Session:
         self.last_lateness_ns = 0
         self.max_lateness_ns = 0
         self.last_error = ""
-        self._cond = math.nan
         self._cond_due = True  # the next tick record with a Jacobian carries it (for cond)
         self._idle_pose: Any = None  # tip pose while no target was ever received (for traces)
         self.trace_header = TraceHeader(
@@ -513,38 +501,6 @@ class Session:
                     target,
                     achieved,
                 )
-            )
-        on_row = self.on_row
-        if on_row is not None:
-            if info is not None:
-                R, p, J = info.R, info.p, info.J
-                if self.ticks % COND_EVERY == 1 or self._cond != self._cond:
-                    self._cond = core.condition(J)
-            else:
-                pose = core.pose()
-                R, p = pose.rotation, pose.translation
-                self._cond = math.nan
-            qx, qy, qz, qw = quaternion(R)
-            on_row(
-                {
-                    "session": self.sid,
-                    "model": self.model_id,
-                    "tick": self.ticks,
-                    "t": (now - self.opened_ns) / 1e9,
-                    "stamp_ns": stamp,
-                    "state": state,
-                    "pos_err": self._pos_err if self._pos_err is not None else math.nan,
-                    "rot_err": self._rot_err if self._rot_err is not None else math.nan,
-                    "q": q,
-                    "dq": dq,
-                    "joint_names": self.joint_names,
-                    "lateness_s": self.last_lateness_ns / 1e9,
-                    "target_age_s": age_s,
-                    "cond": self._cond,
-                    "target": target.trace if target is not None else None,
-                    "achieved": {"position": p.tolist(), "orientation": [qx, qy, qz, qw]},
-                    "tip": core.tip,
-                }
             )
 
     def _fault(self, code: int, target: Target, now: int) -> State:

@@ -22,7 +22,7 @@ from __future__ import annotations
 import argparse
 from typing import TYPE_CHECKING
 
-from ik_service.trace.columns import ROW_KEYS, RowBuffer, SessionColumns, columns_from_rows
+from ik_service.trace.columns import TICK_FIELDS, RowBuffer, SessionColumns, columns_from_ticks
 from ik_service.trace.config import (
     DEFAULT_CONNECT_URL,
     TraceConfig,
@@ -55,12 +55,12 @@ def tracer_from_args(args: argparse.Namespace, models: ModelLookup | None = None
 
 __all__ = [
     "DEFAULT_CONNECT_URL",
-    "ROW_KEYS",
+    "TICK_FIELDS",
     "RowBuffer",
     "SessionColumns",
     "TraceConfig",
     "add_trace_arguments",
-    "columns_from_rows",
+    "columns_from_ticks",
     "config_from_args",
     "tracer_from_args",
 ]

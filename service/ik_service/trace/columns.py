@@ -1,19 +1,11 @@
-"""The control loop's side of tracing: bounded buffers and the record -> column conversion.
+"""The control loop's side of tracing: a bounded buffer and the tick record -> column conversion.
 
-Pure Python and numpy (no rerun). The logger thread drains the buffers every 50-100 ms and turns
-one session's records into numpy columns (:class:`SessionColumns`), which the Rerun adapter sends
-with ``send_columns``. Two record forms:
-
-- **tick records** (the session loop's fast path, :func:`columns_from_ticks`): a plain tuple of
-  the raw values the tick already has, in the order of :data:`TICK_FIELDS`, handed to
-  :meth:`RowBuffer.append` by ``Session(on_tick=Tracer.row_factory(...))``. Building it costs
-  the tick about 0.5 us (a tuple and three ``tobytes`` copies of the core's reused buffers);
-  every conversion (session time, seconds, the quaternion, the condition number, NaN for missing
-  errors) happens here, off the control loop.
-- **rows** (:func:`columns_from_rows`, for other producers and ``Tracer.on_row``): a dict with
-  exactly the keys of :data:`ROW_KEYS`. ``cond`` may be the Jacobian itself (a (6, n) array: the
-  condition number ``sigma_max / sigma_min`` is computed in a batched SVD), and ``target`` /
-  ``achieved`` may be ``pin.SE3`` copies instead of ``{"position", "orientation"}`` dicts.
+Pure Python and numpy (no rerun). A session hands one **tick record** per tick to
+:meth:`RowBuffer.append` (``Session(on_tick=Tracer.row_factory(...))``): a plain tuple of the raw
+values the tick already has, in the order of :data:`TICK_FIELDS`. The logger thread drains the
+buffer every ``flush_interval_s`` and turns one session's records into numpy columns
+(:class:`SessionColumns`, :func:`columns_from_ticks`); every conversion (session time, seconds,
+the quaternion, the condition number, NaN for missing errors) happens there, off the control loop.
 
 The buffer takes ownership of a record: the caller must not mutate it (or the lists in it)
 after handing it over.
@@ -27,28 +19,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import pinocchio as pin
-
-ROW_KEYS = (
-    "session",
-    "model",
-    "tick",
-    "t",
-    "stamp_ns",
-    "state",
-    "pos_err",
-    "rot_err",
-    "q",
-    "dq",
-    "joint_names",
-    "lateness_s",
-    "target_age_s",
-    "cond",
-    "target",
-    "achieved",
-    "tip",
-)
-"""Keys of a session tick row (the dict form, for producers other than the session loop)."""
 
 TICK_FIELDS = (
     "header",
@@ -194,147 +164,6 @@ class SessionColumns:
         return self.states[-1] if self.states else None
 
 
-def _pose_arrays(poses: list[Any]) -> tuple[np.ndarray, np.ndarray]:
-    """Positions (K, 3) and quaternions x, y, z, w (K, 4) of pose dicts or ``pin.SE3`` objects."""
-    if not poses:
-        return np.empty((0, 3)), np.empty((0, 4))
-    if all(isinstance(p, dict) for p in poses):
-        pos = np.array([p["position"] for p in poses], dtype=np.float64).reshape(len(poses), 3)
-        quat = np.array([p["orientation"] for p in poses], dtype=np.float64).reshape(len(poses), 4)
-        return pos, quat
-    pos = np.empty((len(poses), 3))
-    quat = np.empty((len(poses), 4))
-    for i, p in enumerate(poses):
-        if isinstance(p, dict):
-            pos[i], quat[i] = p["position"], p["orientation"]
-        else:  # a pinocchio SE3 (or anything with .translation and a 3x3 .rotation)
-            pos[i] = np.asarray(p.translation)
-            quat[i] = pin.Quaternion(np.asarray(p.rotation)).coeffs()
-    return pos, quat
-
-
-def _conditions(values: list[Any]) -> np.ndarray:
-    """Condition numbers from numbers, or from Jacobians (sigma_max / sigma_min, batched SVD)."""
-    out = np.empty(len(values))
-    mats: list[int] = []
-    for i, v in enumerate(values):
-        if v is None:
-            out[i] = math.nan
-        elif np.ndim(v) == 0:
-            out[i] = float(v)
-        else:
-            mats.append(i)
-    if mats:
-        stack = np.asarray([values[i] for i in mats], dtype=np.float64)
-        if stack.ndim != 3:
-            raise ValueError("trace rows: 'cond' must be a number or a Jacobian (6, n)")
-        sv = np.linalg.svd(stack, compute_uv=False)
-        with np.errstate(divide="ignore"):
-            out[mats] = sv[:, 0] / sv[:, -1]
-    return out
-
-
-def columns_from_rows(
-    rows: list[dict[str, Any]], previous_state: str | None = None
-) -> SessionColumns:
-    """Turn the rows of ONE session (oldest first) into columns.
-
-    Args:
-        rows: non-empty list of rows of the same session.
-        previous_state: the state of the last row of the previous batch, so that a state is
-            reported only when it changes.
-
-    Raises:
-        ValueError: if ``rows`` is empty, mixes sessions, or a row misses a key or has values of
-            the wrong shape (the message names the key).
-
-    """
-    if not rows:
-        raise ValueError("columns_from_rows needs at least one row")
-    first = rows[0]
-    missing = [k for k in ROW_KEYS if k not in first]
-    if missing:
-        raise ValueError(
-            f"a trace row misses the keys {missing}; a row has the keys {list(ROW_KEYS)}"
-        )
-    session = str(first["session"])
-    if any(r["session"] != session for r in rows):
-        raise ValueError("columns_from_rows got rows of more than one session")
-    n_rows = len(rows)
-    names = [str(x) for x in first["joint_names"]]
-
-    def scalars(key: str, dtype: type = np.float64) -> np.ndarray:
-        try:
-            return np.fromiter((r[key] for r in rows), dtype=dtype, count=n_rows)
-        except (KeyError, TypeError, ValueError) as exc:
-            raise ValueError(f"trace rows: '{key}' must be a number in every row") from exc
-
-    def joints(key: str) -> np.ndarray:
-        try:
-            arr = np.array([r[key] for r in rows], dtype=np.float64)
-        except (KeyError, TypeError, ValueError) as exc:
-            raise ValueError(f"trace rows: '{key}' must be a list of {len(names)} numbers") from exc
-        if arr.shape != (n_rows, len(names)):
-            raise ValueError(
-                f"trace rows: '{key}' must have {len(names)} values {names} in every row"
-            )
-        return arr
-
-    age_rows = [i for i, r in enumerate(rows) if r["target_age_s"] is not None]
-    target_rows = [i for i, r in enumerate(rows) if r["target"] is not None]
-    try:
-        achieved_pos, achieved_quat = _pose_arrays([r["achieved"] for r in rows])
-        target_pos, target_quat = _pose_arrays([rows[i]["target"] for i in target_rows])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ValueError(
-            "trace rows: 'target' and 'achieved' must be {'position': [x, y, z], "
-            "'orientation': [qx, qy, qz, qw]} ('target' may be None)"
-        ) from exc
-
-    state_rows: list[int] = []
-    states: list[str] = []
-    last = previous_state
-    for i, r in enumerate(rows):
-        s = str(r["state"])
-        if s != last:
-            state_rows.append(i)
-            states.append(s)
-            last = s
-
-    return SessionColumns(
-        session=session,
-        model=str(first["model"]),
-        tip=str(first["tip"]),
-        joint_names=names,
-        tick=scalars("tick", np.int64),
-        t=scalars("t"),
-        stamp_ns=scalars("stamp_ns", np.int64),
-        pos_err=scalars("pos_err"),
-        rot_err=scalars("rot_err"),
-        lateness_s=scalars("lateness_s"),
-        cond=_conditions([r["cond"] for r in rows]),
-        q=joints("q"),
-        dq=joints("dq"),
-        achieved_pos=achieved_pos,
-        achieved_quat=achieved_quat,
-        age_rows=np.asarray(age_rows, dtype=np.int64),
-        target_age_s=np.array([rows[i]["target_age_s"] for i in age_rows], dtype=np.float64),
-        target_rows=np.asarray(target_rows, dtype=np.int64),
-        target_pos=target_pos,
-        target_quat=target_quat,
-        state_rows=state_rows,
-        states=states,
-    )
-
-
-def group_by_session(rows: list[dict[str, Any]]) -> dict[str, list[dict[str, Any]]]:
-    """Split a drained batch into per-session lists, keeping each session's order."""
-    out: dict[str, list[dict[str, Any]]] = {}
-    for r in rows:
-        out.setdefault(str(r.get("session")), []).append(r)
-    return out
-
-
 def columns_from_ticks(
     records: list[tuple[Any, ...]],
     previous_state: str | None = None,
@@ -342,13 +171,10 @@ def columns_from_ticks(
 ) -> SessionColumns:
     """Turn the tick records of ONE session (oldest first) into columns.
 
-    Produces exactly the columns that :func:`columns_from_rows` makes of the session's dict rows
-    for the same ticks (the unit tests hold the two paths equal).
-
     Args:
         records: non-empty list of tick records (:data:`TICK_FIELDS`) sharing one header.
-        previous_state: the state of the last record of the previous batch (see
-            :func:`columns_from_rows`).
+        previous_state: the state of the last record of the previous batch, so that a state is
+            reported only when it changes.
         previous_cond: the condition number of the last record of the previous batch (a record
             whose ``cond`` is None repeats it).
 
@@ -380,9 +206,12 @@ def columns_from_ticks(
             raise ValueError(f"tick records: '{name}' must be a number in every record") from exc
 
     def errors(name: str) -> np.ndarray:
-        return np.fromiter(
-            (math.nan if v is None else v for v in field(name)), dtype=np.float64, count=n_rows
-        )
+        try:
+            return np.fromiter(
+                (math.nan if v is None else v for v in field(name)), dtype=np.float64, count=n_rows
+            )
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"tick records: '{name}' must be a number or None") from exc
 
     def joints(name: str) -> np.ndarray:
         try:
@@ -393,7 +222,6 @@ def columns_from_ticks(
             raise ValueError(f"tick records: '{name}' must have {n} values {names} in every record")
         return arr
 
-    # Session time and seconds: the same float operations as the dict rows.
     t = (scalars("now_ns", np.int64) - int(header.opened_ns)) / 1e9
     lateness = scalars("lateness_ns", np.int64) / 1e9
 

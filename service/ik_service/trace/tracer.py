@@ -2,11 +2,10 @@
 
 Producers never call rerun. A session loop hands one tick record per tick to the hook that
 :meth:`Tracer.row_factory` returns (``Session(on_tick=...)``: a tuple of raw values appended to a
-lock-free buffer, see :data:`~ik_service.trace.columns.TICK_FIELDS`); other producers may hand
-dict rows to :meth:`Tracer.on_row`; a solve handler calls :meth:`Tracer.log_solve` once per solve
-(also a queue append). A single logger thread wakes every ``flush_interval_s`` (50-100 ms),
-drains the queues, turns each session's records into columns and sends them with
-``send_columns`` through :mod:`ik_service.trace.adapter`.
+lock-free buffer, see :data:`~ik_service.trace.columns.TICK_FIELDS`); a solve handler calls
+:meth:`Tracer.log_solve` once per solve (also a queue append). A single logger thread wakes every
+``flush_interval_s``, drains the queues, turns each session's records into columns and sends them
+with ``send_columns`` through :mod:`ik_service.trace.adapter`.
 """
 
 from __future__ import annotations
@@ -31,9 +30,7 @@ from ik_service.trace import adapter
 from ik_service.trace.columns import (
     RowBuffer,
     SessionColumns,
-    columns_from_rows,
     columns_from_ticks,
-    group_by_session,
     group_ticks_by_session,
 )
 from ik_service.trace.config import TraceConfig
@@ -61,14 +58,13 @@ class TraceStats:
     """Counters of a tracer (read them after :meth:`Tracer.flush` for exact values).
 
     Attributes:
-        rows_received: rows offered (tick records through ``row_factory`` hooks plus dict rows
-            through ``on_row``).
+        rows_received: tick records offered (through ``row_factory`` hooks).
         rows_dropped: rows discarded because a buffer was full.
         rows_logged: rows sent to Rerun.
         solves_logged: solves sent to Rerun.
         flushes: logger-thread flushes that sent something.
-        errors: batches that could not be logged (malformed rows, SDK errors), plus tick records
-            without a header.
+        errors: batches that could not be logged (malformed records, SDK errors), plus tick
+            records without a header.
         late_rows: rows of a session that had already ended (not logged).
         flush_seconds: total wall time of the flushes [s].
         files: .rrd files written (run file first).
@@ -123,7 +119,6 @@ class Tracer:
             )
         self.config = config
         self._models = models
-        self._rows = RowBuffer(config.buffer_rows)  # dict rows (on_row)
         self._ticks = RowBuffer(config.buffer_rows)  # tick records (row_factory hooks)
         self._events_lock = threading.Lock()
         self._solves: list[_SolveEvent] = []
@@ -206,8 +201,8 @@ class Tracer:
         """Return a snapshot of the counters."""
         s = self._stats
         return TraceStats(
-            rows_received=self._rows.received + self._ticks.received,
-            rows_dropped=self._rows.dropped + self._ticks.dropped,
+            rows_received=self._ticks.received,
+            rows_dropped=self._ticks.dropped,
             rows_logged=s.rows_logged,
             solves_logged=s.solves_logged,
             flushes=s.flushes,
@@ -218,15 +213,6 @@ class Tracer:
         )
 
     # -- producers (any thread; never call rerun) -------------------------------------------------
-
-    def on_row(self, row: dict[str, Any]) -> None:
-        """Hand over one tick row in dict form (:data:`~ik_service.trace.columns.ROW_KEYS`).
-
-        For producers other than ``ik_service.diffik.Session`` (which uses the cheaper tick
-        records of :meth:`row_factory`). O(1), never blocks on I/O; the tracer keeps a reference:
-        the caller must not mutate the row afterwards.
-        """
-        self._rows.append(row)
 
     def row_factory(self, model_id: str, session_id: str) -> Callable[[tuple[Any, ...]], None]:
         """Return the per-tick hook of a new session (``SessionManager(row_factory=...)``).
@@ -314,27 +300,22 @@ class Tracer:
     def _flush_once(self) -> None:
         start = time.perf_counter()
         ticks = self._ticks.drain()
-        rows = self._rows.drain()
         with self._events_lock:
             solves, self._solves = self._solves, []
             ended, self._ended = self._ended, []
-        if not ticks and not rows and not solves and not ended and not self._ending:
+        if not ticks and not solves and not ended and not self._ending:
             return
         new_tabs: set[adapter.Recording] = set()
         by_session, bad = group_ticks_by_session(ticks)
         if bad:
             self._stats.errors += 1
             log.warning("tracing: %d tick records without a session header skipped", bad)
-        batches: list[tuple[str, list[Any], bool]] = [
-            (sid, batch, True) for sid, batch in by_session.items()
-        ]
-        batches += [(sid, batch, False) for sid, batch in group_by_session(rows).items()]
-        for sid, batch, is_ticks in batches:
+        for sid, batch in by_session.items():
             if sid in self._closed:
                 self._stats.late_rows += len(batch)
                 continue
             try:
-                self._log_rows(sid, batch, is_ticks, new_tabs)
+                self._log_ticks(sid, batch, new_tabs)
             except Exception as exc:  # a bad batch must not stop the logger thread
                 self._stats.errors += 1
                 log.warning("tracing: cannot log %d rows of session %s: %s", len(batch), sid, exc)
@@ -364,16 +345,12 @@ class Tracer:
         except IKError:
             return None
 
-    def _log_rows(
-        self, sid: str, rows: list[Any], is_ticks: bool, new_tabs: set[adapter.Recording]
+    def _log_ticks(
+        self, sid: str, records: list[tuple[Any, ...]], new_tabs: set[adapter.Recording]
     ) -> None:
         state = self._sessions.get(sid)
         previous = state.last_state if state else None
-        cols: SessionColumns
-        if is_ticks:
-            cols = columns_from_ticks(rows, previous, state.last_cond if state else math.nan)
-        else:
-            cols = columns_from_rows(rows, previous)
+        cols = columns_from_ticks(records, previous, state.last_cond if state else math.nan)
         adapter.yield_gil()
         if state is None:
             state = self._open_session(cols)
