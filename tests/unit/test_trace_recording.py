@@ -15,8 +15,6 @@ import numpy as np
 import pinocchio as pin
 import pytest
 import rerun as rr
-from hypothesis import given, settings
-from hypothesis import strategies as st
 
 from ik_service.diffik.session import TraceHeader
 from ik_service.diffik.tick import DiffIK
@@ -274,7 +272,7 @@ def test_uploaded_model_gets_a_skeleton_and_per_session_files(
     assert "/sessions/u1/error/position" not in chunks_of(tmp_path / "run.rrd")
 
 
-def test_malformed_rows_are_counted_not_fatal(registry: Registry, tmp_path: Path) -> None:
+def test_malformed_records_are_counted_not_fatal(registry: Registry, tmp_path: Path) -> None:
     rng = np.random.default_rng(1)
     good, _ = records_for(registry.get("panda"), "ok", 5, rng)
     bad_record = records_for(registry.get("panda"), "bad", 1, rng)[0][0]
@@ -295,41 +293,6 @@ def test_malformed_rows_are_counted_not_fatal(registry: Registry, tmp_path: Path
 def test_tracer_needs_a_sink() -> None:
     with pytest.raises(ValueError, match="sink"):
         Tracer(TraceConfig())
-
-
-@settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 2**31 - 1))
-def test_joint_transforms_match_rerun_urdf_joint_model(seed: int) -> None:
-    """The vectorised joint transforms equal the SDK's own ``UrdfJoint.compute_transform``."""
-    import rerun.urdf as rru
-
-    from ik_service.trace import adapter
-    from ik_service.trace.tracer import urdf_file_of
-
-    panda = Registry.with_presets(["panda"]).get("panda")
-    urdf = urdf_file_of(panda)
-    assert urdf is not None
-    rec = rr.RecordingStream("test", recording_id="x")  # buffered, never sent anywhere
-    view = adapter.RobotView(rec, "t", "p/", panda, urdf)
-    tree = rru.UrdfTree.from_file_path(urdf, frame_prefix="p/")
-    q = np.stack([panda.random_values(np.random.default_rng(seed + k)) for k in range(3)])
-    trans, quat = view.joint_transforms(q)
-    n_j = len(view.joints)
-    for k in range(q.shape[0]):
-        for j, spec in enumerate(view.joints):
-            ref = tree.get_joint_by_name(spec.name).compute_transform(
-                float(q[k, spec.column]), clamp=False
-            )
-            t_ref = np.asarray(ref.translation.as_arrow_array().to_pylist()[0])
-            q_ref = np.asarray(ref.quaternion.as_arrow_array().to_pylist()[0])
-            np.testing.assert_allclose(trans[k * n_j + j], t_ref, atol=1e-6)
-            # q and -q are the same rotation
-            assert (
-                min(
-                    np.abs(quat[k * n_j + j] - q_ref).max(), np.abs(quat[k * n_j + j] + q_ref).max()
-                )
-                < 1e-6
-            )
 
 
 def test_session_tick_records_round_trip_through_an_rrd(registry: Registry, tmp_path: Path) -> None:

@@ -13,6 +13,17 @@ Typical use in the service::
     ...
     tracer.close()                         # flushes; the .rrd gets its footer
 
+Modules, in the order a record travels:
+
+- ``config``: the ``--rerun-*`` flags and :class:`TraceConfig` (no rerun);
+- ``columns``: the control loop's buffer and the tick record -> column conversion (no rerun);
+- ``tracer``: the logger thread that drains the buffers and dispatches to the views;
+- ``views``: what one session, or the solves of one model, log (the entity layout);
+- ``robot``: the robot in 3D, from its URDF through the SDK's loader and joint model;
+- ``batches``: numpy columns sent as Rerun columns (the one place that knows Rerun's layout);
+- ``blueprints``: the default layout in the viewer;
+- ``recording`` and ``viewer``: a recording stream with its sinks, and the served web viewer.
+
 rerun itself is imported lazily (by :mod:`ik_service.trace.tracer`), so importing this package
 and building the parser do not load the SDK.
 """

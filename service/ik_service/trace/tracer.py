@@ -4,8 +4,10 @@ Producers never call rerun. A session loop hands one tick record per tick to the
 :meth:`Tracer.row_factory` returns (``Session(on_tick=...)``: a tuple of raw values appended to a
 lock-free buffer, see :data:`~ik_service.trace.columns.TICK_FIELDS`); a solve handler calls
 :meth:`Tracer.log_solve` once per solve (also a queue append). A single logger thread wakes every
-``flush_interval_s``, drains the queues, turns each session's records into columns and sends them
-with ``send_columns`` through :mod:`ik_service.trace.adapter`.
+``flush_interval_s``, drains the queues, turns each session's records into columns
+(:func:`~ik_service.trace.columns.columns_from_ticks`) and sends them through the session's
+:class:`~ik_service.trace.views.SessionView` (solves through a
+:class:`~ik_service.trace.views.SolveView`); :mod:`ik_service.trace.blueprints` lays them out.
 """
 
 from __future__ import annotations
@@ -19,14 +21,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pinocchio as pin
 
 from ik_service.errors import IKError
-from ik_service.models.catalogue import robots_dir, urdf_path
+from ik_service.models.catalogue import robots_dir
 from ik_service.models.robot import RobotModel
-from ik_service.solver.types import SolveResult, pose_to_lists
-from ik_service.trace import adapter
+from ik_service.solver.types import SolveResult
+from ik_service.trace import blueprints
+from ik_service.trace.batches import yield_gil
 from ik_service.trace.columns import (
     RowBuffer,
     SessionColumns,
@@ -34,23 +36,14 @@ from ik_service.trace.columns import (
     group_ticks_by_session,
 )
 from ik_service.trace.config import TraceConfig
+from ik_service.trace.recording import Recording, ensure_package_path
+from ik_service.trace.robot import urdf_file_of
+from ik_service.trace.views import SessionView, SolveView
 
 log = logging.getLogger(__name__)
 
 ModelLookup = Callable[[str], RobotModel]
 """Returns the model of an id (e.g. ``Registry.get``); may raise :class:`IKError`."""
-
-_PRESET_SOURCE = "example-robot-data:"
-
-
-def urdf_file_of(robot: RobotModel) -> Path | None:
-    """Return the URDF file a model was built from, when it ships with example-robot-data."""
-    if robot.source.startswith(_PRESET_SOURCE):
-        try:
-            return urdf_path(robot.source[len(_PRESET_SOURCE) :])
-        except IKError:
-            return None
-    return None
 
 
 @dataclass
@@ -84,8 +77,8 @@ class TraceStats:
 
 @dataclass
 class _Session:
-    view: adapter.SessionView
-    recording: adapter.Recording
+    view: SessionView
+    recording: Recording
     own_recording: bool
     last_state: str | None = None
     last_cond: float = math.nan
@@ -126,11 +119,10 @@ class Tracer:
         self._ending: list[str] = []
         self._closed: set[str] = set()
         self._sessions: dict[str, _Session] = {}
-        self._solve_views: dict[str, adapter.SolveView] = {}
-        self._solve_data: dict[str, tuple[RobotModel, pin.Data]] = {}
+        self._solve_views: dict[str, SolveView] = {}
         self._request_counter: dict[str, int] = {}
         self._solver_steps: dict[str, int] = {}
-        self._run: adapter.Recording | None = None
+        self._run: Recording | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._wake = threading.Event()
@@ -146,13 +138,13 @@ class Tracer:
         """Open the run recording and start the logger thread (idempotent)."""
         if self._thread is not None:
             return self
-        adapter.ensure_package_path(robots_dir().parent.parent)
+        ensure_package_path(robots_dir().parent.parent)
         cfg = self.config
         run_file = None
         if cfg.save_dir is not None:
             run_file = Path(cfg.save_dir) / f"{self.run_name}.rrd"
             self._stats.files.append(run_file)
-        self._run = adapter.Recording(
+        self._run = Recording(
             cfg.application_id,
             self.run_name,
             file=run_file,
@@ -305,7 +297,7 @@ class Tracer:
             ended, self._ended = self._ended, []
         if not ticks and not solves and not ended and not self._ending:
             return
-        new_tabs: set[adapter.Recording] = set()
+        new_tabs: set[Recording] = set()
         by_session, bad = group_ticks_by_session(ticks)
         if bad:
             self._stats.errors += 1
@@ -346,12 +338,12 @@ class Tracer:
             return None
 
     def _log_ticks(
-        self, sid: str, records: list[tuple[Any, ...]], new_tabs: set[adapter.Recording]
+        self, sid: str, records: list[tuple[Any, ...]], new_tabs: set[Recording]
     ) -> None:
         state = self._sessions.get(sid)
         previous = state.last_state if state else None
         cols = columns_from_ticks(records, previous, state.last_cond if state else math.nan)
-        adapter.yield_gil()
+        yield_gil()
         if state is None:
             state = self._open_session(cols)
             new_tabs.add(state.recording)
@@ -367,7 +359,7 @@ class Tracer:
         if cfg.per_session and cfg.save_dir is not None:
             path = Path(cfg.save_dir) / f"session-{cols.session}.rrd"
             self._stats.files.append(path)
-            rec = adapter.Recording(
+            rec = Recording(
                 cfg.application_id,
                 f"{self.run_name}-{cols.session}",
                 file=path,
@@ -384,7 +376,7 @@ class Tracer:
                 cols.model,
             )
             robot = None
-        view = adapter.SessionView(
+        view = SessionView(
             rec.rec,
             cols.session,
             robot,
@@ -401,62 +393,36 @@ class Tracer:
         if state is not None and state.own_recording:
             state.recording.close()
 
-    def _log_solve(self, ev: _SolveEvent, new_tabs: set[adapter.Recording]) -> None:
+    def _log_solve(self, ev: _SolveEvent, new_tabs: set[Recording]) -> None:
         assert self._run is not None
-        robot_data = self._solve_data.get(ev.model)
         view = self._solve_views.get(ev.model)
-        if view is None or robot_data is None:
+        if view is None:
             robot = self._robot(ev.model)
             if robot is None:
                 log.warning("tracing: solve on unknown model %s not logged", ev.model)
                 self._stats.errors += 1
                 return
-            view = adapter.SolveView(self._run.rec, robot, urdf_file_of(robot))
-            robot_data = (robot, robot.model.createData())
-            self._solve_views[ev.model] = view
-            self._solve_data[ev.model] = robot_data
+            view = self._solve_views[ev.model] = SolveView(
+                self._run.rec, robot, urdf_file_of(robot)
+            )
             new_tabs.add(self._run)
-        robot, data = robot_data
-        res = ev.result
         request = ev.request if ev.request is not None else self._request_counter.get(ev.model, 0)
         self._request_counter[ev.model] = request + 1
-        trace = np.array(
-            [(r.attempt, r.position_error, r.rotation_error, r.damping) for r in res.trace],
-            dtype=np.float64,
-        ).reshape(-1, 4)
         first = self._solver_steps.get(ev.model, 0)
-        self._solver_steps[ev.model] = first + max(trace.shape[0], 1)
-        values = np.asarray(res.values, dtype=np.float64)
-        pin.forwardKinematics(robot.model, data, robot.to_q(values))
-        tip = pin.updateFramePlacement(robot.model, data, robot.frame_id(res.tip))
-        achieved = _pose_arrays(tip)
-        target = _pose_arrays(ev.target) if ev.target is not None else None
-        summary = {
-            "status": res.status.value,
-            "elapsed_s": res.elapsed_s,
-            "iterations": res.iterations,
-            "restarts": res.restarts,
-            "position_residual": res.position_residual,
-            "rotation_residual": res.rotation_residual,
-            "tip": res.tip,
-        }
-        view.send(request, first, summary, trace, values, target, achieved)
+        self._solver_steps[ev.model] = first + view.send(request, first, ev.result, ev.target)
         self._stats.solves_logged += 1
 
-    def _send_blueprint(self, rec: adapter.Recording) -> None:
-        tabs = [s.view.blueprint() for s in self._sessions.values() if s.recording is rec]
+    def _send_blueprint(self, rec: Recording) -> None:
+        tabs = [
+            blueprints.session_tab(s.view) for s in self._sessions.values() if s.recording is rec
+        ]
         has_sessions = bool(tabs)
         if rec is self._run:
-            tabs += [v.blueprint() for v in self._solve_views.values()]
+            tabs += [blueprints.solve_tab(v) for v in self._solve_views.values()]
         if tabs:
             rec.send_blueprint(
-                adapter.blueprint(tabs, "tick" if has_sessions else "solver_iteration")
+                blueprints.layout(tabs, "tick" if has_sessions else "solver_iteration")
             )
-
-
-def _pose_arrays(pose: pin.SE3) -> tuple[np.ndarray, np.ndarray]:
-    pos, quat = pose_to_lists(pose)
-    return np.asarray(pos), np.asarray(quat)
 
 
 def tracer_from_config(config: TraceConfig, models: ModelLookup | None = None) -> Tracer | None:

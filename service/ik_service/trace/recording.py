@@ -1,0 +1,91 @@
+"""A Rerun recording stream with its sinks: an ``.rrd`` file, a viewer it connects to, a served one.
+
+One :class:`Recording` per run (and one per session in per-session mode). It is used from the
+tracer's logger thread only: a recording is not shared between threads.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import rerun as rr
+import rerun.blueprint as rrb
+
+from ik_service.trace.viewer import ViewerProcess
+
+
+def ensure_package_path(share_dir: Path) -> None:
+    """Let the URDF loader resolve ``package://`` mesh URIs under ``share_dir``.
+
+    example-robot-data's URDFs name meshes ``package://example-robot-data/robots/...``; Rerun's
+    loader resolves packages through ``ROS_PACKAGE_PATH``. Call before the logger thread starts.
+    """
+    current = os.environ.get("ROS_PACKAGE_PATH", "")
+    parts = [p for p in current.split(os.pathsep) if p]
+    if str(share_dir) not in parts:
+        os.environ["ROS_PACKAGE_PATH"] = os.pathsep.join([str(share_dir), *parts])
+
+
+class Recording:
+    """One Rerun recording stream with its sinks.
+
+    Args:
+        application_id: Rerun application id.
+        recording_id: id of the recording (also the run or session name).
+        file: write the recording to this ``.rrd`` file (its folder is created).
+        connect_url: stream to a viewer at this URL.
+        serve_ports: ``(grpc_port, web_port)``: start a :class:`ViewerProcess` on 127.0.0.1,
+            stream to it, and stop it in :meth:`close`.
+
+    Raises:
+        RuntimeError: if the viewer process cannot be started.
+
+    """
+
+    def __init__(
+        self,
+        application_id: str,
+        recording_id: str,
+        *,
+        file: Path | None = None,
+        connect_url: str | None = None,
+        serve_ports: tuple[int, int] | None = None,
+    ) -> None:
+        self.rec = rr.RecordingStream(application_id, recording_id=recording_id)
+        self.file = file
+        self.viewer: ViewerProcess | None = None
+        sinks: list[Any] = []
+        if file is not None:
+            file.parent.mkdir(parents=True, exist_ok=True)
+            sinks.append(rr.FileSink(file))
+        if connect_url is not None:
+            sinks.append(rr.GrpcSink(connect_url))
+        if serve_ports is not None:
+            self.viewer = ViewerProcess(*serve_ports).start()
+            sinks.append(rr.GrpcSink(self.viewer.grpc_url))
+        self.rec.set_sinks(*sinks)
+        self.rec.send_recording_name(recording_id)
+
+    @property
+    def web_url(self) -> str | None:
+        """URL of the served web viewer, else None."""
+        return self.viewer.web_url if self.viewer is not None else None
+
+    def send_blueprint(self, blueprint: rrb.Blueprint) -> None:
+        """Make ``blueprint`` the active and default layout."""
+        self.rec.send_blueprint(blueprint, make_active=True, make_default=True)
+
+    def close(self, timeout_s: float = 10.0) -> None:
+        """Flush everything to the sinks (waiting at most ``timeout_s`` [s]) and disconnect.
+
+        The file gets its footer; a served viewer is stopped.
+        """
+        try:
+            self.rec.flush(timeout_sec=timeout_s)
+        finally:
+            self.rec.disconnect()
+            if self.viewer is not None:
+                self.viewer.stop()
+                self.viewer = None
