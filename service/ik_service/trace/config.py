@@ -37,12 +37,13 @@ class TraceConfig:
             are not served: they go to their files).
         serve_grpc_port: port of the hosted gRPC server.
         serve_web_port: port of the hosted web viewer (HTTP).
-        flush_interval_s: period of the logger thread [s]; the issue asks for 0.05 to 0.1 s.
+        flush_interval_s: period of the logger thread [s], in [0.005, 5]; 0.05 to 0.1 keeps a
+            connected viewer live while each flush sends tens of ticks at once.
         robot_rate_hz: rate of the 3D updates (robot joints, target and tip axes) [Hz]; the
             plots get every tick. A viewer draws at most 60 frames per second, and the joint
             transforms are most of the logging cost, so 500 Hz ticks are shown at 50 Hz.
-        buffer_rows: rows buffered per session between two flushes; further rows are dropped
-            (and counted) rather than blocking the control loop.
+        buffer_rows: tick records buffered between two flushes (all sessions together);
+            further records are dropped (and counted) rather than blocking the control loop.
         run_name: base name of the run file (default ``ik-service-<utc time>-<pid>``).
         application_id: Rerun application id (viewers keep one blueprint per application).
 
