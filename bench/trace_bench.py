@@ -125,13 +125,13 @@ def run_one(
     feed.join(timeout=2)
     ticks = sess.ticks - ticks0
     stats = None
-    flush_ms = 0.0
+    flush_ms = flush_cpu_ms = 0.0
     if tracer is not None:
         mid = tracer.stats()
         assert flush0 is not None
-        flush_ms = (
-            1e3 * (mid.flush_seconds - flush0.flush_seconds) / max(mid.flushes - flush0.flushes, 1)
-        )
+        n_flushes = max(mid.flushes - flush0.flushes, 1)
+        flush_ms = 1e3 * (mid.flush_seconds - flush0.flush_seconds) / n_flushes
+        flush_cpu_ms = 1e3 * (mid.flush_cpu_seconds - flush0.flush_cpu_seconds) / n_flushes
         tracer.flush()
         tracer.close()
         stats = tracer.stats()
@@ -153,6 +153,7 @@ def run_one(
         "rows_logged": stats.rows_logged if stats else 0,
         "rows_dropped": stats.rows_dropped if stats else 0,
         "flush_ms_mean": flush_ms,
+        "flush_cpu_ms_mean": flush_cpu_ms,
         "rrd_bytes": sum(f.stat().st_size for f in stats.files) if stats else 0,
         "load1": 0.5 * (load0 + os.getloadavg()[0]),  # 1-min load average (whole machine)
     }
@@ -249,7 +250,8 @@ def main() -> int:
         " mean "
         f"{summary['overhead_compute_mean_pct']:+.1f} %; process CPU per tick "
         f"{summary['overhead_cpu_per_tick_pct']:+.1f} %; append {summary['append_ns']:.0f} ns; "
-        f"flush {on['flush_ms_mean']:.2f} ms every 80 ms; rows dropped {on['rows_dropped']:.0f}"
+        f"flush {on['flush_ms_mean']:.2f} ms (logger CPU {on['flush_cpu_ms_mean']:.2f} ms) every"
+        f" 80 ms; rows dropped {on['rows_dropped']:.0f}"
     )
     loads = [x["load1"] for x in runs]
     print(f"machine load (1-min average) during the runs: {min(loads):.2f} to {max(loads):.2f}")

@@ -52,14 +52,16 @@ class TraceStats:
 
     Attributes:
         rows_received: tick records offered (through ``row_factory`` hooks).
-        rows_dropped: rows discarded because a buffer was full.
+        rows_dropped: tick records discarded because the buffer was full.
         rows_logged: rows sent to Rerun.
         solves_logged: solves sent to Rerun.
         flushes: logger-thread flushes that sent something.
         errors: batches that could not be logged (malformed records, SDK errors), plus tick
             records without a header.
         late_rows: rows of a session that had already ended (not logged).
-        flush_seconds: total wall time of the flushes [s].
+        flush_seconds: total wall time of the flushes [s] (including the interpreter yielded to
+            other threads between steps).
+        flush_cpu_seconds: total CPU time of the logger thread in the flushes [s].
         files: .rrd files written (run file first).
 
     """
@@ -72,6 +74,7 @@ class TraceStats:
     errors: int = 0
     late_rows: int = 0
     flush_seconds: float = 0.0
+    flush_cpu_seconds: float = 0.0
     files: list[Path] = field(default_factory=list)
 
 
@@ -201,6 +204,7 @@ class Tracer:
             errors=s.errors,
             late_rows=s.late_rows,
             flush_seconds=s.flush_seconds,
+            flush_cpu_seconds=s.flush_cpu_seconds,
             files=list(s.files),
         )
 
@@ -290,7 +294,7 @@ class Tracer:
                 return
 
     def _flush_once(self) -> None:
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.thread_time()
         ticks = self._ticks.drain()
         with self._events_lock:
             solves, self._solves = self._solves, []
@@ -328,6 +332,7 @@ class Tracer:
         self._ending = ended
         self._stats.flushes += 1
         self._stats.flush_seconds += time.perf_counter() - start
+        self._stats.flush_cpu_seconds += time.thread_time() - cpu
 
     def _robot(self, model_id: str) -> RobotModel | None:
         if self._models is None:
