@@ -13,6 +13,17 @@ Typical use in the service::
     ...
     tracer.close()                         # flushes; the .rrd gets its footer
 
+Modules, in the order a record travels:
+
+- ``config``: the ``--rerun-*`` flags and :class:`TraceConfig` (no rerun);
+- ``columns``: the control loop's buffer and the tick record -> column conversion (no rerun);
+- ``tracer``: the logger thread that drains the buffers and dispatches to the views;
+- ``views``: what one session, or the solves of one model, log (the entity layout);
+- ``robot``: the robot in 3D, from its URDF through the SDK's loader and joint model;
+- ``batches``: numpy columns sent as Rerun columns (the one place that knows Rerun's layout);
+- ``blueprints``: the default layout in the viewer;
+- ``recording`` and ``viewer``: a recording stream with its sinks, and the served web viewer.
+
 rerun itself is imported lazily (by :mod:`ik_service.trace.tracer`), so importing this package
 and building the parser do not load the SDK.
 """
@@ -22,7 +33,7 @@ from __future__ import annotations
 import argparse
 from typing import TYPE_CHECKING
 
-from ik_service.trace.columns import ROW_KEYS, RowBuffer, SessionColumns, columns_from_rows
+from ik_service.trace.columns import TICK_FIELDS, RowBuffer, SessionColumns, columns_from_ticks
 from ik_service.trace.config import (
     DEFAULT_CONNECT_URL,
     TraceConfig,
@@ -55,12 +66,12 @@ def tracer_from_args(args: argparse.Namespace, models: ModelLookup | None = None
 
 __all__ = [
     "DEFAULT_CONNECT_URL",
-    "ROW_KEYS",
+    "TICK_FIELDS",
     "RowBuffer",
     "SessionColumns",
     "TraceConfig",
     "add_trace_arguments",
-    "columns_from_rows",
+    "columns_from_ticks",
     "config_from_args",
     "tracer_from_args",
 ]
