@@ -77,6 +77,7 @@ def bench_compute(n: int) -> list[dict[str, Any]]:
     from ik_service.diffik.tick import warmup
     from ik_service.models import load_preset
     from ik_service.solver.types import pose_to_lists
+    from ik_service.wire import codec
 
     warmup()
     rows = []
@@ -102,17 +103,17 @@ def bench_compute(n: int) -> list[dict[str, Any]]:
                 model,
                 robot,
                 SessionParams(rate_hz=500, stale_timeout=60, idle_timeout=1e4),
-                publish_ref=lambda m: None,
-                publish_status=lambda m: None,
+                publish_ref=codec.ref_message,  # what the service does with each reference
+                publish_status=codec.status_message,
                 on_tick=(lambda r: None) if hook else None,  # the tracer's tick record
             )
             p, o = pose_to_lists(robot.fk(q0))
             times = []
             for k in range(n):
-                s.offer_target(
+                s.offer_target(codec.target_command(
                     {"seq": k, "pose": {"position": [p[0] + 0.05 * math.sin(k * 0.01), p[1], p[2]],
                                         "orientation": o}}
-                )  # fmt: skip
+                ))  # fmt: skip
                 t0 = time.perf_counter_ns()
                 s.tick()
                 times.append(time.perf_counter_ns() - t0)

@@ -45,6 +45,7 @@ from ik_service.models import Registry
 from ik_service.solver.types import pose_to_lists
 from ik_service.trace import TraceConfig
 from ik_service.trace.tracer import Tracer
+from ik_service.wire import codec
 
 
 def percentile(xs: list[float], p: float) -> float:
@@ -67,8 +68,11 @@ def run_one(
     packb = msgpack.packb
     sent = [0]
 
-    def publish(msg: dict[str, Any]) -> None:
-        packb(msg)
+    def publish_ref(ref: Any) -> None:
+        packb(codec.ref_message(ref))
+
+    def publish_status(status: Any) -> None:
+        packb(codec.status_message(status))
 
     sess = Session(
         tag,
@@ -76,8 +80,8 @@ def run_one(
         robot,
         SessionParams(rate_hz=rate),
         None,
-        publish_ref=publish,
-        publish_status=publish,
+        publish_ref=publish_ref,
+        publish_status=publish_status,
         require_liveliness=False,
         **hooks,
     )
@@ -94,7 +98,9 @@ def run_one(
             twist = [0.0, 0.1 * w * math.cos(w * t), 0.1 * w * math.cos(2 * w * t), 0.0, 0.0, 0.0]
             seq += 1
             sess.offer_target(
-                {"seq": seq, "pose": {"position": pos, "orientation": quat}, "twist": twist}
+                codec.target_command(
+                    {"seq": seq, "pose": {"position": pos, "orientation": quat}, "twist": twist}
+                )
             )
             sent[0] += 1
 
@@ -111,7 +117,7 @@ def run_one(
     time.sleep(1.0)
     compute.clear()
     lateness.clear()
-    ticks0 = sess.ticks
+    ticks0 = sess.count.ticks
     overruns0 = sess.overruns
     load0 = os.getloadavg()[0]
     cpu0, wall0 = time.process_time(), time.perf_counter()
@@ -123,7 +129,7 @@ def run_one(
     cpu1, wall1 = time.process_time(), time.perf_counter()
     stop.set()
     feed.join(timeout=2)
-    ticks = sess.ticks - ticks0
+    ticks = sess.count.ticks - ticks0
     stats = None
     flush_ms = flush_cpu_ms = 0.0
     if tracer is not None:

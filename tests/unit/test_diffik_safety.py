@@ -10,10 +10,13 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from ik_service.diffik import Session, SessionParams, State
-from ik_service.diffik.session import Target
+from ik_service.diffik.records import Target, TargetCommand
 from ik_service.diffik.tick import DiffIK, warmup
 from ik_service.models import load_preset
 from ik_service.solver.types import parse_pose, pose_to_lists
+from ik_service.wire.codec import status_message
+
+from .streams import offer_target, wire_forms
 
 
 class Clock:
@@ -38,7 +41,7 @@ def make(robot, **params):
     q0[3] = -1.6
     s = Session(
         "s1", "panda", robot, SessionParams(**params), q0,
-        publish_ref=refs.append, publish_status=statuses.append, clock=clock,
+        **wire_forms(refs, statuses), clock=clock,
     )  # fmt: skip
     return s, clock, refs, statuses
 
@@ -60,7 +63,7 @@ def legal(robot, refs, vmax):
 def test_huge_finite_target_or_twist_is_rejected_and_never_reaches_the_reference(panda):
     s, clock, refs, _ = make(panda)
     p, o = pose_to_lists(panda.fk(s.core.q))
-    assert s.offer_target({"seq": 1, "pose": {"position": p, "orientation": o}})
+    assert offer_target(s, {"seq": 1, "pose": {"position": p, "orientation": o}})
     run(s, clock, 5)
     hostile = [
         {"seq": 2, "pose": {"position": [1e308, 0.0, 0.0], "orientation": o}},
@@ -70,15 +73,18 @@ def test_huge_finite_target_or_twist_is_rejected_and_never_reaches_the_reference
         {"seq": 6, "pose": {"position": p, "orientation": o}, "twist": [0, 0, 0, 0, 0, 1e5]},
     ]
     for msg in hostile:
-        assert not s.offer_target(msg)
+        assert not offer_target(s, msg)
         run(s, clock, 2)
-    assert s.rejected == len(hostile)
-    assert "m from the base" in s.status_message()["last_error"] or "twist" in s.last_error
+    assert s.count.rejected == len(hostile)
+    assert (
+        "m from the base" in status_message(s.status())["last_error"]
+        or "twist" in s.count.last_error
+    )
     assert s.state is State.TRACKING
     # valid targets are still followed, and every reference is finite and within limits
     near = {"position": [p[0] + 0.02, p[1], p[2]], "orientation": o}
     for seq in range(7, 47):  # a 100 Hz stream for 0.4 s
-        assert s.offer_target({"seq": seq, "pose": near})
+        assert offer_target(s, {"seq": seq, "pose": near})
         run(s, clock, 5)
     assert s.state is State.TRACKING and refs[-1]["pos_err"] < 1e-3
     legal(panda, refs, s.core.vmax)
@@ -99,15 +105,15 @@ def test_a_step_that_would_publish_nan_is_withheld_halts_and_recovers(panda):
     s, clock, refs, statuses = make(panda)
     p, o = pose_to_lists(panda.fk(s.core.q))
     far = {"position": [p[0] + 0.1, p[1], p[2]], "orientation": o}
-    assert s.offer_target({"seq": 1, "pose": far})
+    assert offer_target(s, {"seq": 1, "pose": far})
     run(s, clock, 20)
     moving = np.abs(np.array(refs[-1]["velocity"])).max()
     assert moving > 0
     # put a poisonous target straight into the slot, bypassing offer_target's checks
     bad = parse_pose([1e308, 0.0, 0.0], o)
-    s._target = Target(2, bad, None, clock.ns, [1e308, 0.0, 0.0], o)
+    s._target = Target(TargetCommand(2, *bad, None, [1e308, 0.0, 0.0], o), clock.ns)
     run(s, clock, 1)
-    assert s.faults == 1
+    assert s.count.faults == 1
     assert s.state is State.HALTING and s.reason == "non_finite_reference"
     assert statuses[-1]["reason"] == "non_finite_reference" and statuses[-1]["faults"] == 1
     run(s, clock, 200)  # it halts from the last good reference, and does not track that target
@@ -118,7 +124,7 @@ def test_a_step_that_would_publish_nan_is_withheld_halts_and_recovers(panda):
     assert np.all(steps <= s.core.vmax * s.dt * (1 + 1e-9))
     # the next valid target resumes tracking
     for seq in range(3, 63):  # a 100 Hz stream for 0.6 s
-        assert s.offer_target({"seq": seq, "pose": {"position": p, "orientation": o}})
+        assert offer_target(s, {"seq": seq, "pose": {"position": p, "orientation": o}})
         run(s, clock, 5)
     assert s.state is State.TRACKING and refs[-1]["pos_err"] < 1e-3
     legal(panda, refs, s.core.vmax)
@@ -154,22 +160,22 @@ def test_one_message_cannot_lock_a_session_with_its_seq(panda):
     s, clock, refs, _ = make(panda, stale_timeout=0.1)
     p, o = pose_to_lists(panda.fk(s.core.q))
     pose = {"position": [p[0] + 0.01, p[1], p[2]], "orientation": o}
-    assert s.offer_target({"seq": 2**64 - 1, "pose": pose})
+    assert offer_target(s, {"seq": 2**64 - 1, "pose": pose})
     run(s, clock, 1)
     # while that stream is fresh, older seqs are refused (no replays, no reordering)
-    assert not s.offer_target({"seq": 5, "pose": pose})
-    assert "not newer" in s.last_error
+    assert not offer_target(s, {"seq": 5, "pose": pose})
+    assert "not newer" in s.count.last_error
     # a publisher that keeps sending is followed again once the locking target went stale
     accepted_at = None
     for seq in range(6, 60):  # 100 Hz for 0.54 s
-        if s.offer_target({"seq": seq, "pose": pose}):
+        if offer_target(s, {"seq": seq, "pose": pose}):
             accepted_at = accepted_at or seq
         run(s, clock, 5)
     assert accepted_at is not None and accepted_at <= 6 + 11  # within stale_timeout plus a period
     assert refs[-1]["target_seq"] == 59 and s.state is State.TRACKING
     assert refs[-1]["pos_err"] < 1e-3
     # within a fresh stream the rule is unchanged: not newer is rejected
-    assert not s.offer_target({"seq": 59, "pose": pose})
+    assert not offer_target(s, {"seq": 59, "pose": pose})
 
 
 def velocity_changes(refs):
@@ -189,7 +195,7 @@ def test_resume_after_a_halt_ramps_the_velocity(panda, solver):
         nonlocal seq
         for _ in range(ticks // 2):
             seq += 1
-            s.offer_target({"seq": seq, "pose": far})
+            offer_target(s, {"seq": seq, "pose": far})
             run(s, clock, 2)
 
     stream(100)  # start: up to speed toward a far target
@@ -250,7 +256,7 @@ def test_no_reference_ever_steps_its_velocity(panda, events, rate, solver, close
     for kind, a, b in events:
         if kind == "target":
             seq += 1
-            s.offer_target({"seq": seq, "pose": {"position": [p[0] + a, p[1] + b, p[2]],
+            offer_target(s, {"seq": seq, "pose": {"position": [p[0] + a, p[1] + b, p[2]],
                                                   "orientation": o}})  # fmt: skip
             run(s, clock, 3)
         elif kind == "gap":

@@ -15,6 +15,9 @@ from ik_service.diffik.tick import warmup
 from ik_service.errors import InvalidOptions
 from ik_service.models import load_preset
 from ik_service.solver.types import pose_to_lists
+from ik_service.wire.codec import status_message
+
+from .streams import offer_state, offer_target, wire_forms
 
 REF_KEYS = {
     "session",
@@ -53,7 +56,7 @@ class Harness:
         self.robot = robot
         self.s = Session(
             "s1", "panda", robot, self.params, q0,
-            publish_ref=self.refs.append, publish_status=self.statuses.append,
+            **wire_forms(self.refs, self.statuses),
             on_tick=on_tick, on_closed=self.closed.append, clock=self.clock,
             require_liveliness=require_liveliness,
         )  # fmt: skip
@@ -69,7 +72,7 @@ class Harness:
             "pose": {"position": [a + b for a, b in zip(p, dp, strict=False)], "orientation": o},
         }
         msg.update(extra)
-        return self.s.offer_target(msg)
+        return offer_target(self.s, msg)
 
     def tick(self, n=1):
         for _ in range(n):
@@ -148,13 +151,13 @@ def test_bad_targets_counted_and_ignored(panda):
         "not a map",
     ]
     for msg in bad:
-        assert not h.s.offer_target(msg)  # type: ignore[arg-type]
+        assert not offer_target(h.s, msg)
         h.tick()
-    assert h.s.rejected == len(bad)
+    assert h.s.count.rejected == len(bad)
     assert h.s.state is State.TRACKING
     assert h.refs[-1]["target_seq"] == 1
-    assert h.s.status_message()["rejected"] == len(bad)
-    assert h.s.last_error
+    assert status_message(h.s.status())["rejected"] == len(bad)
+    assert h.s.count.last_error
 
 
 def test_status_on_every_change_and_at_least_10_hz(panda):
@@ -215,17 +218,17 @@ def test_measured_joints_resync_only_while_idle(panda):
     h = Harness(panda)
     measured = h.q0 + 0.05
     names = panda.joint_names
-    assert h.s.offer_state({"seq": 1, "joints": {"name": names, "position": measured.tolist()}})
+    assert offer_state(h.s, {"seq": 1, "joints": {"name": names, "position": measured.tolist()}})
     h.tick()
     np.testing.assert_allclose(h.refs[-1]["position"], measured)
-    assert not h.s.offer_state({"seq": 2, "joints": {"name": names[:3], "position": [0, 0, 0]}})
-    assert not h.s.offer_state({"seq": 3, "joints": {"name": ["nope"] * 7, "position": [0] * 7}})
-    assert h.s.rejected == 2
+    assert not offer_state(h.s, {"seq": 2, "joints": {"name": names[:3], "position": [0, 0, 0]}})
+    assert not offer_state(h.s, {"seq": 3, "joints": {"name": ["nope"] * 7, "position": [0] * 7}})
+    assert h.s.count.rejected == 2
     h.target()
     h.tick()
     assert h.s.state is State.TRACKING
     q = np.array(h.refs[-1]["position"])
-    h.s.offer_state({"seq": 4, "joints": {"name": names, "position": h.q0.tolist()}})
+    offer_state(h.s, {"seq": 4, "joints": {"name": names, "position": h.q0.tolist()}})
     h.tick()
     assert np.linalg.norm(np.array(h.refs[-1]["position"]) - q) < 0.01  # not snapped to measured
 
@@ -329,7 +332,7 @@ def test_any_event_sequence_keeps_the_reference_legal(panda, events, rate, close
             h.target((a, b, 0.0))
             h.tick(3)
         elif kind == "bad":
-            h.s.offer_target({"seq": -1})
+            offer_target(h.s, {"seq": -1})
             h.tick()
         elif kind == "gap":
             h.tick(max(1, round(a / h.s.dt)))
@@ -341,7 +344,7 @@ def test_any_event_sequence_keeps_the_reference_legal(panda, events, rate, close
             h.tick()
         else:
             joints = {"name": panda.joint_names, "position": h.q0.tolist()}
-            h.s.offer_state({"seq": h.s.states + 1, "joints": joints})
+            offer_state(h.s, {"seq": h.s.count.states + 1, "joints": joints})
             h.tick()
     if close:
         h.s.request_close("closed_by_client")
@@ -359,6 +362,6 @@ def test_any_event_sequence_keeps_the_reference_legal(panda, events, rate, close
         if ref["state"] in ("idle", "halted"):
             assert ref["velocity"] == [0.0] * 7
         prev = ref
-    assert h.s.rejected == sum(1 for e in events if e[0] == "bad")
+    assert h.s.count.rejected == sum(1 for e in events if e[0] == "bad")
     seqs = [r["seq"] for r in h.refs]
     assert seqs == list(range(1, len(seqs) + 1))  # one reference per tick, none skipped

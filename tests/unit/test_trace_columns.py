@@ -19,6 +19,9 @@ from ik_service.diffik.tick import DiffIK
 from ik_service.numerics.lie import quaternion
 from ik_service.trace import TICK_FIELDS, RowBuffer, columns_from_ticks
 from ik_service.trace.columns import group_ticks_by_session
+from ik_service.wire import codec
+
+from .streams import offer_state, offer_target
 
 STATES = ["idle", "tracking", "halting", "halted"]
 OPENED_NS = 5_000_000_000
@@ -202,7 +205,7 @@ def _traced_session_run() -> tuple[list[dict[str, Any]], list[tuple[Any, ...]], 
     params = SessionParams(rate_hz=500, stale_timeout=0.05, halt_time=0.02, idle_timeout=60)
     s = Session(
         "s1", "panda", robot, params, None,
-        publish_ref=refs.append, publish_status=lambda m: None,
+        publish_ref=lambda r: refs.append(codec.ref_message(r)), publish_status=lambda m: None,
         on_tick=ticks.append, clock=clock, wall_clock=lambda: next(wall),
     )  # fmt: skip
     p, o = pose_to_lists(robot.fk(robot.mid_values()))
@@ -213,7 +216,7 @@ def _traced_session_run() -> tuple[list[dict[str, Any]], list[tuple[Any, ...]], 
             if target:
                 seq[0] += 1
                 dy = 0.05 * math.sin(0.01 * seq[0])
-                s.offer_target(
+                offer_target(s,
                     {"seq": seq[0], "pose": {"position": [p[0], p[1] + dy, p[2]],
                      "orientation": o}, "twist": [0.0, 0.01, 0.0, 0.0, 0.0, 0.0]}
                 )  # fmt: skip
@@ -222,7 +225,7 @@ def _traced_session_run() -> tuple[list[dict[str, Any]], list[tuple[Any, ...]], 
             s.tick(lateness_ns=lateness[-1])
 
     step(3)  # idle, no target yet: no error, no Jacobian
-    s.offer_state({"seq": 1, "joints": {"name": robot.joint_names,
+    offer_state(s, {"seq": 1, "joints": {"name": robot.joint_names,
                    "position": (robot.mid_values() + 0.05).tolist()}})  # fmt: skip
     step(3)  # resynchronised while idle: the achieved pose moves
     step(37, target=True, late_ns=20_000)  # tracking (cond refreshed every 10 ticks)

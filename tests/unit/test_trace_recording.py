@@ -24,6 +24,9 @@ from ik_service.numerics.lie import quaternion
 from ik_service.solver.types import IterationRecord, SolveResult, Status
 from ik_service.trace import TraceConfig
 from ik_service.trace.tracer import Tracer
+from ik_service.wire import codec
+
+from .streams import offer_target
 
 TWO_LINK = """<?xml version="1.0"?>
 <robot name="two_link">
@@ -321,13 +324,14 @@ def test_session_tick_records_round_trip_through_an_rrd(registry: Registry, tmp_
 
         s = Session(
             "f1", "panda", panda, SessionParams(rate_hz=500, stale_timeout=0.04, halt_time=0.02),
-            publish_ref=refs.append, publish_status=lambda m: None, on_tick=on_tick,
+            publish_ref=lambda r: refs.append(codec.ref_message(r)),
+            publish_status=lambda m: None, on_tick=on_tick,
             clock=lambda: clock[0],
         )  # fmt: skip
         p, o = pose_to_lists(panda.fk(panda.mid_values()))
         for k in range(150):
             if 5 <= k < 100:
-                s.offer_target(
+                offer_target(s,
                     {"seq": k, "pose": {"position": [p[0], p[1] + 0.001 * k, p[2]],
                      "orientation": o}}
                 )  # fmt: skip

@@ -1,13 +1,27 @@
-"""msgpack codec and validation at the edge: bytes -> checked request dict, reply dict -> bytes."""
+"""msgpack codec and validation at the edge, for queries and session streams.
+
+Queries: bytes -> checked request dict (:func:`decode`, :func:`check`), reply envelopes
+(:func:`body`, :func:`error_body`) -> bytes (:func:`encode`). Streams: target and state messages
+-> the session's typed inputs (:func:`target_command`, :func:`state_values`), and its typed
+outputs -> ``ref`` and ``status`` messages (:func:`ref_message`, :func:`status_message`). The
+message shapes are ``schemas/``'s; nothing else builds them.
+"""
 
 from __future__ import annotations
 
+import hmac
+import math
+from collections.abc import Mapping
 from typing import Any
 
 import ik_schemas
 import msgpack
+import numpy as np
 
-from ik_service.errors import IKError, MalformedRequest, TooLarge, UnsupportedVersion
+from ik_service.diffik.records import Reference, StatusReport, TargetCommand
+from ik_service.errors import IKError, InvalidTarget, MalformedRequest, TooLarge, UnsupportedVersion
+from ik_service.models.robot import RobotModel
+from ik_service.solver.types import parse_pose
 from ik_service.wire.codes import Code, code_of
 
 VERSION = ik_schemas.VERSION
@@ -115,14 +129,117 @@ def encode(reply: dict[str, Any]) -> bytes:
     return out
 
 
+# -- session streams ---------------------------------------------------------------------------
+
+
+class Rejected(Exception):
+    """A stream message refused; ``str(exc)`` says why (the session counts it)."""
+
+
+def stream(payload: bytes, schema: str, token: str | None) -> dict[str, Any]:
+    """Decode, authorise and validate one stream message (``target`` or ``state``).
+
+    Args:
+        payload: the sample's bytes.
+        schema: ``target`` or ``state``.
+        token: the session's ownership token the message must carry (None: not checked).
+
+    Raises:
+        Rejected: undecodable, without the right token, or not valid against its schema.
+    """
+    try:
+        msg = msgpack.unpackb(payload, raw=False)
+    except Exception as exc:  # msgpack raises several unrelated types on bad input
+        raise Rejected(f"undecodable message: {exc}") from None
+    if token is not None and not token_matches(msg, token):
+        raise Rejected("message without the session's token (only its owner may send it)")
+    try:
+        ik_schemas.validator(schema)(msg)
+    except ik_schemas.JsonSchemaValueException as exc:
+        where = ".".join(str(p) for p in ik_schemas.error_path(exc)) or "message"
+        raise Rejected(f"{where}: {exc.message}") from None
+    return dict(msg)
+
+
+def token_matches(message: Any, token: str) -> bool:
+    """True when ``message`` is a map whose ``token`` equals ``token`` (constant-time)."""
+    given = message.get("token") if isinstance(message, Mapping) else None
+    return isinstance(given, str) and hmac.compare_digest(given.encode(), token.encode())
+
+
+def target_command(msg: Mapping[str, Any]) -> TargetCommand:
+    """A schema-valid target message -> the session's input.
+
+    Raises:
+        InvalidTarget: a pose that is not finite or whose quaternion is not unit length, or a
+            twist that is not 6 finite numbers.
+    """
+    pose = msg["pose"]
+    position, orientation = pose["position"], pose["orientation"]
+    R, p = parse_pose(position, orientation, "target pose")
+    twist = None
+    raw = msg.get("twist")
+    if raw is not None:
+        twist = np.asarray(raw, dtype=float).reshape(-1)
+        if twist.shape != (6,) or not np.all(np.isfinite(twist)):
+            raise InvalidTarget("twist must be 6 finite numbers [vx, vy, vz, wx, wy, wz]")
+    return TargetCommand(int(msg["seq"]), R, p, twist, list(position), list(orientation))
+
+
+def state_values(robot: RobotModel, msg: Mapping[str, Any]) -> tuple[int, np.ndarray]:
+    """A schema-valid state message -> ``(seq, joint values in model order)``.
+
+    Raises:
+        InvalidSeed, JointNotFound: see :meth:`RobotModel.values_from_named`.
+    """
+    joints = msg["joints"]
+    values = robot.values_from_named(list(joints["name"]), list(joints["position"]), "state joints")
+    return int(msg["seq"]), values
+
+
+def ref_message(ref: Reference) -> dict[str, Any]:
+    """The ``ref`` message of a tick's reference (``schemas/ref.json``)."""
+    return {
+        "session": ref.session,
+        "seq": ref.tick,
+        "stamp_ns": ref.stamp_ns,
+        "name": ref.names,
+        "position": ref.q,
+        "velocity": ref.dq,
+        "pos_err": ref.pos_err,
+        "rot_err": ref.rot_err,
+        "state": ref.state,
+        "target_seq": ref.target_seq,
+        "target_age_s": ref.target_age_s,
+    }
+
+
+def status_message(status: StatusReport) -> dict[str, Any]:
+    """The ``status`` message of a session's report (``schemas/status.json``)."""
+    return status._asdict()
+
+
+def finite_or_none(values: Any) -> list[float | None]:
+    """Limits for the wire: unbounded (infinite) values become None."""
+    return [float(v) if math.isfinite(v) else None for v in values]
+
+
 __all__ = [
     "ENCODING",
     "VERSION",
+    "Rejected",
     "Undecodable",
     "body",
     "check",
     "decode",
     "encode",
     "error_body",
+    "finite_or_none",
+    "ref_message",
     "request_id_of",
+    "state_values",
+    "status_message",
+    "stream",
+    "target_command",
+    "token_matches",
 ]

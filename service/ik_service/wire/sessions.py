@@ -24,10 +24,8 @@ from __future__ import annotations
 import argparse
 import gc
 import hashlib
-import hmac
 import itertools
 import logging
-import math
 import queue
 import secrets
 import signal
@@ -46,6 +44,7 @@ from ik_service.diffik import Scheduler, Session, SessionParams
 from ik_service.diffik.tick import warmup
 from ik_service.models.registry import Registry
 from ik_service.solver.types import pose_to_lists
+from ik_service.wire import codec
 from ik_service.wire.codec import request_id_of
 from ik_service.wire.codes import Code, code_of
 
@@ -106,12 +105,6 @@ def alive_suffix(token: str) -> str:
 def new_token() -> str:
     """A session ownership secret: 192 random bits, URL-safe base64 (32 characters)."""
     return secrets.token_urlsafe(24)
-
-
-def token_matches(message: Any, token: str) -> bool:
-    """True when ``message`` is a map whose ``token`` equals ``token`` (constant-time)."""
-    given = message.get("token") if isinstance(message, Mapping) else None
-    return isinstance(given, str) and hmac.compare_digest(given.encode(), token.encode())
 
 
 @dataclass
@@ -202,8 +195,6 @@ class SessionManager:
                 "session_open_request",
                 "session_close_request",
                 "session_update_request",
-                "target",
-                "state",
             )
         }
         for s in self._schedulers:
@@ -345,26 +336,33 @@ class SessionManager:
                 robot,
                 params,
                 initial,
-                publish_ref=lambda msg: pub_ref.put(packb(msg)),
-                publish_status=lambda msg: pub_status.put(packb(msg)),
+                publish_ref=lambda ref: pub_ref.put(packb(codec.ref_message(ref))),
+                publish_status=lambda st: pub_status.put(packb(codec.status_message(st))),
                 on_tick=on_tick,
                 on_closed=lambda s: self._closed(live_box[0]),
                 require_liveliness=True,
             )
             live = _Live(sess, model, token, entities)
             live_box.append(live)
-            validate_target = self._validators["target"]
-            validate_state = self._validators["state"]
 
             def on_target(sample: zenoh.Sample) -> None:
-                msg = _decode(sample, validate_target, sess, token)
-                if msg is not None:
-                    sess.offer_target(msg)
+                try:
+                    cmd = codec.target_command(
+                        codec.stream(sample.payload.to_bytes(), "target", token)
+                    )
+                except (codec.Rejected, errors.IKError) as exc:
+                    sess.reject(str(exc))
+                else:
+                    sess.offer_target(cmd)
 
             def on_state(sample: zenoh.Sample) -> None:
-                msg = _decode(sample, validate_state, sess, token)
-                if msg is not None:
-                    sess.offer_state(msg)
+                try:
+                    msg = codec.stream(sample.payload.to_bytes(), "state", token)
+                    seq, values = codec.state_values(robot, msg)
+                except (codec.Rejected, errors.IKError) as exc:
+                    sess.reject(str(exc))
+                else:
+                    sess.offer_state(seq, values)
 
             def on_alive(sample: zenoh.Sample) -> None:
                 sess.client_alive(sample.kind == zenoh.SampleKind.PUT)
@@ -392,8 +390,8 @@ class SessionManager:
             "joints": {"name": robot.joint_names, "position": sess.core.q.tolist()},
             "pose": _pose_map(sess.core.pose()),
             "limits": {
-                "lower": _finite_or_none(sess.core.lo),
-                "upper": _finite_or_none(sess.core.hi),
+                "lower": codec.finite_or_none(sess.core.lo),
+                "upper": codec.finite_or_none(sess.core.hi),
                 "velocity": sess.core.vmax.tolist(),
                 "acceleration": sess.core.amax.tolist(),
             },
@@ -429,7 +427,7 @@ class SessionManager:
             with self._lock:
                 mine = [s for s, lv in self._live.items() if lv.model == model]
             raise errors.UnknownSession(sid, mine)
-        if not token_matches(request, live.token):
+        if not codec.token_matches(request, live.token):
             live.session.reject(f"a session request without the session's token (for {sid})")
             raise errors.SessionTokenMismatch(sid)
         return live.session
@@ -485,10 +483,6 @@ class SessionManager:
         live.entities.clear()
 
 
-def _finite_or_none(values: Any) -> list[float | None]:
-    return [float(v) if math.isfinite(v) else None for v in values]
-
-
 def _pose_map(pose: Any) -> dict[str, list[float]]:
     position, orientation = pose_to_lists(pose)
     return {"position": position, "orientation": orientation}
@@ -499,25 +493,6 @@ def _undeclare_quietly(entity: Any) -> None:
         entity.undeclare()
     except Exception:  # already undeclared, or the zenoh session is closed
         log.debug("undeclare failed", exc_info=True)
-
-
-def _decode(sample: zenoh.Sample, validate: Callable[[Any], Any], sess: Session, token: str) -> Any:
-    """Decode, authorise and validate one stream message; count and drop it when bad."""
-    try:
-        msg = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
-    except Exception as exc:
-        sess.reject(f"undecodable message: {exc}")
-        return None
-    if not token_matches(msg, token):
-        sess.reject("message without the session's token (only its owner may send it)")
-        return None
-    try:
-        validate(msg)
-    except ik_schemas.JsonSchemaValueException as exc:
-        where = ".".join(str(p) for p in ik_schemas.error_path(exc)) or "message"
-        sess.reject(f"{where}: {exc.message}")
-        return None
-    return msg
 
 
 # -- standalone runner ---------------------------------------------------------------------------
