@@ -8,6 +8,7 @@ change and periodically, and (for the tracer) one :class:`TickRecord` per tick.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -195,3 +196,19 @@ class TickRecord(NamedTuple):
     cond: Any
     target: Target | None
     achieved: Any
+
+
+@dataclasses.dataclass
+class Counters:
+    """What a session counts (see :class:`~ik_service.diffik.records.StatusReport`)."""
+
+    ticks: int = 0
+    overruns: int = 0
+    rejected: int = 0
+    targets: int = 0
+    states: int = 0
+    halts: int = 0
+    faults: int = 0
+    last_lateness_ns: int = 0
+    max_lateness_ns: int = 0
+    last_error: str = ""

@@ -32,8 +32,10 @@ from typing import Any
 
 import numpy as np
 
+from ik_service.diffik.limits import acceleration_limits
 from ik_service.diffik.params import SessionParams
 from ik_service.diffik.records import (
+    Counters,
     Reference,
     State,
     StatusReport,
@@ -42,7 +44,7 @@ from ik_service.diffik.records import (
     TickRecord,
     TraceHeader,
 )
-from ik_service.diffik.tick import FAULTS, DiffIK, StepInfo, acceleration_limits
+from ik_service.diffik.tick import FAULTS, DiffIK, StepInfo
 from ik_service.errors import IKError, InvalidOptions, InvalidTarget
 from ik_service.models.robot import RobotModel
 from ik_service.numerics.lie import quaternion
@@ -54,22 +56,6 @@ STATUS_PERIOD_NS = 50_000_000
 """Status reports go out on every state change and at least every 50 ms (20 Hz)."""
 
 _IDLE_STATES = (State.IDLE, State.HALTED)
-
-
-@dataclasses.dataclass
-class Counters:
-    """What a session counts (see :class:`~ik_service.diffik.records.StatusReport`)."""
-
-    ticks: int = 0
-    overruns: int = 0
-    rejected: int = 0
-    targets: int = 0
-    states: int = 0
-    halts: int = 0
-    faults: int = 0
-    last_lateness_ns: int = 0
-    max_lateness_ns: int = 0
-    last_error: str = ""
 
 
 class Session:
@@ -158,13 +144,10 @@ class Session:
     # -- inputs (any thread) ---------------------------------------------------------------------
 
     def offer_target(self, cmd: TargetCommand) -> bool:
-        """Put a target in the slot, or reject (and count) it; the session keeps its previous.
+        """Put a target in the slot (True), or reject and count it (False, the previous stays).
 
         Checked here: ``seq`` (the rule of :meth:`_stream_interrupted`), the target's distance
         and twist against what the arm can follow (:meth:`DiffIK.check_target`).
-
-        Returns:
-            True if accepted.
         """
         now = self._clock()
         try:
@@ -186,22 +169,15 @@ class Session:
         return True
 
     def _stream_interrupted(self, now: int) -> bool:
-        """True when no target was accepted for longer than ``stale_timeout``.
+        """No target accepted for longer than ``stale_timeout``: any ``seq`` starts over.
 
-        The sequence rule: a target is accepted when its ``seq`` is greater than the last
-        accepted one, or when the last accepted target is stale (its stream was interrupted), so
-        a new publisher or a restarted client resynchronises with any ``seq`` once the session
-        has stopped following the old stream, and no single message can lock a session.
+        (So a new publisher or a restarted client resynchronises, and no message locks a session.)
         """
         target = self._target
         return target is None or now - target.arrival_ns > self._stale_ns
 
     def offer_state(self, seq: int, values: np.ndarray) -> bool:
-        """Put measured joint values (model order, checked against the limits) in the slot.
-
-        Returns:
-            True if accepted.
-        """
+        """Put measured joint values (model order, checked against the limits) in the slot."""
         if seq < 0:
             self.reject(f"state seq must be an integer >= 0, got {seq}")
             return False
@@ -220,18 +196,15 @@ class Session:
         self._command("pause", None)
 
     def resume(self) -> None:
-        """End a pause (the session goes ``idle`` and tracks the next fresh target)."""
+        """End a pause (``idle``, then tracking the next fresh target)."""
         self._command("resume", None)
 
     def update(self, changes: Mapping[str, Any]) -> SessionParams:
-        """Validate new parameters now and apply them at the next tick.
+        """Validate new parameters now (returning the effective ones); apply them next tick.
 
         Raises:
             InvalidOptions: an unknown name, a value out of range, or a change of ``tip``.
             JointNotFound: a ``max_acceleration`` map naming a joint the model does not have.
-
-        Returns:
-            The effective parameters after the update.
         """
         params = SessionParams.from_dict(dict(changes), base=self.params)
         if params.tip != self.params.tip:
@@ -280,9 +253,8 @@ class Session:
     def tick(self, now_ns: int | None = None, lateness_ns: int = 0) -> None:
         """Run one tick: apply commands, change state, step the reference, publish.
 
-        Args:
-            now_ns: service clock [ns] (default: the session's clock).
-            lateness_ns: how late this tick started after its deadline [ns] (from the scheduler).
+        ``now_ns``: service clock [ns] (default: the session's); ``lateness_ns``: how late the
+        tick started after its deadline [ns] (from the scheduler).
         """
         if self.state is State.CLOSED:
             return
@@ -375,7 +347,7 @@ class Session:
             self.core.resync(measured[1])
             self._idle_pose = None
 
-    def _errors(self, e: np.ndarray) -> None:
+    def _errors(self, e: np.ndarray) -> None:  # norms of [e_p; e_R] (hypot: no overflow)
         self._pos_err = math.hypot(e[0], e[1], e[2])
         self._rot_err = math.hypot(e[3], e[4], e[5])
 
@@ -425,9 +397,9 @@ class Session:
         again (a newer target resumes tracking).
         """
         self.count.faults += 1
+        self.count.halts += 1
         self._faulted_seq = target.seq
         self.count.last_error = f"{FAULTS[code]}: target seq {target.seq} was not followed"
-        self.count.halts += 1
         self._change(State.HALTING, FAULTS[code], now)
 
     def _apply_commands(self, now: int) -> None:
@@ -448,8 +420,7 @@ class Session:
                 self._closing = str(arg)
 
     def _change(self, state: State, reason: str, now: int) -> None:
-        self.state = state
-        self.reason = reason
+        self.state, self.reason = state, reason
         self._send_status(now)
 
     def _close(self, now: int) -> None:

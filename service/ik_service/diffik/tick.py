@@ -36,13 +36,11 @@ import numpy as np
 import pinocchio as pin
 
 from ik_service.diffik import _kernels
+from ik_service.diffik.limits import acceleration_limits, input_bounds, velocity_limits
 from ik_service.diffik.params import SessionParams
 from ik_service.errors import InvalidTarget
-from ik_service.models.robot import PRISMATIC, RobotModel
+from ik_service.models.robot import RobotModel
 from ik_service.numerics.lie import quaternion
-
-DEFAULT_VELOCITY = 1.0
-"""Velocity limit [rad/s] or [m/s] used for a joint whose URDF gives none (0 or not finite)."""
 
 _WORLD = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
@@ -173,7 +171,7 @@ class DiffIK:
         self._dq_prev = np.empty(n)
         self._hard_lo = robot.lower
         self._hard_hi = robot.upper
-        self.max_distance, self.max_linear_speed, self.max_angular_speed = _input_bounds(
+        self.max_distance, self.max_linear_speed, self.max_angular_speed = input_bounds(
             robot, self.tip
         )
         self.params = params
@@ -193,9 +191,7 @@ class DiffIK:
         )
         self.lo = np.where(narrow, mid, lo)
         self.hi = np.where(narrow, mid, hi)
-        v = np.where(
-            (robot.velocity > 0) & np.isfinite(robot.velocity), robot.velocity, DEFAULT_VELOCITY
-        )
+        v = velocity_limits(robot)
         self.vmax = v * params.velocity_scale
         self.inv_vmax = 1.0 / self.vmax
         self._vmax_hw = v
@@ -209,7 +205,7 @@ class DiffIK:
     # -- input bounds ----------------------------------------------------------------------------
 
     def check_target(self, position: np.ndarray, twist: np.ndarray | None) -> None:
-        """Refuse a target no motion of this arm could follow (see :func:`_input_bounds`).
+        """Refuse a target no motion of this arm could follow (see :func:`.limits.input_bounds`).
 
         Args:
             position: desired tip position (3,) [m], world frame.
@@ -417,46 +413,7 @@ class DiffIK:
         return dq, active  # clipped: the solver's tolerance must not leak past the limits
 
 
-def acceleration_limits(robot: RobotModel, params: SessionParams, vmax: np.ndarray) -> np.ndarray:
-    """Per-joint acceleration limits of the reference (n,) [rad/s^2 or m/s^2].
-
-    ``params.max_acceleration`` (one number for every joint, or ``{joint: value}`` for some;
-    the others keep their default) where given, else the default ``vmax_i / halt_time`` (the
-    deceleration that halts from the velocity limits in ``halt_time``); never above the model's
-    own acceleration limits (:attr:`RobotModel.acceleration`, where known).
-    """
-    a = vmax / params.halt_time
-    given = params.max_acceleration
-    if isinstance(given, dict):
-        a = a.copy()
-        for name, value in given.items():
-            a[robot.joint_index(name)] = float(value)
-    elif given is not None:
-        a = np.full(robot.n, float(given))
-    model = robot.acceleration
-    return np.where(np.isfinite(model) & (model > 0), np.minimum(a, model), a)
-
-
 def _wrap_angles(q: np.ndarray, wrap: np.ndarray) -> None:
     """Wrap ``q[wrap]`` into ``(-pi, pi]`` in place."""
     if wrap.any():
         q[wrap] = math.pi - np.mod(math.pi - q[wrap], 2.0 * math.pi)
-
-
-def _input_bounds(robot: RobotModel, tip: str) -> tuple[float, float, float]:
-    """Largest target distance [m] and feed-forward speeds [m/s, rad/s] a session accepts.
-
-    With ``r`` the reach of the tip (:meth:`RobotModel.reach`), ``w`` the sum of the chain's
-    revolute velocity limits and ``u`` the sum of its prismatic ones, the tip can move no faster
-    than ``w r + u`` [m/s] and turn no faster than ``w`` [rad/s]. A session accepts targets within
-    ``2 r + 1`` m of the world origin and twists up to twice those speeds plus one (unit per
-    second): generous for teleoperation, and far from anything that overflows the math.
-    """
-    chain = robot.chain(tip)
-    v = np.where((robot.velocity > 0) & np.isfinite(robot.velocity), robot.velocity, 0.0)
-    v = np.where(v > 0, v, DEFAULT_VELOCITY)[chain.index]
-    prismatic = chain.kind == PRISMATIC
-    reach = robot.reach(tip)
-    w = float(v[~prismatic].sum())
-    u = float(v[prismatic].sum())
-    return 2.0 * reach + 1.0, 2.0 * (w * reach + u) + 1.0, 2.0 * w + 1.0
