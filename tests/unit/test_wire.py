@@ -214,3 +214,29 @@ def test_worker_that_cannot_load_a_model_answers_a_clear_error():
     reply = msgpack.unpackb(answer[1:])
     assert reply["error_name"] == "INVALID_MODEL" and "could not be loaded" in reply["message"]
     assert reply["request_id"] == 7
+
+
+_TWO_LINK = (
+    '<robot name="t"><link name="base"/><link name="l1"/><link name="tool"/>'
+    '<joint name="j1" type="revolute"><parent link="base"/><child link="l1"/><axis xyz="0 0 1"/>'
+    '<limit lower="-3" upper="3" effort="1" velocity="2"/></joint>'
+    '<joint name="j2" type="revolute"><parent link="l1"/><child link="tool"/>'
+    '<origin xyz="0.5 0 0"/><axis xyz="0 0 1"/>'
+    '<limit lower="-3" upper="3" effort="1" velocity="2"/></joint></robot>'
+)
+
+
+def test_a_worker_unregisters_a_model_and_forgets_it() -> None:
+    from ik_service.wire.worker import SolverState
+
+    state = SolverState([], Limits())
+    m = msgpack.packb(["tl", _TWO_LINK, "tool", [], [], ""])
+    assert state.handle(b"M" + m) == b"R" and "tl" in state.registry
+    assert state.handle(b"U" + msgpack.packb(["tl"])) == b"R"
+    assert "tl" not in state.registry and "tl" not in state.solvers
+    assert state.handle(b"U" + msgpack.packb(["tl"])) == b"R"  # not there: nothing to do
+    target = {"position": [0.5, 0, 0], "orientation": [0, 0, 0, 1]}
+    solve = msgpack.packb(["tl", False, msgpack.packb({"v": 1, "target": target})])
+    reply = msgpack.unpackb(state.handle(b"S" + solve)[1:])
+    assert reply["error_name"] == "INVALID_GROUP_NAME"
+    assert state.handle(b"M" + m) == b"R"  # and may register it again

@@ -128,6 +128,18 @@ class Registry:
             raise ModelExists(model_id)
         return self.add(model_from_urdf(model_id, urdf, tip, lock))
 
+    def remove(self, model_id: str) -> RobotModel:
+        """Remove a model and return it.
+
+        Raises:
+            ModelNotFound: if there is none.
+
+        """
+        try:
+            return self._models.pop(model_id)
+        except (KeyError, TypeError):
+            raise ModelNotFound(str(model_id), self._models) from None
+
     def get(self, model_id: str) -> RobotModel:
         """The model with that id.
 

@@ -482,6 +482,19 @@ class SessionManager:
             _undeclare_quietly(e)
         live.entities.clear()
 
+    def close_model(self, model: str, reason: str) -> int:
+        """Close every open session of one model (each halts smoothly first); how many.
+
+        Args:
+            model: the model id (unregistered or replaced).
+            reason: the ``reason`` their final status reports, e.g. ``model_unregistered``.
+        """
+        with self._lock:
+            lives = [lv for lv in self._live.values() if lv.model == model]
+        for lv in lives:
+            lv.session.request_close(reason)
+        return len(lives)
+
 
 def _pose_map(pose: Any) -> dict[str, list[float]]:
     position, orientation = pose_to_lists(pose)

@@ -13,6 +13,7 @@ objects). Messages are ``op byte + msgpack``:
   runs); answer ``C`` + ``[n done, n solved, concatenated encoded results of the first n]``
   (``T``-wrapped when tracing).
 - ``M [id, urdf, tip, lock, tips, description]``: register a model; answer ``R`` or ``E [text]``.
+- ``U [id]``: unregister a model (nothing when it is not there); answer ``R``.
 
 The pool (:class:`WorkerPool`, service side) shares the workers fairly between clients (per-client
 queues served round-robin, deadlines, a watchdog; see its docstring and
@@ -263,6 +264,13 @@ class SolverState:
                 self.failed[model_id] = reason
                 return b"E" + msgpack.packb([reason])
             return b"R"
+        if op == b"U":
+            (model_id,) = args
+            if model_id in self.registry:
+                self.registry.remove(model_id)
+            self.solvers.pop(model_id, None)
+            self.failed.pop(model_id, None)
+            return b"R"
         if op == b"P":
             return b"R"
         return b"E" + msgpack.packb([f"unknown op {op!r}"])
@@ -305,6 +313,8 @@ NOT_STARTED = (
     "not started: the request's deadline passed while it waited for a worker (ask for less "
     "work, give a longer deadline_ms, or retry later)"
 )
+_NO_OP = b"P" + msgpack.packb([])
+"""A no-op message: what a registration undone by an unregistration becomes in the log."""
 
 
 @dataclass
@@ -338,7 +348,9 @@ class WorkerPool:
 
     Registrations are kept in a log replayed to every worker before its next job, so a model
     registered while a worker was busy (or before a crashed worker was restarted) is there when
-    it is needed.
+    it is needed; an unregistration is logged the same way (after it, a replace logs the new
+    registration), and the registrations it undoes become no-ops in the log (``P``), so replacing
+    a model again and again does not grow the log.
     """
 
     def __init__(
@@ -517,6 +529,14 @@ class WorkerPool:
             for w in self._workers:
                 if w.ready and not w.inflight and not w.stalled:
                     self._sync(w, time.monotonic())
+
+    def unregister(self, model_id: str) -> None:
+        """Log an unregistration (``U`` message) like :meth:`register` (see the class docstring)."""
+        with self._lock:
+            for i, msg in enumerate(self._registrations):
+                if msg[:1] == b"M" and msgpack.unpackb(msg[1:], raw=False)[0] == model_id:
+                    self._registrations[i] = _NO_OP
+        self.register(b"U" + msgpack.packb([model_id], use_bin_type=True))
 
     # -- dispatch (with the lock held) -----------------------------------------------------------
 
