@@ -40,7 +40,7 @@ DEMO_ENDPOINT ?= tcp/127.0.0.1:7448
 demo: $(STAMP)
 	@rm -rf $(DEMO_DIR) && mkdir -p $(DEMO_DIR)
 	@set -e; \
-	$(BIN)/ik-service --models panda --workers 1 --listen $(DEMO_ENDPOINT) \
+	$(BIN)/ik-service --models panda --workers 1 --listen $(DEMO_ENDPOINT) --no-data-dir \
 	  --rerun-save $(DEMO_DIR) 2> $(DEMO_DIR)/service.log & pid=$$!; \
 	trap 'kill $$pid 2>/dev/null || true' EXIT; \
 	for i in $$(seq 600); do \

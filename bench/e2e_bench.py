@@ -91,7 +91,7 @@ class ServiceProc:
             [sys.executable, "-m", "ik_service.wire.main", "--listen", self.endpoint,
              "--models", model, "--workers", str(workers), "--max-batch", "100000",
              "--max-queued-targets", "100000", "--max-work-ms", "1e9",
-             "--log-level", "warning", *extra],
+             "--log-level", "warning", "--no-data-dir", *extra],
             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=self.log,
         )  # fmt: skip
 

@@ -237,7 +237,7 @@ class Service:
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
         self.log = Path(tempfile.mkstemp(prefix="ik-load-", suffix=".log")[1])
         args = [sys.executable, "-m", "ik_service.wire.main", "--listen", self.endpoint,
-                "--models", "panda", "--log-level", "info"]  # fmt: skip
+                "--models", "panda", "--log-level", "info", "--no-data-dir"]  # fmt: skip
         if workers is not None:
             args += ["--workers", str(workers)]
         args += extra

@@ -1,17 +1,23 @@
 """Fixtures for the service integration tests: real ``ik-service`` processes on loopback.
 
 Every process listens on a free 127.0.0.1 port with multicast scouting off; start-up waits poll
-the service's stderr for its ``ready`` log line with a deadline (never a bare sleep).
+the service's stderr for its ``ready`` log line with a deadline (never a bare sleep). Every
+:class:`Service` gets its own data directory under the test's tmp dir, and ``XDG_STATE_HOME``
+points at a temporary directory for this test run and every process it starts, so no test ever
+writes into the user's own state directory.
 """
 
 from __future__ import annotations
 
+import atexit
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -24,6 +30,10 @@ import zenoh
 
 ROOT = Path(__file__).resolve().parents[2]
 PY = sys.executable
+
+_STATE = tempfile.mkdtemp(prefix="ik-test-state-")
+os.environ["XDG_STATE_HOME"] = _STATE  # the default data dir of any service a test starts
+atexit.register(shutil.rmtree, _STATE, True)
 
 
 def free_port() -> int:
@@ -49,11 +59,11 @@ def poll(cond: Callable[[], Any], timeout: float, what: str, interval: float = 0
 class Proc:
     """A child process whose stderr goes to a file we can poll."""
 
-    def __init__(self, args: list[str], log: Path) -> None:
+    def __init__(self, args: list[str], log: Path, env: dict[str, str] | None = None) -> None:
         self.args = args
         self.log = log
         self._file = open(log, "wb")
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", **(env or {}))
         self.proc = subprocess.Popen(
             args, cwd=ROOT, stdout=subprocess.PIPE, stderr=self._file, env=env
         )
@@ -93,13 +103,31 @@ class Proc:
 
 
 class Service(Proc):
-    """An ``ik-service`` subprocess."""
+    """An ``ik-service`` subprocess with its own data dir ``tmp/<name>-data`` (unless ``args``
+    name one, or ``--no-data-dir``)."""
 
-    def __init__(self, tmp: Path, *args: str, listen: str | None = None, name: str = "svc") -> None:
+    def __init__(
+        self,
+        tmp: Path,
+        *args: str,
+        listen: str | None = None,
+        name: str = "svc",
+        env: dict[str, str] | None = None,
+    ) -> None:
         self.endpoint = listen or f"tcp/127.0.0.1:{free_port()}"
+        self.data_dir: Path | None = None
+        if "--data-dir" in args:
+            self.data_dir = Path(args[args.index("--data-dir") + 1])
+        elif "--no-data-dir" not in args:
+            self.data_dir = tmp / f"{name}-data"
+            args = ("--data-dir", str(self.data_dir), *args)
+        log = tmp / f"{name}.log"
+        n = 1
+        while log.exists():  # a restarted service keeps the log of the one before
+            n += 1
+            log = tmp / f"{name}.{n}.log"
         super().__init__(
-            [PY, "-m", "ik_service.wire.main", "--listen", self.endpoint, *args],
-            tmp / f"{name}.log",
+            [PY, "-m", "ik_service.wire.main", "--listen", self.endpoint, *args], log, env
         )
 
     def ready(self, timeout: float = 120.0) -> Service:

@@ -197,7 +197,7 @@ def test_tracer_sees_both_paths() -> None:
     zc.insert_json5("mode", '"peer"')
     zc.insert_json5("listen/endpoints", f'["{endpoint}"]')
     zc.insert_json5("scouting/multicast/enabled", "false")
-    svc = IKService(ServiceConfig(models=["panda"], workers=1), zc)
+    svc = IKService(ServiceConfig(models=["panda"], workers=1, data_dir=None), zc)
     seen: list[SolveTrace] = []
     got = threading.Event()
 

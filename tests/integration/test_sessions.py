@@ -66,7 +66,7 @@ def endpoint():
     ep = f"tcp/127.0.0.1:{free_port()}"
     proc = start_service(
         [PY, "-m", "ik_service.wire.main", "--listen", ep, "--models", "panda,ur5",
-         "--workers", "1", "--no-multicast-scouting"]
+         "--workers", "1", "--no-multicast-scouting", "--no-data-dir"]
     )  # fmt: skip
     try:
         wait_service(ep, proc)

@@ -92,7 +92,7 @@ def test_traced_session_matches_what_was_published(tmp_path: Path) -> None:
     out = tmp_path / "traces"
     service = subprocess.Popen(
         [PY, "-m", "ik_service.wire.main", "--listen", ep, "--models", "panda", "--workers", "1",
-         "--rerun-save", str(out)],
+         "--rerun-save", str(out), "--no-data-dir"],
         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     cli = None

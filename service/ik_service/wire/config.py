@@ -79,6 +79,17 @@ class Limits:
         )
 
 
+def default_data_dir() -> str:
+    """The per-user data directory: ``$XDG_STATE_HOME/ik-service``, else ``~/.local/state/...``.
+
+    ``XDG_STATE_HOME`` counts only when it is an absolute path (as the XDG base directory
+    specification says).
+    """
+    state = os.environ.get("XDG_STATE_HOME", "")
+    base = Path(state) if os.path.isabs(state) else Path.home() / ".local" / "state"
+    return str(base / "ik-service")
+
+
 @dataclass
 class ServiceConfig:
     """Everything the service needs besides the zenoh settings.
@@ -90,6 +101,8 @@ class ServiceConfig:
         fast_path: solve single targets first in the service process with a bounded pass (the
             seed and the seed-database neighbours, no random restarts; see
             :mod:`ik_service.wire.service`); False sends every solve to the workers.
+        data_dir: where registered models are stored (``ik_service.wire.store``); None keeps
+            them in memory only (lost on restart). Default: :func:`default_data_dir`.
         limits: see :class:`Limits`.
         zenoh: zenoh settings from the TOML ``[zenoh]`` table (``mode``, ``connect``, ``listen``,
             ``config``, ``multicast_scouting``, ``cfg``); flags override them.
@@ -99,6 +112,7 @@ class ServiceConfig:
     workers: int = field(default_factory=lambda: max(1, os.cpu_count() or 1))
     log_level: str = "info"
     fast_path: bool = True
+    data_dir: str | None = field(default_factory=default_data_dir)
     limits: Limits = field(default_factory=Limits)
     zenoh: dict[str, Any] = field(default_factory=dict)
 
@@ -116,6 +130,8 @@ class ServiceConfig:
             )
         if not isinstance(self.fast_path, bool):
             raise InvalidOptions(f"fast_path must be true or false, got {self.fast_path!r}")
+        if self.data_dir is not None and not isinstance(self.data_dir, str | os.PathLike):
+            raise InvalidOptions(f"data_dir must be a path, got {self.data_dir!r}")
         for f in fields(Limits):
             value = getattr(self.limits, f.name)
             if not isinstance(value, int | float) or value <= 0:
@@ -137,8 +153,9 @@ class ServiceConfig:
 def load_toml(path: str | Path) -> ServiceConfig:
     """Read a service configuration file.
 
-    The file has a ``[service]`` table (``models``, ``workers``, ``log_level``, ``fast_path``),
-    a ``[limits]`` table (the fields of :class:`Limits`) and a ``[zenoh]`` table.
+    The file has a ``[service]`` table (``models``, ``workers``, ``log_level``, ``fast_path``,
+    ``data_dir``: a path, ``~`` expanded, or ``""`` for no data directory), a ``[limits]`` table
+    (the fields of :class:`Limits`) and a ``[zenoh]`` table.
 
     Raises:
         InvalidOptions: on an unreadable file or an unknown key.
@@ -152,7 +169,7 @@ def load_toml(path: str | Path) -> ServiceConfig:
     if unknown:
         raise InvalidOptions(f"unknown tables {sorted(unknown)} in {path}; valid: {sorted(known)}")
     svc = dict(data.get("service", {}))
-    valid = {"models", "workers", "log_level", "fast_path"}
+    valid = {"models", "workers", "log_level", "fast_path", "data_dir"}
     if set(svc) - valid:
         raise InvalidOptions(
             f"unknown [service] keys {sorted(set(svc) - valid)}; valid: {sorted(valid)}"
@@ -166,7 +183,9 @@ def load_toml(path: str | Path) -> ServiceConfig:
     cfg = ServiceConfig(limits=Limits(**lim), zenoh=dict(data.get("zenoh", {})))
     for key, value in svc.items():
         setattr(cfg, key, value)
+    if isinstance(cfg.data_dir, str):
+        cfg.data_dir = str(Path(cfg.data_dir).expanduser()) if cfg.data_dir else None
     return cfg.validate()
 
 
-__all__ = ["Limits", "ServiceConfig", "load_toml"]
+__all__ = ["Limits", "ServiceConfig", "default_data_dir", "load_toml"]

@@ -14,6 +14,7 @@ import sys
 import threading
 import time
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 from ik_client.zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, options_from_args
@@ -42,6 +43,18 @@ def parser() -> argparse.ArgumentParser:
         default=None,
         help="send every solve to the workers (default: single targets get a bounded in-process "
         "first pass, the seed and the seed-database neighbours, before the workers)",
+    )
+    data = p.add_mutually_exclusive_group()
+    data.add_argument(
+        "--data-dir",
+        metavar="DIR",
+        help="where registered models are stored and loaded from at start (default: "
+        "$XDG_STATE_HOME/ik-service, else ~/.local/state/ik-service)",
+    )
+    data.add_argument(
+        "--no-data-dir",
+        action="store_true",
+        help="keep registered models in memory only: they are lost when the service stops",
     )
     p.add_argument(
         "--queue-size", type=int, help="requests waiting for a worker before BUSY (a batch is one)"
@@ -102,6 +115,10 @@ def build(args: argparse.Namespace) -> tuple[ServiceConfig, Any]:
         cfg.log_level = args.log_level
     if args.fast_path is not None:
         cfg.fast_path = args.fast_path
+    if args.data_dir:
+        cfg.data_dir = str(Path(args.data_dir).expanduser())
+    elif args.no_data_dir:
+        cfg.data_dir = None
     for name in (
         "queue_size",
         "max_batch",
