@@ -27,7 +27,14 @@ VERSION = 1
 BASE_URI = "https://ik-service.local/schemas/"
 """Base of the schemas' ``$id``; references are resolved locally under it."""
 
-REQUESTS = ("info_request", "fk_request", "solve_request", "register_request")
+REQUESTS = (
+    "info_request",
+    "fk_request",
+    "solve_request",
+    "register_request",
+    "unregister_request",
+    "definition_request",
+)
 """Request messages of the query services."""
 
 Validator = Callable[[Any], Any]

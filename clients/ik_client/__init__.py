@@ -25,6 +25,7 @@ from ik_client.errors import (
     MalformedRequestError,
     ModelExistsError,
     ModelNotFoundError,
+    ModelReadOnlyError,
     NoServiceError,
     NoSolutionError,
     ProtocolError,
@@ -37,7 +38,7 @@ from ik_client.errors import (
     UnknownSessionError,
     UnsupportedVersionError,
 )
-from ik_client.types import FKResult, JointSpec, ModelInfo, Pose, SolveResult
+from ik_client.types import FKResult, JointSpec, ModelInfo, Pose, SolveResult, Unregistered
 from ik_client.zconfig import DEFAULT_ENDPOINT, ZenohOptions
 
 __all__ = [
@@ -61,6 +62,7 @@ __all__ = [
     "ModelExistsError",
     "ModelInfo",
     "ModelNotFoundError",
+    "ModelReadOnlyError",
     "NoServiceError",
     "NoSolutionError",
     "Pose",
@@ -73,6 +75,7 @@ __all__ = [
     "TooLargeError",
     "TransportError",
     "UnknownSessionError",
+    "Unregistered",
     "UnsupportedVersionError",
     "ZenohOptions",
 ]

@@ -44,7 +44,15 @@ from ik_client.errors import (
     ProtocolError,
     error_for,
 )
-from ik_client.types import FKResult, ModelInfo, Pose, SolveResult, as_joints, as_pose
+from ik_client.types import (
+    FKResult,
+    ModelInfo,
+    Pose,
+    SolveResult,
+    Unregistered,
+    as_joints,
+    as_pose,
+)
 from ik_client.zconfig import DEFAULT_ENDPOINT, ZenohOptions
 
 PREFIX = "ik/v1"
@@ -453,17 +461,57 @@ class IKClient:
         *,
         tips: Sequence[str] = (),
         description: str = "",
+        replace: bool = False,
         timeout: float | None = None,
     ) -> ModelInfo:
-        """Register a model from URDF text under a new id (on the instance that answers first)."""
+        """Register a model from URDF text (every instance registers it; the first reply counts).
+
+        Registering the same content again under the same id answers as the first time. Other
+        content under a used id raises :class:`~ik_client.errors.ModelExistsError` unless
+        ``replace`` is true: then the model is replaced and its open sessions are closed.
+
+        Args:
+            model: the id (``[a-z0-9_-]{1,64}``).
+            urdf: URDF text (meshes are never read).
+            tip: default tip frame.
+            lock: joints to lock at neutral.
+            tips: further tip frames.
+            description: one line for listings.
+            replace: replace a model registered under this id with other content.
+            timeout: [s] (default: the client's timeout plus 30 s for the service's build).
+
+        Raises:
+            ModelExistsError: the id is taken by other content (or a preset) and ``replace`` is
+                false.
+            ModelReadOnlyError: ``replace`` of a preset.
+            InvalidModelError, TooLargeError, InvalidLinkError, InvalidJointError: the URDF.
+        """
         body: dict[str, Any] = {"urdf": urdf, "tip": tip, "lock": list(lock)}
         if tips:
             body["tips"] = list(tips)
         if description:
             body["description"] = description
+        if replace:
+            body["replace"] = True
+        if timeout is None:
+            timeout = self.timeout + 30.0
         info = ModelInfo.from_wire(self.request(f"{PREFIX}/{model}/svc/register", body, timeout))
         self._info[model] = info
         return info
+
+    def unregister(self, model: str, timeout: float | None = None) -> Unregistered:
+        """Remove a registered model from every instance (the first reply counts).
+
+        Its open sessions are closed (their status says ``model_unregistered``) and its stored
+        record is removed.
+
+        Raises:
+            ModelNotFoundError: no such registered model.
+            ModelReadOnlyError: the model is a preset.
+        """
+        r = self.request(f"{PREFIX}/{model}/svc/unregister", {}, timeout)
+        self._info.pop(model, None)
+        return Unregistered.from_wire(r)
 
     def open_session(self, model: str, **params: Any) -> Any:
         """Open a streaming differential-IK session (see :mod:`ik_client.session`)."""

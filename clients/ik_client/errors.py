@@ -31,6 +31,7 @@ CODES: dict[str, int] = {
     "MODEL_EXISTS": -1009,
     "INVALID_JOINT_NAME": -1010,
     "INVALID_SESSION_TOKEN": -1011,
+    "MODEL_READ_ONLY": -1012,
 }
 """Wire error names -> codes (contract v1)."""
 
@@ -213,6 +214,12 @@ class SessionTokenError(ServiceError):
     code = CODES["INVALID_SESSION_TOKEN"]
 
 
+class ModelReadOnlyError(ServiceError):
+    """MODEL_READ_ONLY: a preset model cannot be unregistered or replaced."""
+
+    code = CODES["MODEL_READ_ONLY"]
+
+
 _BY_CODE: dict[int, type[ServiceError]] = {
     cls.code: cls
     for cls in (
@@ -234,6 +241,7 @@ _BY_CODE: dict[int, type[ServiceError]] = {
         ModelExistsError,
         InvalidJointError,
         SessionTokenError,
+        ModelReadOnlyError,
     )
 }
 
@@ -261,6 +269,7 @@ __all__ = [
     "MalformedRequestError",
     "ModelExistsError",
     "ModelNotFoundError",
+    "ModelReadOnlyError",
     "NoServiceError",
     "NoSolutionError",
     "ProtocolError",

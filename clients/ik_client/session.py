@@ -29,6 +29,7 @@ import zenoh
 
 from ik_client.diagnose import no_reply_error
 from ik_client.errors import (
+    ModelNotFoundError,
     ProtocolError,
     ServiceError,
     UnknownSessionError,
@@ -327,8 +328,8 @@ class Session:
                 {"v": 1, "session": self.sid, "token": self.token},
                 self._timeout,
             )
-        except UnknownSessionError:
-            pass  # already closed by the service (idle timeout, ...)
+        except (UnknownSessionError, ModelNotFoundError):
+            pass  # already closed by the service (idle timeout, model unregistered, ...)
         finally:
             self._release()
 

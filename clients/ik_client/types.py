@@ -104,6 +104,26 @@ class FKResult:
     tip: str
 
 
+@dataclass(frozen=True)
+class Unregistered:
+    """The reply to an unregister request.
+
+    Attributes:
+        model: the model id removed.
+        sessions_closed: open sessions of it that the answering instance closed.
+        service: zenoh id of the answering instance.
+    """
+
+    model: str
+    sessions_closed: int
+    service: str
+
+    @classmethod
+    def from_wire(cls, r: dict[str, Any]) -> Unregistered:
+        """From an unregister reply map."""
+        return cls(str(r["model"]), int(r.get("sessions_closed", 0)), str(r.get("service", "")))
+
+
 @dataclass(eq=False)
 class SolveResult:
     """One solve's outcome.
@@ -206,4 +226,13 @@ def as_joints(values: Any, names: Sequence[str] | None = None) -> dict[str, list
     return {"name": list(names), "position": [float(x) for x in values]}
 
 
-__all__ = ["FKResult", "JointSpec", "ModelInfo", "Pose", "SolveResult", "as_joints", "as_pose"]
+__all__ = [
+    "FKResult",
+    "JointSpec",
+    "ModelInfo",
+    "Pose",
+    "SolveResult",
+    "Unregistered",
+    "as_joints",
+    "as_pose",
+]

@@ -68,11 +68,28 @@ class InvalidModel(IKError):
 
 
 class ModelExists(IKError):
-    """Registering a model under an id that is already taken."""
+    """Registering a model under an id that is already taken.
 
-    def __init__(self, model: str) -> None:
+    Args:
+        model: the id.
+        hint: what to do instead (default: choose another id).
+    """
+
+    def __init__(self, model: str, hint: str = "choose another id") -> None:
         self.model = model
-        super().__init__(f"a model with id '{model}' is already registered; choose another id")
+        super().__init__(f"a model with id '{model}' is already registered; {hint}")
+
+
+class ModelReadOnly(IKError):
+    """Unregistering or replacing a model that cannot be changed (a preset of the instance)."""
+
+    def __init__(self, model: str, action: str) -> None:
+        self.model = model
+        super().__init__(
+            f"'{model}' is a preset of this service instance and cannot be {action}; presets "
+            "are chosen when the service starts (ik-service --models); register your model "
+            "under another id"
+        )
 
 
 class InvalidTarget(IKError):

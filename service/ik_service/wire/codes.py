@@ -35,6 +35,7 @@ class Code(enum.IntEnum):
     MODEL_EXISTS = -1009
     INVALID_JOINT_NAME = -1010
     INVALID_SESSION_TOKEN = -1011
+    MODEL_READ_ONLY = -1012
 
 
 ERROR_CODES: dict[type[errors.IKError], Code] = {
@@ -43,6 +44,7 @@ ERROR_CODES: dict[type[errors.IKError], Code] = {
     errors.JointNotFound: Code.INVALID_JOINT_NAME,
     errors.InvalidModel: Code.INVALID_MODEL,
     errors.ModelExists: Code.MODEL_EXISTS,
+    errors.ModelReadOnly: Code.MODEL_READ_ONLY,
     errors.InvalidTarget: Code.INVALID_GOAL_CONSTRAINTS,
     errors.InvalidSeed: Code.INVALID_ROBOT_STATE,
     errors.InvalidOptions: Code.INVALID_OPTIONS,
