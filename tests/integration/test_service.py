@@ -160,7 +160,15 @@ def test_register_serves_the_new_model_at_once(raw: Raw) -> None:
         msgpack.unpackb(x.ok.payload.to_bytes())["model"] for x in raw.replies("ik/v1/*/svc/info")
     ]
     again = raw.ask("ik/v1/two_link/svc/register", {"v": 1, "urdf": TWO_LINK, "tip": "tool"})
-    assert again["error_name"] == "MODEL_EXISTS"
+    assert again["error_name"] == "SUCCESS"  # the same content again: idempotent
+    assert {k: v for k, v in again.items() if k != "request_id"} == {
+        k: v for k, v in r.items() if k != "request_id"
+    }
+    other = raw.ask(
+        "ik/v1/two_link/svc/register",
+        {"v": 1, "urdf": TWO_LINK, "tip": "tool", "description": "other content"},
+    )
+    assert other["error_name"] == "MODEL_EXISTS" and "replace" in other["message"]
     over = raw.ask("ik/v1/three_link/svc/register", {"v": 1, "urdf": TWO_LINK, "tip": "tool"})
     assert over["error_name"] == "TOO_LARGE" and "model count" in over["message"]
 

@@ -7,8 +7,9 @@ Keys (DESIGN.md, wire contract v1):
   the model;
 - ``ik/v1/<model>/svc/session/{open,close}``: routed to ``ik_service.wire.sessions.SessionManager``
   when that module exists (see :class:`IKService`);
-- ``ik/v1/*/svc/**`` (not complete): answers registrations and unknown models; silent for models it
-  serves and for wildcard queries, so it never doubles an answer;
+- ``ik/v1/*/svc/**`` (not complete): answers registrations, unregistrations, definitions
+  (``ik_service.wire.definitions``) and unknown models; silent for models it serves and for other
+  wildcard queries, so it never doubles an answer;
 - ``ik/v1/alive/service/<zid>``: liveliness token.
 
 Info and fk are answered in the zenoh callback (microseconds). A batch is split into chunks across
@@ -49,6 +50,7 @@ registered.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import importlib
 import logging
@@ -63,7 +65,15 @@ import numpy as np
 import pinocchio as pin
 import zenoh
 
-from ik_service.errors import Busy, IKError, MalformedRequest, ModelExists, ModelNotFound, TooLarge
+from ik_service.errors import (
+    Busy,
+    IKError,
+    MalformedRequest,
+    ModelExists,
+    ModelNotFound,
+    ModelReadOnly,
+    TooLarge,
+)
 from ik_service.models import Registry, RobotModel, check_model_id
 from ik_service.models.urdf import check_urdf_text
 from ik_service.solver.types import (
@@ -73,12 +83,13 @@ from ik_service.solver.types import (
     Status,
     make_pose,
 )
-from ik_service.wire import builder, codec, codes, handlers
+from ik_service.wire import builder, codec, codes, definitions, handlers
 from ik_service.wire.batch import BatchTask
 from ik_service.wire.codes import Code
 from ik_service.wire.config import ServiceConfig
 from ik_service.wire.fairq import SingleTask, anonymous_client, parse_pool_answer
 from ik_service.wire.registrar import Registrar
+from ik_service.wire.store import BuildCaps, Record, Registration, Store, StoreError, newest
 from ik_service.wire.worker import SolverState, WorkerPool, trace_of
 
 log = logging.getLogger("ik_service.wire.service")
@@ -195,24 +206,44 @@ class IKService:
         self.registrar = Registrar()
         self._keys: dict[str, zenoh.KeyExpr] = {}
         self._described: dict[str, dict[str, Any]] = {}
+        self.store = Store(config.data_dir, max_bytes=8 * config.limits.max_urdf_bytes + (1 << 20))
+        self._presets = frozenset(self.registry.ids())
+        self._model_queryables: dict[str, list[Any]] = {}
+        self._loaded: list[tuple[str, Registration]] = []
+        self._serving = False  # True once the models' queryables are declared at start
 
     # -- life cycle ------------------------------------------------------------------------------
 
     def start(self) -> None:
-        """Start the workers, warm the fast path's solvers, open zenoh, declare, then the token."""
-        self.pool.start(while_waiting=self._warm_local)
-        self.registrar.start()
+        """Start up; the liveliness token comes last, once every model is served.
+
+        The data directory is read, the workers start, and meanwhile the stored models are built
+        (:meth:`_load_stored`) and the fast path's solvers warmed; then zenoh opens, the fallback
+        queryable is declared (registrations wait on the registrar until the end of the start),
+        the models of the instances already running are taken (:meth:`_sync_from_peers`), every
+        model's queryables are declared, the registrar starts, and the token is declared.
+
+        Raises:
+            StoreError: the data directory cannot be used (e.g. another instance holds it).
+        """
+        stored = self.store.open()
+        self.pool.start(while_waiting=lambda: self._load_stored(stored))
+        for model, reg in self._loaded:
+            self.pool.register(self._registration_message(model, reg))
         self.session = zenoh.open(self.zconf)
         self.zid = str(self.session.zid())
         self.sessions = self._session_manager()
-        for robot in list(self.registry):
-            self._declare_model(robot)
         self._queryables.append(
             self.session.declare_queryable(f"{PREFIX}/*/svc/**", self._on_fallback, complete=False)
         )
         self._client_tokens = self.session.liveliness().declare_subscriber(
             f"{CLIENT_ALIVE_PREFIX}/*", self._on_client_token
         )
+        self._sync_from_peers()
+        for robot in list(self.registry):
+            self._declare_model(robot)
+        self._serving = True
+        self.registrar.start()
         self._token = self.session.liveliness().declare_token(f"{ALIVE_PREFIX}/{self.zid}")
         log.info(
             "service up",
@@ -221,11 +252,12 @@ class IKService:
                 "models": self.registry.ids(),
                 "workers": self.pool.size,
                 "worker_pids": self.pool.pids(),
+                "data_dir": None if self.store.directory is None else str(self.store.directory),
             },
         )
 
     def _warm_local(self) -> None:
-        """Build and warm the in-process solvers (while the workers warm theirs)."""
+        """Build and warm the in-process solvers."""
         if self.local is None:
             return
         t0 = time.perf_counter()
@@ -252,6 +284,7 @@ class IKService:
             self.session.close()
             self.session = None
         self.pool.close()
+        self.store.close()
         log.info("service stopped", extra={"zid": self.zid})
 
     def _session_manager(self) -> Any:
@@ -276,23 +309,39 @@ class IKService:
     def _declare_model(self, robot: RobotModel) -> None:
         assert self.session is not None
         m = robot.id
+        declared = self._model_queryables.setdefault(m, [])
         for ep in ENDPOINTS:
             key = zenoh.KeyExpr(f"{PREFIX}/{m}/svc/{ep}")
             self._keys[f"{m}/{ep}"] = key
             self._served.add(str(key))
             cb = getattr(self, f"_on_{ep}")
-            self._queryables.append(
+            declared.append(
                 self.session.declare_queryable(key, self._guard(cb, m, key), complete=True)
             )
         if self.sessions is not None:
             for ep in SESSION_KINDS:
                 key = zenoh.KeyExpr(f"{PREFIX}/{m}/svc/session/{ep}")
                 self._served.add(str(key))
-                self._queryables.append(
+                declared.append(
                     self.session.declare_queryable(
                         key, self._guard(self._on_session, m, key, ep), complete=True
                     )
                 )
+        self._queryables.extend(declared)
+
+    def _undeclare_model(self, model: str) -> None:
+        """Withdraw a model's queryables (its queries then reach the fallback: unknown model)."""
+        prefix = f"{PREFIX}/{model}/svc/"
+        self._served = {k for k in self._served if not k.startswith(prefix)}
+        for q in self._model_queryables.pop(model, []):
+            try:
+                q.undeclare()
+            except Exception:
+                log.debug("undeclare failed", exc_info=True)
+            with contextlib.suppress(ValueError):
+                self._queryables.remove(q)
+        for ep in ENDPOINTS:
+            self._keys.pop(f"{model}/{ep}", None)
 
     # -- replies ---------------------------------------------------------------------------------
 
@@ -669,6 +718,9 @@ class IKService:
     def _fallback(self, query: zenoh.Query) -> None:
         key = str(query.key_expr)
         parts = key.split("/")
+        if len(parts) == 5 and parts[3] == "svc" and parts[4] == "definition":
+            self._on_definition(query, key)
+            return
         if any("*" in p or "$" in p for p in parts):
             query.drop()  # wildcard queries are answered by the per-model queryables
             return
@@ -676,6 +728,9 @@ class IKService:
         endpoint = "/".join(parts[4:])
         if endpoint == "register":
             self._on_register(query, model)
+            return
+        if endpoint == "unregister":
+            self._on_unregister(query, model)
             return
         if model in self.registry and endpoint in (
             *ENDPOINTS,
@@ -695,7 +750,7 @@ class IKService:
         if model not in self.registry:
             self.reply(query, codec.error_body(rid, ModelNotFound(model, self.registry.ids())))
             return
-        valid = [*ENDPOINTS, "register"] + (
+        valid = [*ENDPOINTS, "register", "unregister", "definition"] + (
             [f"session/{k}" for k in SESSION_KINDS] if self.sessions else []
         )
         self.reply(
@@ -705,59 +760,294 @@ class IKService:
             ),
         )
 
+    # -- registered models -----------------------------------------------------------------------
+
     def _on_register(self, query: zenoh.Query, model: str) -> None:
         """Check the request here; build the model on the registrar's thread (see ``_register``)."""
         request = self._request(query, "register_request")
-        if request is None:
-            return
+        if request is not None:
+            self._submit(query, request, lambda: self._register(query, model, request))
+
+    def _on_unregister(self, query: zenoh.Query, model: str) -> None:
+        """Check the request here; remove the model on the registrar's thread, in order."""
+        request = self._request(query, "unregister_request")
+        if request is not None:
+            self._submit(query, request, lambda: self._unregister(query, model, request))
+
+    def _submit(self, query: zenoh.Query, request: dict[str, Any], job: Callable[[], None]) -> None:
         rid = request.get("request_id")
 
         def refuse(why: str) -> None:
             self.reply(query, codec.error_body(rid, Busy(why)))
 
         if not self.registrar.submit(
-            lambda: self._register(query, model, request),
-            lambda: refuse("the service is shutting down; retry on another instance"),
+            job, lambda: refuse("the service is shutting down; retry on another instance")
         ):
             refuse("registrations are queued up; retry in a few seconds")
 
     def _register(self, query: zenoh.Query, model: str, request: dict[str, Any]) -> None:
-        """Register a model (registrar thread): checks, a capped child build, then in-process.
+        """Register a model (registrar thread); identical content again is answered as before.
 
-        The URDF's structure is checked first (cheap, in-process), then the model is built once
-        in a child process with capped memory and time (:func:`builder.probe`), and only then
-        here, so a URDF that would crash or exhaust the builder costs the child alone.
+        A new id or ``replace: true`` with other content: :meth:`_install`. The same content
+        (the hash of :class:`Registration`) again: the same info reply, nothing changes.
         """
         rid = request.get("request_id")
         try:
-            if model in self.registry:
-                raise ModelExists(model)
+            reg = Registration.of(request)
             check_model_id(model)
-            check_urdf_text(request["urdf"], self.limits.urdf(), request.get("lock", ()))
-            builder.probe(model, request, self.limits)
-            robot = handlers.register(self.registry, model, request, self.limits, check_count=True)
-            msg = b"M" + msgpack.packb(
-                [
+            replace = bool(request.get("replace", False))
+            if model in self._presets:
+                if replace:
+                    raise ModelReadOnly(model, "replaced")
+                raise ModelExists(model, "it is a preset of this instance; choose another id")
+            held = self.store.get(model)
+            if model in self.registry and held is not None and held.sha256 == reg.sha256:
+                log.info("model registered again, same content", extra={"model": model})
+                self.reply(query, handlers.info(self.registry.get(model), rid, self.zid))
+                return
+            if model in self.registry and not replace:
+                raise ModelExists(
                     model,
-                    request["urdf"],
-                    request["tip"],
-                    list(request.get("lock", [])),
-                    list(request.get("tips", [])),
-                    request.get("description", ""),
-                ],
-                use_bin_type=True,
+                    "with other content; send replace: true to replace it (its sessions are "
+                    "closed), or unregister it first",
+                )
+            replacing = model in self.registry
+            robot = self._install(model, reg)
+            log.info(
+                "model replaced" if replacing else "model registered",
+                extra={"model": model, "joints": robot.n, "sha256": reg.sha256},
             )
-            self.pool.register(msg)
-            if self.local is not None:
-                try:
-                    self.local.warm(model)  # before the queryables: fast from the first query
-                except Exception:
-                    log.exception("fast path: cannot warm %s; its solves go to the workers", model)
-            self._declare_model(robot)
-            log.info("model registered", extra={"model": model, "joints": robot.n})
             self.reply(query, handlers.info(robot, rid, self.zid))
         except IKError as exc:
             self.reply(query, codec.error_body(rid, exc))
+        except StoreError as exc:
+            log.error("model not registered", extra={"model": model, "reason": str(exc)})
+            self.reply(query, codec.body(rid, Code.FAILURE, f"{exc}; the model is not registered"))
+
+    def _unregister(self, query: zenoh.Query, model: str, request: dict[str, Any]) -> None:
+        """Unregister a model (registrar thread): see :meth:`_uninstall`."""
+        rid = request.get("request_id")
+        try:
+            if model in self._presets:
+                raise ModelReadOnly(model, "unregistered")
+            if model not in self.registry:
+                raise ModelNotFound(
+                    model, [m for m in self.registry.ids() if m not in self._presets]
+                )
+            closed = self._uninstall(model)
+            log.info("model unregistered", extra={"model": model, "sessions_closed": closed})
+            self.reply(
+                query,
+                codec.body(
+                    rid, Code.SUCCESS, "", model=model, sessions_closed=closed, service=self.zid
+                ),
+            )
+        except IKError as exc:
+            self.reply(query, codec.error_body(rid, exc))
+        except StoreError as exc:
+            log.error("model not unregistered", extra={"model": model, "reason": str(exc)})
+            self.reply(
+                query, codec.body(rid, Code.FAILURE, f"{exc}; the model is still registered")
+            )
+
+    def _build(self, model: str, reg: Registration, probe: bool) -> RobotModel:
+        """Validate a registration and build its model; nothing is changed (any thread but zenoh's).
+
+        The checks of a register request, whatever the registration came from (a request, the
+        data directory, another instance): the schema, the id, the URDF's structure, the model
+        count, then (``probe``) a build in the capped child process (:func:`builder.probe`), and
+        the in-process build with its kinematics checks.
+
+        Raises:
+            IKError: InvalidModel, TooLarge, MalformedRequest, JointNotFound, FrameNotFound, ...
+        """
+        check_model_id(model)
+        request = reg.request()
+        codec.check({"v": codec.VERSION, **request}, "register_request")
+        check_urdf_text(reg.urdf, self.limits.urdf(), reg.lock)
+        if model not in self.registry and len(self.registry) >= self.limits.max_models:
+            raise TooLarge("model count", len(self.registry) + 1, self.limits.max_models)
+        if probe:
+            builder.probe(model, request, self.limits)
+        return handlers.register(Registry(), model, request, self.limits)
+
+    def _install(self, model: str, reg: Registration, stamp_ns: int | None = None) -> RobotModel:
+        """Build (with the capped child first), store, then serve a model, or replace one.
+
+        The record is written (atomically) before anything serves the model, so a registration
+        that was answered SUCCESS survives a crash. Replacing: the workers and the fast path drop
+        the old model and its sessions are closed (``model_replaced``).
+
+        Raises:
+            IKError: from :meth:`_build`.
+            StoreError: the record could not be written (nothing changed).
+        """
+        robot = self._build(model, reg, probe=True)
+        replacing = model in self.registry
+        stamp = time.time_ns() if stamp_ns is None else stamp_ns
+        self.store.put(Record(model, stamp, reg, BuildCaps.of(self.limits)))
+        if replacing:
+            self._retire(model, "model_replaced")
+        self.registry.add(robot, replace=True)
+        self.pool.register(self._registration_message(model, reg))
+        if self.local is not None:
+            try:
+                self.local.warm(model)  # before the queryables: fast from the first query
+            except Exception:
+                log.exception("fast path: cannot warm %s; its solves go to the workers", model)
+        if self._serving and not replacing:
+            self._declare_model(robot)
+        return robot
+
+    def _uninstall(self, model: str, stamp_ns: int | None = None) -> int:
+        """Store that a model was unregistered, then stop serving it; the sessions closed.
+
+        Raises:
+            StoreError: the record could not be written (nothing changed).
+        """
+        stamp = time.time_ns() if stamp_ns is None else stamp_ns
+        self.store.put(Record(model, stamp))
+        self._undeclare_model(model)
+        self.registry.remove(model)
+        return self._retire(model, "model_unregistered")
+
+    def _retire(self, model: str, reason: str) -> int:
+        """Drop a model from the workers and the fast path, close its sessions; how many."""
+        self._described.pop(model, None)
+        self.pool.unregister(model)
+        if self.local is not None:
+            self.local.solvers.pop(model, None)
+            self.local.failed.pop(model, None)
+        return self.sessions.close_model(model, reason) if self.sessions is not None else 0
+
+    @staticmethod
+    def _registration_message(model: str, reg: Registration) -> bytes:
+        """The pool's ``M`` message of a registration (``ik_service.wire.worker``)."""
+        fields = [model, reg.urdf, reg.tip, list(reg.lock), list(reg.tips), reg.description]
+        return b"M" + msgpack.packb(fields, use_bin_type=True)
+
+    def _load_stored(self, stored: list[Record]) -> None:
+        """Build the data directory's models (while the workers start), then warm the fast path.
+
+        A record that proves the model passed the capped child build on this instance, under caps
+        no looser than today's, skips the child (the hash shows the content is what was built);
+        every other check of :meth:`_build` runs. Records without that proof, and a model that a
+        previous run was building when it died (``Store.suspect``), are built in the child first.
+        A model that fails is logged and not served.
+        """
+        t0 = time.perf_counter()
+        for rec in stored:
+            if rec.registration is None:
+                continue
+            if rec.model in self._presets:
+                log.error("stored model skipped: its id is a preset", extra={"model": rec.model})
+                continue
+            caps = rec.checked
+            probe = caps is None or not caps.within(self.limits) or rec.model == self.store.suspect
+            self.store.mark_loading(rec.model)
+            try:
+                robot = self._build(rec.model, rec.registration, probe)
+            except IKError as exc:
+                log.error(
+                    "stored model skipped, not served",
+                    extra={"model": rec.model, "reason": exc.message},
+                )
+                continue
+            finally:
+                self.store.mark_loading(None)
+            self.registry.add(robot)
+            self._loaded.append((rec.model, rec.registration))
+            log.info("stored model loaded", extra={"model": rec.model, "child_build": probe})
+        if stored:
+            log.info(
+                "data dir read",
+                extra={
+                    "records": len(stored),
+                    "loaded": [m for m, _ in self._loaded],
+                    "seconds": round(time.perf_counter() - t0, 3),
+                },
+            )
+        self._warm_local()
+
+    def _sync_from_peers(self) -> None:
+        """Take the models of the instances already running (start-up; before the token).
+
+        Per model id the newest record among this instance's and theirs wins; a registration
+        taken from them goes through :meth:`_install` (all checks, the capped child build) and
+        is stored here, an unregistration is applied and stored too.
+        """
+        assert self.session is not None
+        t0 = time.perf_counter()
+        seen, remote = definitions.fetch(self.session, self.limits.max_payload_bytes)
+        if not seen:
+            return
+        mine = {r.model: r for r in self.store.records()}
+        taken = []
+        for model, rec in sorted(newest([*mine.values(), *remote]).items()):
+            held = mine.get(model)
+            if held is rec or (held is not None and held.sha256 == rec.sha256):
+                continue
+            if model in self._presets:
+                log.warning(
+                    "model of another instance skipped: a preset here", extra={"model": model}
+                )
+                continue
+            try:
+                if rec.registration is not None:
+                    self._install(model, rec.registration, rec.stamp_ns)
+                elif model in self.registry:
+                    self._uninstall(model, rec.stamp_ns)
+                else:
+                    self.store.put(rec)
+            except (IKError, StoreError) as exc:
+                log.error(
+                    "model of another instance skipped",
+                    extra={"model": model, "reason": getattr(exc, "message", str(exc))},
+                )
+                continue
+            taken.append(model)
+        log.info(
+            "models taken from other instances",
+            extra={
+                "services": seen,
+                "changed": taken,
+                "seconds": round(time.perf_counter() - t0, 3),
+            },
+        )
+
+    def _on_definition(self, query: zenoh.Query, key: str) -> None:
+        """Answer ``ik/v1/<model or *>/svc/definition``: one reply per matching record."""
+        request = self._request(query, "definition_request", allow_empty=True)
+        if request is None:
+            return
+        rid = request.get("request_id")
+        wanted = zenoh.KeyExpr(key)
+        sent = 0
+        try:
+            for rec in self.store.records():
+                if rec.registered and (
+                    rec.model not in self.registry or rec.model in self._presets
+                ):
+                    continue  # not served here (it failed to load)
+                rkey = zenoh.KeyExpr(f"{PREFIX}/{rec.model}/svc/definition")
+                if wanted.intersects(rkey):
+                    body = codec.body(rid, Code.SUCCESS, "", **rec.to_wire(), service=self.zid)
+                    query.reply(rkey, codec.encode(body), encoding=_ENCODING)
+                    sent += 1
+            if not sent and "*" not in key and "$" not in key:
+                model = key.split("/")[2]
+                exc: IKError = (
+                    ModelReadOnly(model, "sent as a definition")
+                    if model in self._presets
+                    else ModelNotFound(
+                        model, [m for m in self.registry.ids() if m not in self._presets]
+                    )
+                )
+                query.reply(
+                    query.key_expr, codec.encode(codec.error_body(rid, exc)), encoding=_ENCODING
+                )
+        finally:
+            query.drop()
 
 
 __all__ = ["ALIVE_PREFIX", "PREFIX", "IKService", "SolveTrace"]
