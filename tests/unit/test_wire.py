@@ -240,3 +240,24 @@ def test_a_worker_unregisters_a_model_and_forgets_it() -> None:
     reply = msgpack.unpackb(state.handle(b"S" + solve)[1:])
     assert reply["error_name"] == "INVALID_GROUP_NAME"
     assert state.handle(b"M" + m) == b"R"  # and may register it again
+
+
+def test_one_child_builds_many_models_and_a_crash_costs_only_its_model() -> None:
+    """builder.probe_many: answers in order; the model that kills the child fails alone."""
+    from ik_service.errors import InvalidModel, JointNotFound
+    from ik_service.wire import builder
+
+    from . import urdf_hostile
+
+    loose = Limits(max_links=20000, max_joints=20000, max_depth=100000, max_urdf_bytes=4_000_000)
+    good = {"urdf": _TWO_LINK, "tip": "tool"}
+    items = [
+        ("a", good),
+        ("bad_lock", {**good, "lock": ["nope"]}),
+        ("crash", {"urdf": urdf_hostile.chain(4000, "fixed"), "tip": "l3999"}),
+        ("b", good),
+    ]
+    a, bad_lock, crash, b = builder.probe_many(items, loose)
+    assert (a, b) == (2, 2)
+    assert isinstance(bad_lock, JointNotFound) and "nope" in bad_lock.message
+    assert isinstance(crash, InvalidModel) and "crashed" in crash.message

@@ -10,14 +10,19 @@ the model (and checked it, as the service will) does the service build it in-pro
 Protocol: the parent writes one msgpack map ``{"id", "request", "limits"}`` (a checked register
 request and the service's :class:`~ik_service.wire.config.Limits` fields) on the child's stdin;
 the child answers one msgpack map on stdout: ``{"ok": true, "dof": n}`` or ``{"ok": false,
-"error": <exception class name>, "message": ...}``.
+"error": <exception class name>, "message": ...}``. For several models at once
+(:func:`probe_many`, used at start-up) the map is ``{"items": [{"id", "request"}, ...],
+"limits"}`` and the child answers one map per item, in order, each as soon as it is built.
 """
 
 from __future__ import annotations
 
+import os
+import select
 import signal
 import subprocess
 import sys
+import time
 from typing import Any
 
 import msgpack
@@ -81,10 +86,79 @@ def probe(model_id: str, request: dict[str, Any], limits: Limits) -> int:
             f"building the model {how} in the builder process (capped at "
             f"{limits.build_memory_mb} MiB); the URDF is not usable as it is"
         )
+    return _answer(answer)
+
+
+def _answer(answer: Any) -> int:
+    if not isinstance(answer, dict):
+        raise errors.InvalidModel("the builder process answered nonsense")
     if answer.get("ok"):
         return int(answer["dof"])
     cls = _RELAYED.get(str(answer.get("error")), errors.InvalidModel)
     raise cls.relayed(str(answer.get("message", "invalid model")))
+
+
+def probe_many(
+    items: list[tuple[str, dict[str, Any]]], limits: Limits
+) -> list[int | errors.IKError]:
+    """:func:`probe` for several models in one child process (one interpreter start for all).
+
+    Each model has ``limits.build_timeout_s`` from the previous answer. When the child crashes,
+    runs out of memory or time, the model it was building and the ones after it are probed one by
+    one with :func:`probe` (so a hostile model fails alone, with its own error).
+
+    Returns:
+        Per item, in order: its degrees of freedom, or the error :func:`probe` would raise.
+    """
+    if len(items) <= 1:
+        return [_one(model_id, request, limits) for model_id, request in items]
+    fields = {k: getattr(limits, k) for k in limits.__dataclass_fields__}
+    payload = msgpack.packb(
+        {"items": [{"id": m, "request": r} for m, r in items], "limits": fields},
+        use_bin_type=True,
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "ik_service.wire.builder"],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+    )
+    out: list[int | errors.IKError] = []
+    try:
+        assert proc.stdin is not None and proc.stdout is not None
+        try:
+            proc.stdin.write(payload)
+            proc.stdin.close()
+        except OSError:
+            pass  # the child died at once: every item is probed alone below
+        unpacker = msgpack.Unpacker(raw=False)
+        fd = proc.stdout.fileno()
+        deadline = time.monotonic() + limits.build_timeout_s
+        while len(out) < len(items):
+            left = deadline - time.monotonic()
+            if left <= 0 or not select.select([fd], [], [], left)[0]:
+                break
+            data = os.read(fd, 1 << 16)
+            if not data:
+                break
+            unpacker.feed(data)
+            for answer in unpacker:
+                try:
+                    out.append(_answer(answer))
+                except errors.IKError as exc:
+                    out.append(exc)
+                deadline = time.monotonic() + limits.build_timeout_s
+    finally:
+        proc.kill()
+        proc.wait()
+    return out + [_one(m, r, limits) for m, r in items[len(out) :]]
+
+
+def _one(model_id: str, request: dict[str, Any], limits: Limits) -> int | errors.IKError:
+    try:
+        return probe(model_id, request, limits)
+    except errors.IKError as exc:
+        return exc
 
 
 def _build(message: dict[str, Any]) -> dict[str, Any]:
@@ -118,8 +192,10 @@ def main() -> int:
     message = msgpack.unpackb(sys.stdin.buffer.read(), raw=False)
     cap = int(message["limits"]["build_memory_mb"]) << 20
     resource.setrlimit(resource.RLIMIT_AS, (cap, cap))
-    sys.stdout.buffer.write(msgpack.packb(_build(message), use_bin_type=True))
-    sys.stdout.buffer.flush()
+    for item in message.get("items", [message]):
+        one = {"id": item["id"], "request": item["request"], "limits": message["limits"]}
+        sys.stdout.buffer.write(msgpack.packb(_build(one), use_bin_type=True))
+        sys.stdout.buffer.flush()
     return 0
 
 

@@ -861,18 +861,44 @@ class IKService:
         Raises:
             IKError: InvalidModel, TooLarge, MalformedRequest, JointNotFound, FrameNotFound, ...
         """
-        check_model_id(model)
-        request = reg.request()
-        codec.check({"v": codec.VERSION, **request}, "register_request")
-        check_urdf_text(reg.urdf, self.limits.urdf(), reg.lock)
+        self._precheck(model, reg)
         if model not in self.registry and len(self.registry) >= self.limits.max_models:
             raise TooLarge("model count", len(self.registry) + 1, self.limits.max_models)
         if probe:
-            builder.probe(model, request, self.limits)
-        return handlers.register(Registry(), model, request, self.limits)
+            builder.probe(model, reg.request(), self.limits)
+        return handlers.register(Registry(), model, reg.request(), self.limits)
 
-    def _install(self, model: str, reg: Registration, stamp_ns: int | None = None) -> RobotModel:
+    def _precheck(self, model: str, reg: Registration) -> None:
+        """The in-process checks before any build: the schema, the id, the URDF's structure."""
+        check_model_id(model)
+        codec.check({"v": codec.VERSION, **reg.request()}, "register_request")
+        check_urdf_text(reg.urdf, self.limits.urdf(), reg.lock)
+
+    def _probe_all(self, items: list[tuple[str, Registration]]) -> dict[str, IKError | None]:
+        """Run :meth:`_precheck` and the capped child build for many models (one child for all).
+
+        Returns:
+            Per model id: the error that refuses it, or None when it passed.
+        """
+        out: dict[str, IKError | None] = {}
+        passed: list[tuple[str, dict[str, Any]]] = []
+        for model, reg in items:
+            try:
+                self._precheck(model, reg)
+            except IKError as exc:
+                out[model] = exc
+                continue
+            passed.append((model, reg.request()))
+        for (model, _), res in zip(passed, builder.probe_many(passed, self.limits), strict=True):
+            out[model] = res if isinstance(res, IKError) else None
+        return out
+
+    def _install(
+        self, model: str, reg: Registration, stamp_ns: int | None = None, probe: bool = True
+    ) -> RobotModel:
         """Build (with the capped child first), store, then serve a model, or replace one.
+
+        ``probe`` False: the caller ran the capped child build already (:meth:`_probe_all`).
 
         The record is written (atomically) before anything serves the model, so a registration
         that was answered SUCCESS survives a crash. Replacing: the workers and the fast path drop
@@ -882,7 +908,7 @@ class IKService:
             IKError: from :meth:`_build`.
             StoreError: the record could not be written (nothing changed).
         """
-        robot = self._build(model, reg, probe=True)
+        robot = self._build(model, reg, probe)
         replacing = model in self.registry
         stamp = time.time_ns() if stamp_ns is None else stamp_ns
         self.store.put(Record(model, stamp, reg, BuildCaps.of(self.limits)))
@@ -932,32 +958,41 @@ class IKService:
         A record that proves the model passed the capped child build on this instance, under caps
         no looser than today's, skips the child (the hash shows the content is what was built);
         every other check of :meth:`_build` runs. Records without that proof, and a model that a
-        previous run was building when it died (``Store.suspect``), are built in the child first.
-        A model that fails is logged and not served.
+        previous run was building when it died (``Store.suspect``), pass the child build first
+        (one child for all of them). A model that fails is logged and not served.
         """
         t0 = time.perf_counter()
+        todo: list[tuple[str, Registration]] = []
+        unproven: list[tuple[str, Registration]] = []
         for rec in stored:
             if rec.registration is None:
                 continue
             if rec.model in self._presets:
                 log.error("stored model skipped: its id is a preset", extra={"model": rec.model})
                 continue
+            todo.append((rec.model, rec.registration))
             caps = rec.checked
-            probe = caps is None or not caps.within(self.limits) or rec.model == self.store.suspect
-            self.store.mark_loading(rec.model)
+            if caps is None or not caps.within(self.limits) or rec.model == self.store.suspect:
+                unproven.append((rec.model, rec.registration))
+        refused = self._probe_all(unproven) if unproven else {}
+        for model, reg in todo:
+            self.store.mark_loading(model)
             try:
-                robot = self._build(rec.model, rec.registration, probe)
+                error = refused.get(model)
+                if error is not None:
+                    raise error
+                robot = self._build(model, reg, probe=False)
             except IKError as exc:
                 log.error(
                     "stored model skipped, not served",
-                    extra={"model": rec.model, "reason": exc.message},
+                    extra={"model": model, "reason": exc.message},
                 )
                 continue
             finally:
                 self.store.mark_loading(None)
             self.registry.add(robot)
-            self._loaded.append((rec.model, rec.registration))
-            log.info("stored model loaded", extra={"model": rec.model, "child_build": probe})
+            self._loaded.append((model, reg))
+            log.info("stored model loaded", extra={"model": model, "child_build": model in refused})
         if stored:
             log.info(
                 "data dir read",
@@ -972,9 +1007,10 @@ class IKService:
     def _sync_from_peers(self) -> None:
         """Take the models of the instances already running (start-up; before the token).
 
-        Per model id the newest record among this instance's and theirs wins; a registration
-        taken from them goes through :meth:`_install` (all checks, the capped child build) and
-        is stored here, an unregistration is applied and stored too.
+        Per model id the newest record among this instance's and theirs wins. Every registration
+        taken from them passes the capped child build (one child process builds them all, see
+        :func:`builder.probe_many`) and then :meth:`_install` (every other check, the record
+        stored here); an unregistration is applied and stored too.
         """
         assert self.session is not None
         t0 = time.perf_counter()
@@ -982,7 +1018,7 @@ class IKService:
         if not seen:
             return
         mine = {r.model: r for r in self.store.records()}
-        taken = []
+        changes = []
         for model, rec in sorted(newest([*mine.values(), *remote]).items()):
             held = mine.get(model)
             if held is rec or (held is not None and held.sha256 == rec.sha256):
@@ -992,9 +1028,19 @@ class IKService:
                     "model of another instance skipped: a preset here", extra={"model": model}
                 )
                 continue
+            changes.append(rec)
+        refused = self._probe_all(
+            [(r.model, r.registration) for r in changes if r.registration is not None]
+        )
+        taken = []
+        for rec in changes:
+            model = rec.model
             try:
                 if rec.registration is not None:
-                    self._install(model, rec.registration, rec.stamp_ns)
+                    error = refused.get(model)
+                    if error is not None:
+                        raise error
+                    self._install(model, rec.registration, rec.stamp_ns, probe=False)
                 elif model in self.registry:
                     self._uninstall(model, rec.stamp_ns)
                 else:
