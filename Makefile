@@ -27,11 +27,13 @@ bench: $(STAMP)
 	$(BIN)/python -m pip install --quiet -e ".[dev,bench]"
 	$(BIN)/python bench/ik_bench.py $(ARGS)
 
-# Every benchmark: IK solver vs ik_LM, service end to end, streaming sessions, tracing overhead.
+# Every benchmark: IK solver vs ik_LM, service end to end, streaming sessions, tracing overhead,
+# start-up with registered models.
 bench-all: bench
 	$(BIN)/python bench/e2e_bench.py
 	$(BIN)/python bench/session_bench.py
 	$(BIN)/python bench/trace_bench.py
+	$(BIN)/python bench/persist_bench.py
 
 # make demo: ik-service with tracing to a file, a figure eight streamed to panda for 10 s, then an
 # .rrd to open with `rerun FILE` (issue 5). DEMO_ENDPOINT keeps it off `make run`'s port.

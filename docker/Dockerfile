@@ -16,6 +16,10 @@ COPY --from=build /wheels /wheels
 RUN pip install --no-cache-dir /wheels/*.whl && rm -rf /wheels
 COPY clients/examples /app/examples
 COPY docker/service.toml /etc/ik-service/service.toml
+# Registered models live here (service.toml's data_dir); each container gets its own volume, which
+# docker compose keeps when it re-creates the container. Mount a named volume to choose it.
+RUN mkdir -p /var/lib/ik-service && chown ik:ik /var/lib/ik-service
+VOLUME /var/lib/ik-service
 USER ik
 WORKDIR /home/ik
 # numba caches compiled kernels here (writable by the non-root user)

@@ -36,6 +36,13 @@ def test_dockerfile_runs_as_non_root_with_the_sample_config() -> None:
     load_toml(ROOT / "docker" / "service.toml")
 
 
+def test_the_image_keeps_registered_models_in_a_volume() -> None:
+    text = (ROOT / "docker" / "Dockerfile").read_text()
+    data_dir = load_toml(ROOT / "docker" / "service.toml").data_dir
+    assert data_dir is not None and f"VOLUME {data_dir}" in text
+    assert f"chown ik:ik {data_dir}" in text
+
+
 def test_dockerfile_warm_up_command_runs() -> None:
     """The build-time warm-up (numba kernels into the cache) is a command that works."""
     import re
