@@ -10,6 +10,7 @@ import hashlib
 import json
 import os
 import signal
+import subprocess
 from pathlib import Path
 from typing import Any
 
@@ -187,8 +188,25 @@ def test_unregister_removes_the_model_and_closes_its_sessions(tmp_path: Path) ->
             assert [m.model for m in ik.models()] == ["panda"]  # stays unregistered
             ik.register("arm", two_link(length=0.9), "tool")  # the id can be used again
             assert abs(tool_x(ik, "arm") - 0.9) < 1e-9
+        # the same from the command line
+        (tmp_path / "arm.urdf").write_text(two_link())
+        reg = ik_cli(again, "register", "cli_arm", str(tmp_path / "arm.urdf"), "--tip", "tool",
+                     "--json")  # fmt: skip
+        assert reg.returncode == 0, reg.stderr
+        assert json.loads(reg.stdout)["model"] == "cli_arm"
+        out = ik_cli(again, "unregister", "cli_arm")
+        assert out.returncode == 0 and "unregistered cli_arm" in out.stdout, out.stderr
+        preset = ik_cli(again, "unregister", "panda")
+        assert preset.returncode == 1 and "MODEL_READ_ONLY" in preset.stderr
     finally:
         assert again.stop() == 0
+
+
+def ik_cli(svc: Service, *args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [PY, "-m", "ik_client.cli", "--connect", svc.endpoint, *args],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
 
 
 def test_corrupt_and_half_written_records_are_skipped_at_start(tmp_path: Path) -> None:
