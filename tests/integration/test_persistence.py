@@ -343,3 +343,71 @@ def test_a_later_instance_serves_the_models_of_the_running_ones(tmp_path: Path) 
                 assert s.stop() == 0, s.text()[-2000:]
         router.stop()
     assert not os.environ.get("IK_SERVICE_TEST_FAULT")
+
+
+def test_definitions_from_another_instance_are_validated_before_they_are_served(
+    tmp_path: Path,
+) -> None:
+    """A hostile or broken peer: its definitions are checked like registrations, never trusted."""
+    from tests.unit import urdf_hostile
+
+    peer_ep = f"tcp/127.0.0.1:{free_port()}"
+    conf = zconf(peer_ep)
+    conf.insert_json5("listen/endpoints", json.dumps([peer_ep]))
+    conf.insert_json5("connect/endpoints", "[]")
+    crash = urdf_hostile.chain(4000, "fixed")  # past the loose checks, it kills Pinocchio
+    good, other = two_link(), two_link(length=0.3)
+
+    def definition(model: str, urdf: str, tip: str, sha: str | None = None) -> dict:
+        return {"v": 1, "request_id": None, "error_code": 1, "error_name": "SUCCESS",
+                "message": "", "model": model, "state": "registered", "stamp_ns": 1,
+                "sha256": sha or canonical_sha256(urdf, tip),
+                "registration": {"urdf": urdf, "tip": tip, "tips": [], "lock": [],
+                                 "description": ""}, "service": "peer"}  # fmt: skip
+
+    answers = {
+        "good": definition("good", good, "tool"),
+        "forged": definition("forged", other, "tool", sha=canonical_sha256(good, "tool")),
+        "crash": definition("crash", crash, "l3999"),
+        "mislabelled": definition("good", other, "tool"),  # sent on another model's key
+    }
+    asked = []
+
+    def on_query(query: zenoh.Query) -> None:
+        asked.append(str(query.key_expr))
+        for key, body in answers.items():
+            query.reply(f"ik/v1/{key}/svc/definition", msgpack.packb(body))
+        query.drop()
+
+    cfg = tmp_path / "loose.toml"
+    cfg.write_text("[limits]\nmax_urdf_bytes = 4000000\nmax_links = 20000\nmax_joints = 20000\n"
+                   "max_depth = 100000\nbuild_memory_mb = 1024\n")  # fmt: skip
+    with zenoh.open(conf) as z:
+        q = z.declare_queryable("ik/v1/*/svc/definition", on_query, complete=False)
+        token = z.liveliness().declare_token("ik/v1/alive/service/peer")
+        svc = start(tmp_path, "--service-config", str(cfg), "--connect", peer_ep)
+        try:
+            assert asked == ["ik/v1/*/svc/definition"]
+            with IKClient(svc.endpoint) as ik:
+                assert abs(tool_x(ik, "good") - 0.5) < 1e-9
+                assert sorted(m.model for m in ik.models()) == ["good", "panda"]
+            skipped = {
+                r["key"]: r["reason"]
+                for r in logged(svc, "definition from another instance skipped")
+            }
+            assert set(skipped) == {
+                "ik/v1/forged/svc/definition",
+                "ik/v1/mislabelled/svc/definition",
+            }
+            assert "sha256" in skipped["ik/v1/forged/svc/definition"]
+            (refused,) = logged(svc, "model of another instance skipped")
+            assert refused["model"] == "crash" and "crashed" in refused["reason"]
+            assert svc.proc.poll() is None
+            assert record_of(svc, "good")["sha256"] == canonical_sha256(good, "tool")
+            assert (
+                svc.data_dir is not None and not (svc.data_dir / "models" / "crash.json").exists()
+            )
+        finally:
+            assert svc.stop() == 0
+            token.undeclare()
+            q.undeclare()
