@@ -232,8 +232,13 @@ def test_corrupt_and_half_written_records_are_skipped_at_start(tmp_path: Path) -
         json.dumps({**rec, "model": "unusable", "sha256": canonical_sha256(axis, "tool"),
                     "registration": {**rec["registration"], "urdf": axis}})
     )  # fmt: skip
+    # as if the last run had died while building "good" in-process: built in the child first
+    (svc.data_dir / "loading").write_text("good")
     again = start(tmp_path)
     try:
+        loaded = [(r["model"], r["child_build"]) for r in logged(again, "stored model loaded")]
+        assert loaded == [("good", True)]
+        assert not (svc.data_dir / "loading").exists()
         with IKClient(again.endpoint) as ik:
             assert [m.model for m in ik.models()] == ["good", "panda"]
             assert abs(tool_x(ik, "good") - 0.5) < 1e-9

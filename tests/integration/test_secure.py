@@ -295,6 +295,10 @@ def test_operator_may_not_register_but_admin_may(secure: Secure) -> None:
         # the operator may use the model the admin registered
         pose = op.fk("tl", {"j1": 0.2, "j2": 0.4}).pose
         assert op.solve("tl", pose, timeout_ms=50).success
+        # the registered models' URDF text, which instances share, is for the service only
+        for who in (op, admin):
+            with pytest.raises(AccessDeniedError):
+                who.request("ik/v1/tl/svc/definition", {})
 
 
 def test_cli_reports_a_denial_with_its_own_status(secure: Secure) -> None:
