@@ -27,11 +27,13 @@ bench: $(STAMP)
 	$(BIN)/python -m pip install --quiet -e ".[dev,bench]"
 	$(BIN)/python bench/ik_bench.py $(ARGS)
 
-# Every benchmark: IK solver vs ik_LM, service end to end, streaming sessions, tracing overhead.
+# Every benchmark: IK solver vs ik_LM, service end to end, streaming sessions, tracing overhead,
+# start-up with registered models.
 bench-all: bench
 	$(BIN)/python bench/e2e_bench.py
 	$(BIN)/python bench/session_bench.py
 	$(BIN)/python bench/trace_bench.py
+	$(BIN)/python bench/persist_bench.py
 
 # make demo: ik-service with tracing to a file, a figure eight streamed to panda for 10 s, then an
 # .rrd to open with `rerun FILE` (issue 5). DEMO_ENDPOINT keeps it off `make run`'s port.
@@ -40,7 +42,7 @@ DEMO_ENDPOINT ?= tcp/127.0.0.1:7448
 demo: $(STAMP)
 	@rm -rf $(DEMO_DIR) && mkdir -p $(DEMO_DIR)
 	@set -e; \
-	$(BIN)/ik-service --models panda --workers 1 --listen $(DEMO_ENDPOINT) \
+	$(BIN)/ik-service --models panda --workers 1 --listen $(DEMO_ENDPOINT) --no-data-dir \
 	  --rerun-save $(DEMO_DIR) 2> $(DEMO_DIR)/service.log & pid=$$!; \
 	trap 'kill $$pid 2>/dev/null || true' EXIT; \
 	for i in $$(seq 600); do \
