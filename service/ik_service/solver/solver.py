@@ -261,8 +261,8 @@ class IKSolver:
             else:
                 keep_first = solved or (
                     not second.solved
-                    and _score(first.position_error, first.rotation_error, opts)
-                    <= _score(second.position_error, second.rotation_error, opts)
+                    and approximation_score(first.position_error, first.rotation_error, opts)
+                    <= approximation_score(second.position_error, second.rotation_error, opts)
                 )
             if keep_first:
                 out = best
@@ -314,7 +314,7 @@ class IKSolver:
                 records.extend(IterationRecord(attempts, *r) for r in res.trace)
             attempts += 1
             iterations += res.iterations
-            score = _score(res.position_error, res.rotation_error, opts)
+            score = approximation_score(res.position_error, res.rotation_error, opts)
             if best is None or score < best[0]:
                 best = (score, res.values, res.position_error, res.rotation_error)
             if res.converged:
@@ -355,8 +355,12 @@ class IKSolver:
             yield start
 
 
-def _score(position_error: float, rotation_error: float, opts: SolveOptions) -> float:
-    """Squared distance to success in tolerances: how approximations are ranked (both paths)."""
+def approximation_score(position_error: float, rotation_error: float, opts: SolveOptions) -> float:
+    """Squared distance to success in tolerances: how approximations are ranked.
+
+    ``(|e_p| / tol_p)^2 + (|e_R| / tol_R)^2``, each term only where its weight is not 0; both
+    search paths, and a search resumed in another process, rank by it.
+    """
     s = 0.0
     if opts.position_weight > 0:
         s += (position_error / opts.position_tolerance) ** 2

@@ -76,6 +76,7 @@ from ik_service.errors import (
 )
 from ik_service.models import Registry, RobotModel, check_model_id
 from ik_service.models.urdf import check_urdf_text
+from ik_service.solver.solver import approximation_score
 from ik_service.solver.types import (
     IterationRecord,
     SolveOptions,
@@ -501,6 +502,7 @@ class IKService:
         deadline: float,
         opts: SolveOptions,
         first_start: int = 0,
+        first_pass: SolveResult | None = None,
     ) -> None:
         """Send one solve to the worker pool.
 
@@ -511,6 +513,9 @@ class IKService:
             deadline: ``time.monotonic()`` after which the solve may not end.
             opts: the request's options.
             first_start: starts the first pass already tried (the worker resumes after them).
+            first_pass: the first pass's result: when the worker's search ends without a
+                solution, the better approximation of the two is the answer (the whole search's,
+                as if one process had run it).
 
         Raises:
             Busy: if the queue is full.
@@ -528,7 +533,7 @@ class IKService:
                 budget,
                 budget > self.limits.chunk_ms,
                 message,
-                lambda answer: self._solved(query, key, rid, answer),
+                lambda answer: self._solved(query, key, rid, answer, first_pass, opts),
             )
         )
 
@@ -610,6 +615,7 @@ class IKService:
                     deadline,
                     opts,
                     res.restarts + 1,
+                    res,
                 )
                 return True
             res = dataclasses.replace(res, status=Status.TIMED_OUT)
@@ -620,14 +626,22 @@ class IKService:
             self._emit([trace_of(model, request, 0, request["target"], seed, res)])
         return True
 
-    def _solved(self, query: zenoh.Query, key: Any, rid: Any, answer: bytes) -> None:
+    def _solved(
+        self,
+        query: zenoh.Query,
+        key: Any,
+        rid: Any,
+        answer: bytes,
+        first_pass: SolveResult | None = None,
+        opts: SolveOptions | None = None,
+    ) -> None:
         kind = answer[:1]
         if kind == b"R":
-            self._reply_bytes(query, key, answer[1:])
+            self._reply_bytes(query, key, _best_of(answer[1:], first_pass, opts))
             return
         if kind == b"T":
             reply, traces = msgpack.unpackb(answer[1:], raw=False)
-            self._reply_bytes(query, key, reply)
+            self._reply_bytes(query, key, _best_of(reply, first_pass, opts))
             self._emit(traces)
             return
         if kind == b"X":  # never started, or the worker died or stopped responding
@@ -1094,6 +1108,22 @@ class IKService:
                 )
         finally:
             query.drop()
+
+
+def _best_of(reply: bytes, first_pass: SolveResult | None, opts: SolveOptions | None) -> bytes:
+    """A resumed search's reply, with the first pass's approximation where that was better."""
+    if first_pass is None or opts is None:
+        return reply
+    out = msgpack.unpackb(reply, raw=False)
+    if out.get("status") not in ("no_solution", "timed_out"):
+        return reply
+    mine = approximation_score(first_pass.position_residual, first_pass.rotation_residual, opts)
+    res = out["residual"]
+    if mine >= approximation_score(res["position"], res["rotation"], opts):
+        return reply
+    fields = handlers.result_fields(first_pass)
+    out["solution"], out["residual"] = fields["solution"], fields["residual"]
+    return codec.encode(out)
 
 
 __all__ = ["ALIVE_PREFIX", "PREFIX", "IKService", "SolveTrace"]
