@@ -71,7 +71,8 @@ def one(handler: Any) -> dict[str, Any]:
 
 
 def long_search(ms: float, **extra: Any) -> dict[str, Any]:
-    return {"target": FAR, "timeout_ms": ms, "max_restarts": 100_000, **extra}
+    """Slow on purpose: more restarts than ``ms`` can run, so it spends its whole budget."""
+    return {"target": FAR, "timeout_ms": ms, "max_restarts": 500_000, **extra}
 
 
 @pytest.fixture(scope="module")
@@ -81,7 +82,7 @@ def svc(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
         tmp,
         "--models", "panda",
         "--workers", "2",
-        "--max-restarts", "100000",
+        "--max-restarts", "500000",
         "--watchdog-margin-ms", str(WATCHDOG_MARGIN_MS),
         "--deadline-margin-ms", str(DEADLINE_MARGIN_MS),
     )  # fmt: skip
@@ -142,8 +143,8 @@ def test_work_over_the_limit_is_refused_before_it_is_queued(z: zenoh.Session) ->
     assert big["error_name"] == "TOO_LARGE" and big["request_id"] == 1
     # names the limit, and how to split: 60 000 ms / 1500 ms = 40 targets per request
     assert "max_work_ms" in big["message"] and "at most 40 targets" in big["message"], big
-    restarts = raw.ask(SOLVE, {"v": 1, "target": FAR, "max_restarts": 100_001})
-    assert restarts["error_name"] == "INVALID_OPTIONS" and "100000" in restarts["message"]
+    restarts = raw.ask(SOLVE, {"v": 1, "target": FAR, "max_restarts": 500_001})
+    assert restarts["error_name"] == "INVALID_OPTIONS" and "500000" in restarts["message"]
     short = raw.ask(SOLVE, {"v": 1, "target": FAR, "timeout_ms": 50, "deadline_ms": 10})
     assert short["error_name"] == "INVALID_OPTIONS" and "deadline_ms" in short["message"]
     # the largest batch at the default budget is within the limits and is solved
@@ -168,7 +169,7 @@ def test_a_long_batch_does_not_starve_another_clients_solves(svc: Service) -> No
         target = easy_target(Raw(zb))
         token = za.liveliness().declare_token(f"ik/v1/alive/client/{za.zid()}")
         querier = za.declare_querier(SOLVE, timeout=120)
-        attack = {"targets": [FAR] * 32, "timeout_ms": 1500, "max_restarts": 100_000}
+        attack = {"targets": [FAR] * 32, "timeout_ms": 1500, "max_restarts": 500_000}
         batch = querier.get(
             payload=msgpack.packb({"v": 1, "request_id": "batch", **attack}),
             source_info=zenoh.SourceInfo(querier.id, 1),
@@ -197,7 +198,7 @@ def test_a_long_batch_does_not_starve_another_clients_solves(svc: Service) -> No
 
 def test_a_batch_stops_starting_targets_at_its_deadline(z: zenoh.Session) -> None:
     idle(z)
-    attack = {"targets": [FAR] * 32, "timeout_ms": 1500, "max_restarts": 100_000}
+    attack = {"targets": [FAR] * 32, "timeout_ms": 1500, "max_restarts": 500_000}
     b = one(send(z, {"request_id": "b", **attack, "deadline_ms": 4000}))
     ik_schemas.validator("solve_reply")(b)
     assert b["error_name"] == "SUCCESS" and len(b["results"]) == 32
@@ -236,7 +237,7 @@ from ik_client import IKClient
 ik = IKClient(sys.argv[1]).open()
 print("open", flush=True)
 body = {"targets": [{"position": [3.0, 0.0, 0.5], "orientation": [1, 0, 0, 0]}] * 32,
-        "timeout_ms": 1500, "max_restarts": 100000}
+        "timeout_ms": 1500, "max_restarts": 500000}
 ik.request_raw("ik/v1/panda/svc/solve", body, timeout=120)
 """
 
