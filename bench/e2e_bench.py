@@ -30,7 +30,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-import ik_schemas
+import ik_contract
 import msgpack
 import numpy as np
 import zenoh
@@ -247,7 +247,7 @@ def first_pass_bound(model: str, n: int = 300) -> dict[str, Any]:
 
     import pinocchio as pin
 
-    from ik_service.wire.service import FAST_BUDGET_MS, FAST_RESTARTS
+    from ik_service.wire.solves import FAST_BUDGET_MS, FAST_RESTARTS
 
     robot = Registry.with_presets([model]).get(model)
     solver = IKSolver(robot)
@@ -278,8 +278,8 @@ def validation_cost() -> dict[str, float]:
 
     out = {}
     for name in ("solve_request.single", "solve_request.options", "fk_request.panda"):
-        msg = ik_schemas.examples()[name]
-        v = ik_schemas.validator(name.split(".")[0])
+        msg = ik_contract.examples()[name]
+        v = ik_contract.validator(name.split(".")[0])
         n = 5000
         out[name] = round(
             min(timeit.repeat(lambda v=v, msg=msg: v(msg), number=n, repeat=5)) / n * 1e6, 2

@@ -201,47 +201,48 @@ def client_main(args: argparse.Namespace) -> int:
 def bench_timing(
     rate: float, sessions: int, duration: float, threads: int, rt: int | None
 ) -> dict[str, Any]:
-    import zenoh
 
-    from ik_service.models.registry import Registry
-    from ik_service.wire.sessions import SessionManager
+    from ik_service.wire.config import ServiceConfig, SessionsConfig
+    from ik_service.wire.service import IKService
 
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
     lateness: list[int] = []
     compute: list[int] = []
-    with zenoh.open(zconf(listen=[ep])) as z:
-        mgr = SessionManager(
-            z,
-            Registry.with_presets(["panda"]),
-            scheduler_threads=threads,
-            realtime_priority=rt,
-            switch_interval=float(os.environ.get("SWITCH_INTERVAL", "0.001")),
-        )
-        mgr.declare_queryables()
+    sessions_config = SessionsConfig(
+        threads=threads,
+        realtime_priority=SessionsConfig.realtime_priority if rt is None else rt,
+        switch_interval=float(os.environ.get("SWITCH_INTERVAL", "0.001")),
+    )
+    config = ServiceConfig(
+        models=["panda"], workers=1, data_dir=None, fast_path=False, sessions=sessions_config
+    )
+    svc = IKService(config, zconf(listen=[ep]))
 
-        def hook(session: Any, late: int, comp: int) -> None:
-            lateness.append(late)
-            compute.append(comp)
+    def hook(session: Any, late: int, comp: int) -> None:
+        lateness.append(late)
+        compute.append(comp)
 
-        for s in mgr._schedulers:
-            s.on_tick = hook
+    svc.sessions.tick_hook = hook  # before start: the schedulers take it when they start
+    svc.start()
+    mgr = svc.sessions
+    try:
         cmd = [sys.executable, str(HERE), "--role", "client", "--connect", ep,
                "--rate", str(rate), "--sessions", str(sessions), "--duration", str(duration),
                "--target-rate", str(TARGET_RATE_HZ)]  # fmt: skip
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
         out, _ = proc.communicate(timeout=duration + 60)
-        ticks_before_close = None
         result = None
         for line in out.splitlines():
             if line.startswith("RESULT "):
                 result = json.loads(line[7:])
-        mgr.shutdown()
+        realtime = all(s.realtime for s in mgr._schedulers)
+    finally:
+        svc.close()
     assert result is not None, out
     status = result["status"]
     ticks = sum(st.get("ticks", 0) for st in status)
     overruns = sum(st.get("overruns", 0) for st in status)
-    del ticks_before_close
     lat_ms = np.asarray(lateness) / 1e6
     # ignore the first 0.5 s of each run (sessions opening, caches warming)
     skip = int(0.5 * rate * sessions)
@@ -251,7 +252,7 @@ def bench_timing(
         "rate_hz": rate,
         "sessions": sessions,
         "threads": threads,
-        "realtime": all(s.realtime for s in mgr._schedulers),
+        "realtime": realtime,
         "duration_s": duration,
         "ticks": ticks,
         "overruns": overruns,

@@ -1,9 +1,9 @@
 """The wire contract v1 of the IK service: one JSON Schema per message, with examples.
 
-The schemas are package data (``ik_schemas/*.json``), so an installed (non-editable) package finds
+The schemas are package data (``ik_contract/*.json``), so an installed (non-editable) package finds
 them. Validators are compiled once with fastjsonschema (a few microseconds per message)::
 
-    from ik_schemas import validator
+    from ik_contract import validator
     validate = validator("solve_request")
     validate(message)  # raises fastjsonschema.JsonSchemaValueException
 

@@ -20,6 +20,7 @@ import time
 
 import msgpack
 import zenoh
+from ik_contract import keys
 
 
 def zenoh_config(connect: list[str]) -> zenoh.Config:
@@ -41,7 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=10.0, help="stop after this long [s]")
     args = ap.parse_args(argv)
     connect = args.connect or ["tcp/127.0.0.1:7447"]
-    base = f"ik/v1/{args.model}/sess/{args.session}"
+    base = keys.session_prefix(args.model, args.session)
     lock = threading.Lock()
     latest: dict = {}
     closed = threading.Event()

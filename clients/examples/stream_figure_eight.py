@@ -1,6 +1,6 @@
 """Stream a figure-eight target to a differential-IK session and print the tracking error.
 
-Run against `make run` (or `python -m ik_service.wire.sessions`):
+Run against `make run` (or `ik-service`):
 
     python clients/examples/stream_figure_eight.py --model panda --duration 10
 

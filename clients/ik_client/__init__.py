@@ -8,6 +8,8 @@
         result = ik.solve("panda", [0.4, 0.1, 0.5], [1, 0, 0, 0])
 """
 
+from ik_contract.zconfig import DEFAULT_ENDPOINT, ZenohOptions
+
 from ik_client.client import IKClient
 from ik_client.errors import (
     CODES,
@@ -39,7 +41,6 @@ from ik_client.errors import (
     UnsupportedVersionError,
 )
 from ik_client.types import FKResult, JointSpec, ModelInfo, Pose, SolveResult, Unregistered
-from ik_client.zconfig import DEFAULT_ENDPOINT, ZenohOptions
 
 __all__ = [
     "CODES",

@@ -29,11 +29,12 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from ik_contract.zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, options_from_args
+
 from ik_client.client import IKClient
 from ik_client.errors import AccessDeniedError, IKClientError, ServiceError, TransportError
 from ik_client.session import add_stream_parser, cmd_stream
 from ik_client.types import ModelInfo, SolveResult
-from ik_client.zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, options_from_args
 
 
 def _table(rows: list[list[str]], header: list[str]) -> str:

@@ -35,6 +35,8 @@ from typing import Any
 
 import msgpack
 import zenoh
+from ik_contract import keys
+from ik_contract.zconfig import DEFAULT_ENDPOINT, ZenohOptions
 
 from ik_client.diagnose import alive_services, connect_error, no_reply_error
 from ik_client.errors import (
@@ -53,10 +55,7 @@ from ik_client.types import (
     as_joints,
     as_pose,
 )
-from ik_client.zconfig import DEFAULT_ENDPOINT, ZenohOptions
 
-PREFIX = "ik/v1"
-CLIENT_ALIVE = f"{PREFIX}/alive/client"
 DEADLINE_SHARE = 0.9
 """A solve's ``deadline_ms``: this share of its transport timeout (the reply must get back)."""
 ENCODING = zenoh.Encoding("application/msgpack")
@@ -85,7 +84,7 @@ class IKClient:
         config: zenoh json5 configuration file.
         cfg: ``KEY:VALUE`` zenoh config overrides.
         multicast_scouting: enable multicast scouting (off by default).
-        options: a ready :class:`~ik_client.zconfig.ZenohOptions` (overrides the above).
+        options: a ready :class:`~ik_contract.zconfig.ZenohOptions` (overrides the above).
         timeout: default query timeout [s] for info/fk/register; solves add their time budget.
     """
 
@@ -138,7 +137,7 @@ class IKClient:
             except zenoh.ZError as exc:
                 raise connect_error(conf, exc) from exc
             self._token = self.session.liveliness().declare_token(
-                f"{CLIENT_ALIVE}/{self.session.zid()}"
+                keys.client_alive(str(self.session.zid()))
             )
             deadline = time.monotonic() + wait_s
             while time.monotonic() < deadline and not self.services(timeout=0.2):
@@ -261,7 +260,7 @@ class IKClient:
             AccessDeniedError: services are alive and declare info queryables, but the listing
                 ended at once with no reply (an ACL denial).
         """
-        key = f"{PREFIX}/*/svc/info"
+        key = keys.svc("*", "info")
         t0 = time.monotonic()
         replies = self._z().get(
             key,
@@ -295,7 +294,7 @@ class IKClient:
 
     def describe(self, model: str, timeout: float | None = None) -> ModelInfo:
         """A model's joints, limits, tips and frames."""
-        info = ModelInfo.from_wire(self.request(f"{PREFIX}/{model}/svc/info", {}, timeout))
+        info = ModelInfo.from_wire(self.request(keys.svc(model, "info"), {}, timeout))
         self._info[model] = info
         return info
 
@@ -319,7 +318,7 @@ class IKClient:
         body: dict[str, Any] = {"joints": as_joints(joints, names)}
         if tip is not None:
             body["tip"] = tip
-        r = self.request(f"{PREFIX}/{model}/svc/fk", body, timeout)
+        r = self.request(keys.svc(model, "fk"), body, timeout)
         return FKResult(Pose.from_wire(r["pose"]), r["tip"])
 
     def _solve_body(self, model: str, seed: Any, options: dict[str, Any]) -> dict[str, Any]:
@@ -397,7 +396,7 @@ class IKClient:
         if timeout is None:
             timeout = self.timeout + (timeout_ms or 5.0) / 1000.0
         body["deadline_ms"] = _deadline_ms(timeout, timeout_ms)
-        r = self.request_raw(f"{PREFIX}/{model}/svc/solve", body, timeout)
+        r = self.request_raw(keys.svc(model, "solve"), body, timeout)
         if r["error_code"] in (CODES["SUCCESS"], CODES["NO_IK_SOLUTION"], CODES["TIMED_OUT"]):
             return SolveResult.from_wire(r)
         raise error_for(r)
@@ -449,7 +448,7 @@ class IKClient:
         if timeout is None:
             timeout = self.timeout + len(wire) * (timeout_ms or 5.0) / 1000.0
         body["deadline_ms"] = _deadline_ms(timeout, timeout_ms)
-        r = self.request(f"{PREFIX}/{model}/svc/solve", body, timeout)
+        r = self.request(keys.svc(model, "solve"), body, timeout)
         return [SolveResult.from_wire(x) for x in r["results"]]
 
     def register(
@@ -495,7 +494,7 @@ class IKClient:
             body["replace"] = True
         if timeout is None:
             timeout = self.timeout + 30.0
-        info = ModelInfo.from_wire(self.request(f"{PREFIX}/{model}/svc/register", body, timeout))
+        info = ModelInfo.from_wire(self.request(keys.svc(model, "register"), body, timeout))
         self._info[model] = info
         return info
 
@@ -509,7 +508,7 @@ class IKClient:
             ModelNotFoundError: no such registered model.
             ModelReadOnlyError: the model is a preset.
         """
-        r = self.request(f"{PREFIX}/{model}/svc/unregister", {}, timeout)
+        r = self.request(keys.svc(model, "unregister"), {}, timeout)
         self._info.pop(model, None)
         return Unregistered.from_wire(r)
 

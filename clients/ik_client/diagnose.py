@@ -23,15 +23,13 @@ the ACL to let the client see the service's token and queryable declarations (th
 
 from __future__ import annotations
 
-import json
-import os
-import re
-import socket
 import threading
 import time
 from typing import Any
 
 import zenoh
+from ik_contract import keys
+from ik_contract.zconfig import connect_problem
 
 from ik_client.errors import (
     AccessDeniedError,
@@ -41,7 +39,7 @@ from ik_client.errors import (
     TransportError,
 )
 
-ALIVE = "ik/v1/alive/service/*"
+ALIVE = keys.service_alive("*")
 EARLY = 0.9
 """A query that ended before this fraction of its timeout ended by itself (zenoh's final reply)."""
 
@@ -125,80 +123,12 @@ def no_reply_error(
     )
 
 
-def _endpoints(conf: zenoh.Config) -> list[str]:
-    """The connect endpoints of a zenoh config (a list, or lists per mode)."""
-    try:
-        value = json.loads(conf.get_json("connect/endpoints"))
-    except Exception:
-        return []
-    if isinstance(value, dict):
-        return [str(e) for v in value.values() for e in (v or [])]
-    return [str(e) for e in value or []]
-
-
-def _tcp_reachable(endpoint: str, timeout: float = 0.5) -> bool | None:
-    """Whether a TCP connection to a ``tcp/``, ``tls/`` or ``ws/`` endpoint succeeds (else None)."""
-    proto, _, rest = endpoint.partition("/")
-    if proto not in ("tcp", "tls", "ws"):
-        return None
-    host, sep, port = rest.split("#", 1)[0].split("?", 1)[0].rpartition(":")
-    if not sep or not port.isdigit():
-        return None
-    try:
-        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
-            return True
-    except OSError:
-        return False
-
-
-TLS_FILES = (
-    "root_ca_certificate",
-    "connect_certificate",
-    "connect_private_key",
-    "listen_certificate",
-    "listen_private_key",
-)
-"""The ``transport/link/tls`` settings that name files."""
-
-
-def _unreadable_tls_files(conf: zenoh.Config) -> list[str]:
-    """``setting: path`` for each TLS file the config names that cannot be read."""
-    out = []
-    for name in TLS_FILES:
-        try:
-            path = json.loads(conf.get_json(f"transport/link/tls/{name}"))
-        except Exception:
-            continue
-        if isinstance(path, str) and path and not os.access(path, os.R_OK):
-            out.append(f"transport/link/tls/{name}: {path}")
-    return out
-
-
 def connect_error(conf: zenoh.Config, exc: Exception | str) -> ConnectError:
-    """The :class:`ConnectError` of a failed ``zenoh.open`` (checks TLS files, probes over TCP)."""
-    detail = re.sub(r"\s+at \S+\.rs:\d+\.?$", "", str(exc).strip())  # drop zenoh's source line
-    missing = _unreadable_tls_files(conf)
-    if missing:
-        return ConnectError(
-            f"could not open a zenoh session: cannot read {'; '.join(missing)} (zenoh: {detail})"
-        )
-    endpoints = _endpoints(conf)
-    where = ", ".join(endpoints) or "the configured endpoints"
-    probes = [_tcp_reachable(e) for e in endpoints]
-    if any(p is True for p in probes):
-        return ConnectError(
-            f"could not open a zenoh session: {where} accepts TCP connections but refused the "
-            "zenoh link. With TLS client certificates or user/password (SECURITY.md) the router "
-            "did not accept this client's credentials: no certificate, one from another CA or "
-            "expired, a router name the certificate does not match, a wrong password; or tcp/ "
-            f"was used against a tls/ listener (zenoh: {detail})"
-        )
-    if probes and all(p is False for p in probes):
-        return ConnectError(
-            f"could not open a zenoh session: nothing accepts connections at {where}; start the"
-            f" router or ik-service there, or check --connect (zenoh: {detail})"
-        )
-    return ConnectError(f"could not open a zenoh session with {where}: {detail}")
+    """The :class:`ConnectError` of a failed ``zenoh.open``.
+
+    The message is :func:`ik_contract.zconfig.connect_problem`'s.
+    """
+    return ConnectError(connect_problem(conf, exc))
 
 
 __all__ = [

@@ -1,6 +1,6 @@
 """Typed exceptions of the client: one per wire error code, plus transport outcomes.
 
-The numbers are the wire contract's (``schemas/README.md``); the client does not import the
+The codes are the wire contract's (:mod:`ik_contract.codes`); the client does not import the
 service. ``NO_IK_SOLUTION`` and ``TIMED_OUT`` are not raised by ``solve``: they are results
 (``SolveResult.success`` is False and the best approximation is returned); call
 ``result.raise_for_status()`` to turn them into :class:`NoSolutionError` or
@@ -11,28 +11,9 @@ from __future__ import annotations
 
 from typing import Any
 
-CODES: dict[str, int] = {
-    "SUCCESS": 1,
-    "FAILURE": 99999,
-    "TIMED_OUT": -6,
-    "INVALID_GROUP_NAME": -15,
-    "INVALID_GOAL_CONSTRAINTS": -16,
-    "INVALID_ROBOT_STATE": -17,
-    "INVALID_LINK_NAME": -18,
-    "NO_IK_SOLUTION": -31,
-    "MALFORMED_REQUEST": -1001,
-    "UNSUPPORTED_VERSION": -1002,
-    "BUSY": -1003,
-    "TOO_LARGE": -1004,
-    "UNKNOWN_SESSION": -1005,
-    "SESSION_LIMIT": -1006,
-    "INVALID_OPTIONS": -1007,
-    "INVALID_MODEL": -1008,
-    "MODEL_EXISTS": -1009,
-    "INVALID_JOINT_NAME": -1010,
-    "INVALID_SESSION_TOKEN": -1011,
-    "MODEL_READ_ONLY": -1012,
-}
+from ik_contract.codes import Code
+
+CODES: dict[str, int] = {c.name: int(c) for c in Code}
 """Wire error names -> codes (contract v1)."""
 
 

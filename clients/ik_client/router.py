@@ -23,8 +23,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import zenoh
-
-from ik_client.zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, options_from_args
+from ik_contract.zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, options_from_args
 
 
 def main(argv: Sequence[str] | None = None) -> int:

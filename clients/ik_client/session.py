@@ -26,6 +26,8 @@ from typing import Any
 
 import msgpack
 import zenoh
+from ik_contract import keys
+from ik_contract.codes import Code
 
 from ik_client.diagnose import no_reply_error
 from ik_client.errors import (
@@ -87,7 +89,7 @@ def request(
             out: dict[str, Any] = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
         except Exception as exc:
             raise ProtocolError(f"{key}: undecodable reply: {exc}") from exc
-        if out.get("error_code") != 1:
+        if out.get("error_code") != Code.SUCCESS:
             raise error_for(out)
         return out
     raise no_reply_error(z, key, time.monotonic() - t0, timeout)
@@ -137,7 +139,7 @@ def open_session(
     body: dict[str, Any] = {"v": 1, "request_id": f"open-{time.time_ns()}", **params}
     if initial is not None:
         body["initial"] = {"name": list(initial["name"]), "position": list(initial["position"])}
-    reply = request(z, f"ik/v1/{model}/svc/session/open", body, timeout)
+    reply = request(z, keys.session_query(model, "open"), body, timeout)
     return Session(z, model, reply, on_ref=on_ref, queue_size=queue_size, timeout=timeout)
 
 
@@ -305,7 +307,7 @@ class Session:
         }
         if action is not None:
             body["action"] = action
-        reply = request(self._z, f"ik/v1/{self.model}/svc/session/update", body, self._timeout)
+        reply = request(self._z, keys.session_query(self.model, "update"), body, self._timeout)
         self.params = dict(reply.get("params") or self.params)
         return self.params
 
@@ -324,7 +326,7 @@ class Session:
         try:
             request(
                 self._z,
-                f"ik/v1/{self.model}/svc/session/close",
+                keys.session_query(self.model, "close"),
                 {"v": 1, "session": self.sid, "token": self.token},
                 self._timeout,
             )

@@ -34,8 +34,8 @@ from typing import Any
 import msgpack
 import numpy as np
 import zenoh
-
-from ik_client.zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, options_from_args
+from ik_contract import keys
+from ik_contract.zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, options_from_args
 
 DEFAULT_VIEWER = "rerun+http://127.0.0.1:9876/proxy"
 FLUSH_S = 0.1
@@ -47,7 +47,7 @@ def add_trace_parser(subparsers: Any, *, zenoh_options: bool = True) -> argparse
 
     Args:
         subparsers: the result of ``parser.add_subparsers()``.
-        zenoh_options: add the zenoh flags of :mod:`ik_client.zconfig` (``--connect``,
+        zenoh_options: add the zenoh flags of :mod:`ik_contract.zconfig` (``--connect``,
             ``--mode``, ``--config``, ...); leave False when the parent parser already has them.
 
     Returns:
@@ -291,7 +291,7 @@ def run_trace(args: argparse.Namespace) -> int:
         extra = package_path_for(args.urdf)
         current = [p for p in os.environ.get("ROS_PACKAGE_PATH", "").split(os.pathsep) if p]
         os.environ["ROS_PACKAGE_PATH"] = os.pathsep.join(extra + current)
-    key = f"ik/v1/{args.model}/sess/{args.session}/ref"
+    key = keys.stream(args.model, args.session, "ref")
     collector = _Collector()
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())

@@ -12,7 +12,7 @@ import copy
 import math
 from typing import Any
 
-import ik_schemas
+import ik_contract
 import msgpack
 from hypothesis import strategies as st
 
@@ -60,7 +60,7 @@ def pack(value: Any) -> bytes:
 
 def example(name: str) -> Any:
     """A deep copy of one schema example (``<schema>.<example>``)."""
-    return copy.deepcopy(ik_schemas.examples()[name])
+    return copy.deepcopy(ik_contract.examples()[name])
 
 
 def paths(value: Any, prefix: tuple[Any, ...] = ()) -> list[tuple[Any, ...]]:
@@ -125,15 +125,15 @@ def check_reply(replies: list[Any], endpoint: str) -> dict[str, Any]:
     reply = replies[0]
     if reply.ok is None:  # only bytes that are not msgpack get reply_err, with the envelope
         body = msgpack.unpackb(reply.err.payload.to_bytes(), raw=False)
-        ik_schemas.validator("error_reply")(body)
+        ik_contract.validator("error_reply")(body)
         assert body["error_name"] == "MALFORMED_REQUEST", body
         return {**body, "_err": True}
     body = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
     assert isinstance(body, dict), body
     schema = REPLY_SCHEMAS.get(endpoint, "error_reply")
-    if body.get("error_code") != 1 or schema not in ik_schemas.names():
+    if body.get("error_code") != 1 or schema not in ik_contract.names():
         schema = "error_reply"
-    ik_schemas.validator(schema)(body)
+    ik_contract.validator(schema)(body)
     assert isinstance(body["message"], str)
     return dict(body)
 

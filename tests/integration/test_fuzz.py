@@ -101,9 +101,10 @@ def test_random_bytes_get_one_reply(raw, payload, endpoint):
         b"\xdb\xff\xff\xff\xff",  # a str claiming 4 GiB
         b"\xdd\x7f\xff\xff\xff",  # an array claiming 2^31 items
         fuzzing.pack({"v": 1, "target": TARGET, "timeout_ms": 1e308, "max_restarts": 2**64 - 1}),
+        b"\xc0",  # msgpack nil: decodes to None, which is not a request
     ],
     ids=["deep-array", "deep-map", "huge-target", "big-batch", "huge-seed", "fake-str",
-         "fake-array", "huge-budget"],
+         "fake-array", "huge-budget", "nil"],
 )  # fmt: skip
 def test_worst_cases_get_one_reply_and_the_service_serves(raw, payload):
     for endpoint in ("solve", "fk", "session/open"):

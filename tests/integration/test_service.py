@@ -6,7 +6,7 @@ import json
 import math
 import subprocess
 
-import ik_schemas
+import ik_contract
 import msgpack
 import numpy as np
 import pytest
@@ -44,7 +44,7 @@ def pose_of(raw: Raw, model: str, names: list[str], values: list[float]) -> dict
 
 
 def check_reply(schema: str, reply: dict) -> None:
-    ik_schemas.validator(schema)(reply)
+    ik_contract.validator(schema)(reply)
 
 
 # -- endpoints --------------------------------------------------------------------------------

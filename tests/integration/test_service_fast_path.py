@@ -25,7 +25,8 @@ from conftest import Raw, Service, free_port, poll, zconf
 from ik_service.models import Registry
 from ik_service.solver.types import make_pose
 from ik_service.wire.config import ServiceConfig
-from ik_service.wire.service import FAST_RESTARTS, IKService, SolveTrace
+from ik_service.wire.service import Hooks, IKService
+from ik_service.wire.solves import FAST_RESTARTS, SolveTrace
 
 pytestmark = pytest.mark.integration
 
@@ -205,7 +206,7 @@ def test_tracer_sees_both_paths() -> None:
         seen.append(ev)
         got.set()
 
-    svc.tracer = tracer
+    svc.attach(Hooks(solve=tracer))
     svc.start()
     try:
         with zenoh.open(zconf(endpoint)) as z:

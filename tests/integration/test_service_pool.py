@@ -16,7 +16,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import ik_schemas
+import ik_contract
 import msgpack
 import pytest
 import zenoh
@@ -139,7 +139,7 @@ def two_workers_serve(z: zenoh.Session) -> bool:
 def test_work_over_the_limit_is_refused_before_it_is_queued(z: zenoh.Session) -> None:
     raw = Raw(z)
     big = raw.ask(SOLVE, {"v": 1, "request_id": 1, "targets": [FAR] * 50, "timeout_ms": 1500})
-    ik_schemas.validator("error_reply")(big)
+    ik_contract.validator("error_reply")(big)
     assert big["error_name"] == "TOO_LARGE" and big["request_id"] == 1
     # names the limit, and how to split: 60 000 ms / 1500 ms = 40 targets per request
     assert "max_work_ms" in big["message"] and "at most 40 targets" in big["message"], big
@@ -184,7 +184,7 @@ def test_a_long_batch_does_not_starve_another_clients_solves(svc: Service) -> No
         token.undeclare()
         b = one(batch)
         querier.undeclare()
-    ik_schemas.validator("solve_reply")(b)
+    ik_contract.validator("solve_reply")(b)
     assert b["request_id"] == "batch" and b["error_name"] == "SUCCESS" and len(b["results"]) == 32
     started = [x for x in b["results"] if "solution" in x]
     cancelled = [x for x in b["results"] if "solution" not in x]
@@ -200,7 +200,7 @@ def test_a_batch_stops_starting_targets_at_its_deadline(z: zenoh.Session) -> Non
     idle(z)
     attack = {"targets": [FAR] * 32, "timeout_ms": 1500, "max_restarts": 500_000}
     b = one(send(z, {"request_id": "b", **attack, "deadline_ms": 4000}))
-    ik_schemas.validator("solve_reply")(b)
+    ik_contract.validator("solve_reply")(b)
     assert b["error_name"] == "SUCCESS" and len(b["results"]) == 32
     started = [x for x in b["results"] if "solution" in x]
     dropped = [x for x in b["results"] if "solution" not in x]
@@ -224,7 +224,7 @@ def test_a_solve_that_cannot_start_before_its_deadline_is_answered_at_once(
     late = send(z, long_search(100, request_id="late"))
     r = one(late)
     assert all(h.try_recv() is None for h in holders), "answered only after a worker was free"
-    ik_schemas.validator("solve_reply")(r)
+    ik_contract.validator("solve_reply")(r)
     assert r["request_id"] == "late" and r["error_name"] == "TIMED_OUT"
     assert r["message"].startswith("not started") and "solution" not in r, r
     for h in holders:
@@ -291,7 +291,7 @@ def test_a_stopped_or_killed_worker_is_replaced_and_its_query_answered(
     os.kill(victim, sig)
     try:
         r = one(pending)  # exactly one reply, and it says what happened
-        ik_schemas.validator("solve_reply")(r)
+        ik_contract.validator("solve_reply")(r)
         assert r["request_id"] == "victim" and r["error_name"] == "FAILURE", r
         if sig == signal.SIGSTOP:
             assert "stopped responding" in r["message"] and "replaced" in r["message"], r

@@ -2,8 +2,8 @@
 
 The service (``python -m ik_service.wire.main``, i.e. ``ik-service``) runs as its own process on a
 free loopback port with multicast scouting off; clients are this test process or further
-subprocesses (a killed client, the sample clients). The session-limit test uses the sessions-only
-runner (``python -m ik_service.wire.sessions --max-sessions N``).
+subprocesses (a killed client, the sample clients). The session-limit test runs a second service
+with ``--max-sessions 3``.
 """
 
 from __future__ import annotations
@@ -79,8 +79,8 @@ def endpoint():
 def small_endpoint():
     ep = f"tcp/127.0.0.1:{free_port()}"
     proc = start_service(
-        [PY, "-m", "ik_service.wire.sessions", "--listen", ep, "--models", "ur5",
-         "--max-sessions", "3"]
+        [PY, "-m", "ik_service.wire.main", "--listen", ep, "--models", "ur5", "--workers", "1",
+         "--no-data-dir", "--no-multicast-scouting", "--max-sessions", "3"]
     )  # fmt: skip
     try:
         wait_service(ep, proc)

@@ -8,11 +8,16 @@ import math
 
 import pytest
 import zenoh
+from ik_contract.zconfig import (
+    DEFAULT_ENDPOINT,
+    add_zenoh_arguments,
+    options_from_args,
+    zenoh_config,
+)
 
 import ik_client
 from ik_client import errors
 from ik_client.types import ModelInfo, Pose, SolveResult, as_joints, as_pose
-from ik_client.zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, options_from_args, zenoh_config
 
 
 def test_client_does_not_import_the_service() -> None:
@@ -53,9 +58,9 @@ def test_solve_result_from_wire_and_raise_for_status() -> None:
 
 
 def ik_client_example(name: str) -> dict:
-    import ik_schemas
+    import ik_contract
 
-    return ik_schemas.examples()[name]
+    return ik_contract.examples()[name]
 
 
 def test_model_info_maps_null_limits_to_infinity() -> None:

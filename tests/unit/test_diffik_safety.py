@@ -140,10 +140,10 @@ def test_core_undoes_a_non_finite_step(panda):
 
 
 def test_state_values_of_unbounded_joints_are_bounded():
-    from tests.unit.urdfs import MIXED
-
     from ik_service.errors import InvalidSeed
     from ik_service.models import model_from_urdf
+
+    from .urdfs import MIXED
 
     wrist = model_from_urdf("mixed", MIXED, "tool")
     cont = [j.index for j in wrist.joints if j.type == "continuous"]

@@ -12,38 +12,53 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from ik_service.errors import InvalidOptions, TooLarge
-from ik_service.wire import handlers
+from ik_service.wire import handlers, jobs
 from ik_service.wire.batch import BatchTask
 from ik_service.wire.codes import Code
 from ik_service.wire.config import Limits, ServiceConfig
-from ik_service.wire.fairq import FairQueue, Job, SingleTask, Task, parse_pool_answer, pool_answer
+from ik_service.wire.fairq import FairQueue, Job, SingleTask, Task
 
 NOW = 1000.0
 
 
-def single(client: str, name: str, answers: dict[str, bytes], deadline: float = math.inf,
-           budget_ms: float = 5.0, long: bool = False) -> SingleTask:  # fmt: skip
-    def done(answer: bytes) -> None:
+def single(
+    client: str,
+    name: str,
+    answers: dict[str, jobs.Answer],
+    deadline: float = math.inf,
+    budget_ms: float = 5.0,
+    long: bool = False,
+) -> SingleTask:
+    """A one-solve task whose job carries its name as the model id."""
+
+    def done(answer: jobs.Answer) -> None:
         assert name not in answers, f"{name} answered twice"
         answers[name] = answer
 
-    def message(cut_ms: float | None) -> bytes:
-        return name.encode() if cut_ms is None else f"{name}@{cut_ms:g}".encode()
+    def job(cut_ms: float | None) -> jobs.SolveJob:
+        return jobs.SolveJob(name, False, b"", cut_ms)
 
-    return SingleTask(client, deadline, budget_ms, long, message, done)
+    return SingleTask(client, deadline, budget_ms, long, job, done)
+
+
+def label(job: Job) -> str:
+    """A single task's name, with ``@budget`` when its budget was cut."""
+    solve = jobs.decode(job.message)
+    assert isinstance(solve, jobs.SolveJob)
+    return solve.model if solve.timeout_ms is None else f"{solve.model}@{solve.timeout_ms:g}"
 
 
 def take_all(q: FairQueue, held: dict[str, int] | None = None) -> list[str]:
     out = []
     expired: list[Task] = []
     while (taken := q.take(NOW, lambda c: (held or {}).get(c, 0), expired)) is not None:
-        out.append(taken[1].message.decode().split("@")[0])
+        out.append(label(taken[1]).split("@")[0])
     return out
 
 
 def test_clients_are_served_round_robin_and_each_clients_requests_too() -> None:
     q = FairQueue(long_cap=1)
-    answers: dict[str, bytes] = {}
+    answers: dict[str, jobs.Answer] = {}
     for i in range(4):
         q.add(single("a", f"a{i}", answers))  # a busy client, first in line
     q.add(single("b", "b0", answers))
@@ -56,43 +71,43 @@ def test_clients_are_served_round_robin_and_each_clients_requests_too() -> None:
 
 def test_one_clients_long_jobs_never_take_every_worker() -> None:
     q = FairQueue(long_cap=1)
-    answers: dict[str, bytes] = {}
+    answers: dict[str, jobs.Answer] = {}
     for i in range(3):
         q.add(single("a", f"long{i}", answers, long=True))
     q.add(single("a", "short", answers))
     expired: list[Task] = []
     held = {"a": 1}  # a already holds one worker with a long job
     taken = q.take(NOW, lambda c: held.get(c, 0), expired)
-    assert taken is not None and taken[1].message == b"short"  # its short work still goes
+    assert taken is not None and label(taken[1]) == "short"  # its short work still goes
     assert q.take(NOW, lambda c: held.get(c, 0), expired) is None  # its long work waits
     q.add(single("b", "b-long", answers, long=True))
     taken = q.take(NOW, lambda c: held.get(c, 0), expired)
-    assert taken is not None and taken[1].message == b"b-long"  # another client's does not
+    assert taken is not None and label(taken[1]) == "b-long"  # another client's does not
     assert take_all(q, {"a": 0}) == ["long0", "long1", "long2"]
 
 
 def test_a_solve_gets_the_time_left_and_is_not_started_with_none_left() -> None:
     q = FairQueue()
-    answers: dict[str, bytes] = {}
+    answers: dict[str, jobs.Answer] = {}
     q.add(single("a", "gone", answers, deadline=NOW, budget_ms=5))  # no time left
     q.add(single("a", "short", answers, deadline=NOW + 0.004, budget_ms=5))  # 4 of its 5 ms left
     q.add(single("a", "fits", answers, deadline=NOW + 0.006, budget_ms=5))
     expired: list[Task] = []
     taken = q.take(NOW, lambda c: 0, expired)
-    assert taken is not None and taken[1].message == b"short@4"  # its budget cut to what is left
+    assert taken is not None and label(taken[1]) == "short@4"  # its budget cut to what is left
     assert taken[1].budget_ms == pytest.approx(4.0)
     taken = q.take(NOW, lambda c: 0, expired)
-    assert taken is not None and taken[1].message == b"fits" and taken[1].budget_ms == 5.0
+    assert taken is not None and label(taken[1]) == "fits" and taken[1].budget_ms == 5.0
     assert len(expired) == 1 and len(q) == 0
     expired[0].drop(int(Code.TIMED_OUT), "not started: deadline")
-    assert parse_pool_answer(answers["gone"]) == (int(Code.TIMED_OUT), "not started: deadline")
+    assert answers["gone"] == jobs.Failed(int(Code.TIMED_OUT), "not started: deadline")
     q.add(single("b", "old", answers, deadline=NOW + 1.0))
     assert q.expire(NOW + 0.5) == [] and len(q.expire(NOW + 1.0)) == 1
 
 
 def test_a_gone_clients_tasks_are_removed_and_others_kept() -> None:
     q = FairQueue()
-    answers: dict[str, bytes] = {}
+    answers: dict[str, jobs.Answer] = {}
     for i in range(3):
         q.add(single("gone", f"g{i}", answers))
     q.add(single("here", "h0", answers))
@@ -116,7 +131,7 @@ def test_a_gone_clients_tasks_are_removed_and_others_kept() -> None:
 )
 def test_every_task_is_handed_out_or_answered_exactly_once(ops: list[Any]) -> None:
     q = FairQueue(long_cap=1)
-    answers: dict[str, bytes] = {}
+    answers: dict[str, jobs.Answer] = {}
     handed: list[str] = []
     held: dict[str, int] = {}
     now = NOW
@@ -140,7 +155,7 @@ def test_every_task_is_handed_out_or_answered_exactly_once(ops: list[Any]) -> No
                 assert not (job.long and held.get(task.client, 0) >= 1), "long cap broken"
                 if job.long:
                     held[task.client] = held.get(task.client, 0) + 1
-                handed.append(job.message.decode().split("@")[0])
+                handed.append(label(job).split("@")[0])
         elif op == "expire":
             for t in q.expire(now):
                 t.drop(int(Code.TIMED_OUT), "x")
@@ -174,18 +189,19 @@ class FakeBatch:
         self.requeued += 1
 
     @staticmethod
-    def answer(job: Job, count: int | None = None) -> tuple[list[int], bytes]:
+    def answer(job: Job, count: int | None = None) -> tuple[list[int], jobs.ChunkAnswer]:
         """The indices a chunk holds and a worker's answer for its first ``count`` targets."""
-        model, _trace, sub, offset, slice_ms = msgpack.unpackb(job.message[1:], raw=False)
-        targets = msgpack.unpackb(sub, raw=False)["targets"]
+        chunk = jobs.decode(job.message)
+        assert isinstance(chunk, jobs.ChunkJob)
+        targets = msgpack.unpackb(chunk.request, raw=False)["targets"]
         idx = [t["i"] for t in targets]
-        assert idx[0] == offset and model == "m" and slice_ms <= 20.0
+        assert idx[0] == chunk.offset and chunk.model == "m" and chunk.slice_ms <= 20.0
         done = idx[: len(idx) if count is None else count]
         packed = b"".join(
             msgpack.packb({"error_code": 1, "error_name": "SUCCESS", "message": "", "i": i})
             for i in done
         )
-        return idx, b"C" + msgpack.packb([len(done), len(done), packed])
+        return idx, jobs.ChunkAnswer(len(done), len(done), packed)
 
     def reply(self) -> dict[str, Any]:
         assert len(self.replies) == 1, f"{len(self.replies)} replies"
@@ -196,15 +212,15 @@ class FakeBatch:
 def test_a_batch_hands_out_chunks_takes_back_what_a_slice_left_and_replies_in_order() -> None:
     b = FakeBatch(10, chunk=4)
     assert b.task.waiting() == 10
-    jobs = [b.task.next_job(NOW) for _ in range(3)]
-    assert all(j is not None for j in jobs) and b.task.next_job(NOW) is None
+    handed = [b.task.next_job(NOW) for _ in range(3)]
+    assert all(j is not None for j in handed) and b.task.next_job(NOW) is None
     assert b.task.waiting() == 0
     # the first chunk's slice ended after one target: three go back to the front
-    idx, ans = b.answer(jobs[0], count=1)  # type: ignore[arg-type]
+    idx, ans = b.answer(handed[0], count=1)  # type: ignore[arg-type]
     assert idx == [0, 1, 2, 3]
-    jobs[0].done(ans)  # type: ignore[union-attr]
+    handed[0].done(ans)  # type: ignore[union-attr]
     assert b.requeued == 1 and b.task.waiting() == 3 and not b.replies
-    for j in jobs[1:]:
+    for j in handed[1:]:
         j.done(b.answer(j)[1])  # type: ignore[union-attr, arg-type]
     rest = b.task.next_job(NOW)
     assert rest is not None and b.answer(rest)[0] == [1, 2, 3]
@@ -232,7 +248,7 @@ def test_a_batch_chunk_whose_worker_failed_is_answered_failure_in_place() -> Non
     b = FakeBatch(6, chunk=3)
     first, second = b.task.next_job(NOW), b.task.next_job(NOW)
     assert first is not None and second is not None
-    second.done(pool_answer(int(Code.FAILURE), "worker process died (exit code -9); retry"))
+    second.done(jobs.Failed(int(Code.FAILURE), "worker process died (exit code -9); retry"))
     first.done(b.answer(first)[1])
     r = b.reply()
     assert [x["error_name"] for x in r["results"]] == ["SUCCESS"] * 3 + ["FAILURE"] * 3
@@ -243,13 +259,17 @@ def test_no_batch_target_searches_past_the_deadline() -> None:
     b = FakeBatch(8, chunk=4, deadline=NOW + 0.012)  # 12 ms left, targets of 5 ms
     job = b.task.next_job(NOW)
     assert job is not None
-    _, _, sub, _, slice_ms = msgpack.unpackb(job.message[1:], raw=False)
+    chunk = jobs.decode(job.message)
+    assert isinstance(chunk, jobs.ChunkJob)
+    sub, slice_ms = chunk.request, chunk.slice_ms
     assert slice_ms == pytest.approx(7.0)  # 12 - 5: a target started by then ends by 12 ms
     assert msgpack.unpackb(sub, raw=False)["timeout_ms"] == 5.0
     assert job.budget_ms == pytest.approx(12.0)  # the watchdog's view: slice + one target
     late = b.task.next_job(NOW + 0.009)  # 3 ms left: one target, with those 3 ms
     assert late is not None
-    _, _, sub, _, slice_ms = msgpack.unpackb(late.message[1:], raw=False)
+    chunk = jobs.decode(late.message)
+    assert isinstance(chunk, jobs.ChunkJob)
+    sub, slice_ms = chunk.request, chunk.slice_ms
     assert slice_ms == 0 and msgpack.unpackb(sub, raw=False)["timeout_ms"] == pytest.approx(3.0)
     assert late.budget_ms == pytest.approx(3.0)
     assert not b.task.expired(NOW + 0.0119) and b.task.expired(NOW + 0.012)
@@ -296,10 +316,9 @@ def test_worker_stops_a_chunk_when_its_slice_has_passed() -> None:
     sub = msgpack.packb({"v": 1, "targets": [far] * 5, "timeout_ms": 2.0})
 
     def chunk(slice_ms: float) -> tuple[int, bytes]:
-        n, _, packed = msgpack.unpackb(
-            state.handle(b"B" + msgpack.packb(["ur5", False, sub, 0, slice_ms]))[1:]
-        )
-        return n, packed
+        answer = state.handle(jobs.ChunkJob("ur5", False, sub, 0, slice_ms))
+        assert isinstance(answer, jobs.ChunkAnswer)
+        return answer.answered, answer.results
 
     n, packed = chunk(0)
     assert n == 1 and len(list(msgpack.Unpacker(io.BytesIO(packed)))) == 1  # the first always runs

@@ -160,49 +160,71 @@ def test_config_from_toml(tmp_path: Path) -> None:
 
 
 def test_worker_state_solves_and_reports_per_target_errors() -> None:
-    from ik_service.wire.worker import _WorkerState
-
-    state = _WorkerState(["ur5"], Limits())
-    robot = state.registry.get("ur5")
     from ik_service.solver.types import pose_to_lists
+    from ik_service.wire import jobs
+    from ik_service.wire.worker import SolverState
 
+    state = SolverState(["ur5"], Limits())
+    robot = state.registry.get("ur5")
     p, q = pose_to_lists(robot.fk(robot.mid_values() + 0.1))
     good = {"position": p, "orientation": q}
     bad = {"position": [0, 0, float("nan")], "orientation": [0, 0, 0, 1]}
     single = state.handle(
-        b"S"
-        + msgpack.packb(["ur5", False, msgpack.packb({"v": 1, "request_id": 9, "target": good})])
+        jobs.SolveJob("ur5", False, msgpack.packb({"v": 1, "request_id": 9, "target": good}))
     )
-    reply = msgpack.unpackb(single[1:])
-    assert single[:1] == b"R" and reply["request_id"] == 9 and reply["error_code"] == 1
+    assert isinstance(single, jobs.SolveAnswer) and single.traces is None
+    reply = msgpack.unpackb(single.reply)
+    assert reply["request_id"] == 9 and reply["error_code"] == 1
     malformed = {"position": [0, 0], "orientation": [0, 0, 0, 1]}
     sub = msgpack.packb({"v": 1, "targets": [good, bad, good, malformed]})
-    chunk = state.handle(b"B" + msgpack.packb(["ur5", False, sub, 40]))
-    n, solved, packed = msgpack.unpackb(chunk[1:])
-    results = list(msgpack.Unpacker(io.BytesIO(packed)))
-    assert (n, solved) == (4, 2) and [r["error_code"] for r in results] == [1, -16, 1, -1001]
+    chunk = state.handle(jobs.ChunkJob("ur5", False, sub, 40, 1e6))
+    assert isinstance(chunk, jobs.ChunkAnswer)
+    results = list(msgpack.Unpacker(io.BytesIO(chunk.results)))
+    assert (chunk.answered, chunk.solved) == (4, 2)
+    assert [r["error_code"] for r in results] == [1, -16, 1, -1001]
     assert (
         results[3]["path"] == ["targets", 43, "position"] and "targets[43]" in results[3]["message"]
     )
-    traced = state.handle(
-        b"S" + msgpack.packb(["ur5", True, msgpack.packb({"v": 1, "target": good})])
-    )
-    assert traced[:1] == b"T"
-    _, traces = msgpack.unpackb(traced[1:])
-    assert traces[0]["trace"] and traces[0]["model"] == "ur5"
-    assert state.handle(b"Z" + msgpack.packb([]))[:1] == b"E"
+    traced = state.handle(jobs.SolveJob("ur5", True, msgpack.packb({"v": 1, "target": good})))
+    assert isinstance(traced, jobs.SolveAnswer) and traced.traces
+    assert traced.traces[0]["trace"] and traced.traces[0]["model"] == "ur5"
+
+
+def test_worker_messages_round_trip_and_unknown_ops_are_refused() -> None:
+    """Every job and answer survives the pipe encoding; a bad op or field count is a ValueError."""
+    from ik_service.wire import jobs
+
+    messages = [
+        jobs.SolveJob("ur5", True, b"\x80", 12.5, 3),
+        jobs.ChunkJob("ur5", False, b"\x80", 40, 2.0),
+        jobs.RegisterJob("m", "<robot/>", "tool", ["j1"], ["a", "b"], "d"),
+        jobs.UnregisterJob("m"),
+        jobs.SolveAnswer(b"\x80", [{"model": "ur5"}]),
+        jobs.ChunkAnswer(2, 1, b"\x80\x80", None),
+        jobs.Ack(),
+        jobs.Failed(-1, "why"),
+    ]
+    for message in messages:
+        assert jobs.decode(jobs.encode(message)) == message
+    with pytest.raises(ValueError, match="unknown worker message op"):
+        jobs.decode(b"Z" + msgpack.packb([]))
+    with pytest.raises(ValueError, match="SolveJob"):
+        jobs.decode(b"S" + msgpack.packb([1, 2, 3, 4, 5, 6, 7]))
 
 
 def test_worker_that_cannot_load_a_model_answers_a_clear_error():
     """The worker side of a registration failure: a clear code, never FAILURE with a traceback."""
+    from ik_service.wire import jobs
     from ik_service.wire.config import Limits
     from ik_service.wire.worker import SolverState
 
     from . import urdf_hostile
 
     state = SolverState(["panda"], Limits())
-    msg = b"M" + msgpack.packb(["broken", urdf_hostile.arm(axis="0 0 0"), "tool", [], [], ""])
-    assert state.handle(msg)[:1] == b"E"
+    answer = state.handle(
+        jobs.RegisterJob("broken", urdf_hostile.arm(axis="0 0 0"), "tool", [], [], "")
+    )
+    assert isinstance(answer, jobs.Failed) and answer.code == Code.INVALID_MODEL
     raw_request = msgpack.packb(
         {
             "v": 1,
@@ -210,8 +232,9 @@ def test_worker_that_cannot_load_a_model_answers_a_clear_error():
             "target": {"position": [0.4, 0.1, 0.5], "orientation": [0, 0, 0, 1]},
         }
     )
-    answer = state.handle(b"S" + msgpack.packb(["broken", False, raw_request, None, 0]))
-    reply = msgpack.unpackb(answer[1:])
+    solved = state.handle(jobs.SolveJob("broken", False, raw_request))
+    assert isinstance(solved, jobs.SolveAnswer)
+    reply = msgpack.unpackb(solved.reply)
     assert reply["error_name"] == "INVALID_MODEL" and "could not be loaded" in reply["message"]
     assert reply["request_id"] == 7
 
@@ -227,19 +250,20 @@ _TWO_LINK = (
 
 
 def test_a_worker_unregisters_a_model_and_forgets_it() -> None:
+    from ik_service.wire import jobs
     from ik_service.wire.worker import SolverState
 
     state = SolverState([], Limits())
-    m = msgpack.packb(["tl", _TWO_LINK, "tool", [], [], ""])
-    assert state.handle(b"M" + m) == b"R" and "tl" in state.registry
-    assert state.handle(b"U" + msgpack.packb(["tl"])) == b"R"
+    register = jobs.RegisterJob("tl", _TWO_LINK, "tool", [], [], "")
+    assert state.handle(register) == jobs.Ack() and "tl" in state.registry
+    assert state.handle(jobs.UnregisterJob("tl")) == jobs.Ack()
     assert "tl" not in state.registry and "tl" not in state.solvers
-    assert state.handle(b"U" + msgpack.packb(["tl"])) == b"R"  # not there: nothing to do
+    assert state.handle(jobs.UnregisterJob("tl")) == jobs.Ack()  # not there: nothing to do
     target = {"position": [0.5, 0, 0], "orientation": [0, 0, 0, 1]}
-    solve = msgpack.packb(["tl", False, msgpack.packb({"v": 1, "target": target})])
-    reply = msgpack.unpackb(state.handle(b"S" + solve)[1:])
-    assert reply["error_name"] == "INVALID_GROUP_NAME"
-    assert state.handle(b"M" + m) == b"R"  # and may register it again
+    solved = state.handle(jobs.SolveJob("tl", False, msgpack.packb({"v": 1, "target": target})))
+    assert isinstance(solved, jobs.SolveAnswer)
+    assert msgpack.unpackb(solved.reply)["error_name"] == "INVALID_GROUP_NAME"
+    assert state.handle(register) == jobs.Ack()  # and may register it again
 
 
 def test_one_child_builds_many_models_and_a_crash_costs_only_its_model() -> None:

@@ -133,6 +133,20 @@ class SolveOptions:
         object.__setattr__(self, "kernel_params", kernel_params)
         object.__setattr__(self, "kernel_record", record(kernel_params))
 
+    def with_rng_seed(self, rng_seed: int | None) -> SolveOptions:
+        """These options with another ``rng_seed``.
+
+        ``rng_seed`` is not validated (any integer or None) and every other field is this one's,
+        already checked, so the copy skips :meth:`__post_init__`: requests that each bring their
+        own seed reuse cached options at the cost of a dict copy.
+        """
+        if rng_seed == self.rng_seed:
+            return self
+        out = object.__new__(SolveOptions)
+        out.__dict__.update(self.__dict__)
+        out.__dict__["rng_seed"] = rng_seed
+        return out
+
     kernel_params: KernelParams = field(init=False, repr=False, compare=False)
     kernel_record: np.ndarray = field(init=False, repr=False, compare=False)
     """:attr:`kernel_params` as the record the kernel takes."""

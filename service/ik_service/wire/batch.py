@@ -1,18 +1,18 @@
 """A batch solve request as a pool task: chunks handed out one at a time, one reply in order.
 
 The targets are cut into ranges of at most ``chunk_targets``. Each range goes to a worker as one
-``B`` message with a time slice: the worker stops starting targets once the slice has passed (it
-always solves at least one) and answers for the targets it did; the rest of the range goes back
-to the front of the task and the task back into the pool's queue. So a chunk holds a worker for
-at most about ``slice + timeout_ms``, whatever the batch's size, and other clients get a worker
-between the chunks.
+:class:`~ik_service.wire.jobs.ChunkJob` with a time slice: the worker stops starting targets once
+the slice has passed (it always solves at least one) and answers for the targets it did; the rest
+of the range goes back to the front of the task and the task back into the pool's queue. So a
+chunk holds a worker for at most about ``slice + timeout_ms``, whatever the batch's size, and
+other clients get a worker between the chunks.
 
 No target gets more than the time left before the deadline (the slice ends early enough for a
 target to end by it, and the last one gets what is left). When the task is dropped (its deadline
 passed, its client is gone, the service stops) no further chunk starts; chunks already running
-finish. The reply is sent once, when nothing is running
-any more: the results in request order, each target that was never started (or whose worker
-failed) carrying the reason as its own error (``TIMED_OUT`` without a solution, or ``FAILURE``).
+finish. The reply is sent once, when nothing is running any more: the results in request order,
+each target that was never started (or whose worker failed) carrying the reason as its own error
+(``TIMED_OUT`` without a solution, or ``FAILURE``).
 """
 
 from __future__ import annotations
@@ -22,11 +22,10 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any
 
-import msgpack
+from ik_contract.codes import Code
 
-from ik_service.wire import codec
-from ik_service.wire.codes import Code
-from ik_service.wire.fairq import Job, Task, parse_pool_answer
+from ik_service.wire import codec, jobs
+from ik_service.wire.fairq import Job, Task
 
 
 class BatchTask(Task):
@@ -107,12 +106,9 @@ class BatchTask(Task):
         else:  # targets started within the slice end by the deadline
             slice_ms = min(self.chunk_ms, left_ms - self.budget_ms)
             budget = slice_ms + self.budget_ms
-        msg = b"B" + msgpack.packb(
-            [self.model, self.trace, msgpack.packb(sub, use_bin_type=True), a, slice_ms],
-            use_bin_type=True,
-        )
+        job = jobs.ChunkJob(self.model, self.trace, codec.encode(sub), a, slice_ms)
         return Job(
-            msg,
+            jobs.encode(job),
             lambda answer: self._done(a, b, answer),
             budget_ms=budget,
             client=self.client,
@@ -140,27 +136,23 @@ class BatchTask(Task):
         self._finished = True
         return True
 
-    def _done(self, a: int, b: int, answer: bytes) -> None:
-        kind, body = answer[:1], answer[1:]
+    def _done(self, a: int, b: int, answer: jobs.Answer) -> None:
         part: tuple[int, int, bytes] | None = None
         failed: tuple[int, int, int, str] | None = None
         count, solved = 0, 0
-        if kind == b"T":
-            body, traces = msgpack.unpackb(body, raw=False)
-            self._emit(traces)
-            kind = b"C"
-        if kind == b"C":
-            count, solved, packed = msgpack.unpackb(body, raw=False)
+        if isinstance(answer, jobs.ChunkAnswer):
+            if answer.traces:
+                self._emit(answer.traces)
+            count, solved = answer.answered, answer.solved
             if 1 <= count <= b - a:
-                part = (a, count, packed)
+                part = (a, count, answer.results)
             else:
                 failed = (a, b - a, int(Code.FAILURE), f"worker answered {count} of {b - a}")
                 count = 0
-        elif kind == b"X":
-            code, message = parse_pool_answer(answer)
-            failed = (a, b - a, code, message)
+        elif isinstance(answer, jobs.Failed):
+            failed = (a, b - a, answer.code, answer.message)
         else:
-            failed = (a, b - a, int(Code.FAILURE), f"worker error: {body!r}")
+            failed = (a, b - a, int(Code.FAILURE), f"worker answered {type(answer).__name__}")
         requeue = False
         with self._lock:
             self._running -= 1
@@ -185,8 +177,7 @@ class BatchTask(Task):
         segments: list[tuple[int, int, bytes]] = list(self._parts)
         not_started = 0
         for start, count, code, message in self._failed:
-            item = codec.body(None, Code(code), message)
-            del item["v"], item["request_id"]
+            item = codec.result_item(codec.body(None, Code(code), message))
             segments.append((start, count, codec.encode(item) * count))
             if code == Code.TIMED_OUT:
                 not_started += count
@@ -208,16 +199,7 @@ class BatchTask(Task):
             else ""
         )
         head = codec.body(rid, Code.SUCCESS, message, solved=self._solved)
-        packer = msgpack.Packer(use_bin_type=True)
-        out = bytearray(packer.pack_map_header(len(head) + 1))
-        for k, v in head.items():
-            out += packer.pack(k)
-            out += packer.pack(v)
-        out += packer.pack("results")
-        out += packer.pack_array_header(self.n)
-        for _, _, packed in segments:
-            out += packed
-        self._reply(bytes(out))
+        self._reply(codec.batch_reply(head, self.n, [packed for _, _, packed in segments]))
 
 
 __all__ = ["BatchTask"]

@@ -14,7 +14,7 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
-import ik_schemas
+import ik_contract
 import msgpack
 import numpy as np
 
@@ -24,7 +24,7 @@ from ik_service.models.robot import RobotModel
 from ik_service.solver.types import parse_pose
 from ik_service.wire.codes import Code, code_of
 
-VERSION = ik_schemas.VERSION
+VERSION = ik_contract.VERSION
 ENCODING = "application/msgpack"
 
 
@@ -86,9 +86,9 @@ def check(message: Any, schema: str, defer: str | None = None) -> dict[str, Any]
             checked = dict(message)
             checked[defer] = items[:1]
     try:
-        ik_schemas.validator(schema)(checked)
-    except ik_schemas.JsonSchemaValueException as exc:
-        path = ik_schemas.error_path(exc)
+        ik_contract.validator(schema)(checked)
+    except ik_contract.JsonSchemaValueException as exc:
+        path = ik_contract.error_path(exc)
         hint = ""
         definition = exc.definition if isinstance(exc.definition, dict) else {}
         if exc.rule in ("anyOf", "oneOf") and definition.get("description"):
@@ -123,6 +123,35 @@ def error_body(request_id: Any, exc: BaseException) -> dict[str, Any]:
     return body(request_id, Code.FAILURE, f"internal error: {type(exc).__name__}: {exc}")
 
 
+def result_item(outcome: BaseException | dict[str, Any]) -> dict[str, Any]:
+    """One target's item of a batch reply for an error (an exception, or a reply map).
+
+    The envelope's status fields without ``v`` and ``request_id`` (the batch reply has those).
+    """
+    item = error_body(None, outcome) if isinstance(outcome, BaseException) else dict(outcome)
+    item.pop("v", None)
+    item.pop("request_id", None)
+    return item
+
+
+def batch_reply(head: dict[str, Any], n: int, results: list[bytes]) -> bytes:
+    """A batch reply: ``head``'s fields, then ``results`` (``n`` items, already encoded).
+
+    The items come from the workers as encoded bytes; they are joined into the reply's
+    ``results`` array without being decoded again.
+    """
+    packer = msgpack.Packer(use_bin_type=True)
+    out = bytearray(packer.pack_map_header(len(head) + 1))
+    for k, v in head.items():
+        out += packer.pack(k)
+        out += packer.pack(v)
+    out += packer.pack("results")
+    out += packer.pack_array_header(n)
+    for part in results:
+        out += part
+    return bytes(out)
+
+
 def encode(reply: dict[str, Any]) -> bytes:
     """Reply map -> msgpack bytes."""
     out: bytes = msgpack.packb(reply, use_bin_type=True)
@@ -154,9 +183,9 @@ def stream(payload: bytes, schema: str, token: str | None) -> dict[str, Any]:
     if token is not None and not token_matches(msg, token):
         raise Rejected("message without the session's token (only its owner may send it)")
     try:
-        ik_schemas.validator(schema)(msg)
-    except ik_schemas.JsonSchemaValueException as exc:
-        where = ".".join(str(p) for p in ik_schemas.error_path(exc)) or "message"
+        ik_contract.validator(schema)(msg)
+    except ik_contract.JsonSchemaValueException as exc:
+        where = ".".join(str(p) for p in ik_contract.error_path(exc)) or "message"
         raise Rejected(f"{where}: {exc.message}") from None
     return dict(msg)
 
@@ -229,6 +258,7 @@ __all__ = [
     "VERSION",
     "Rejected",
     "Undecodable",
+    "batch_reply",
     "body",
     "check",
     "decode",
@@ -237,6 +267,7 @@ __all__ = [
     "finite_or_none",
     "ref_message",
     "request_id_of",
+    "result_item",
     "state_values",
     "status_message",
     "stream",

@@ -1,42 +1,14 @@
 """The one table that maps each :mod:`ik_service.errors` class to a wire error code.
 
-Codes reuse MoveIt's ``moveit_msgs/MoveItErrorCodes`` numbers where the meanings overlap; the rest
-are in the project range (from -1001 down). ``schemas/README.md`` documents the same table; a unit
-test keeps both in step.
+The codes themselves (numbers, names, meanings) are the contract's: :mod:`ik_contract.codes`.
 """
 
 from __future__ import annotations
 
-import enum
+from ik_contract.codes import Code
 
 from ik_service import errors
 from ik_service.solver.types import Status
-
-
-class Code(enum.IntEnum):
-    """Wire error codes (``error_code``; ``error_name`` is the member name)."""
-
-    SUCCESS = 1
-    FAILURE = 99999
-    TIMED_OUT = -6
-    INVALID_GROUP_NAME = -15
-    INVALID_GOAL_CONSTRAINTS = -16
-    INVALID_ROBOT_STATE = -17
-    INVALID_LINK_NAME = -18
-    NO_IK_SOLUTION = -31
-    MALFORMED_REQUEST = -1001
-    UNSUPPORTED_VERSION = -1002
-    BUSY = -1003
-    TOO_LARGE = -1004
-    UNKNOWN_SESSION = -1005
-    SESSION_LIMIT = -1006
-    INVALID_OPTIONS = -1007
-    INVALID_MODEL = -1008
-    MODEL_EXISTS = -1009
-    INVALID_JOINT_NAME = -1010
-    INVALID_SESSION_TOKEN = -1011
-    MODEL_READ_ONLY = -1012
-
 
 ERROR_CODES: dict[type[errors.IKError], Code] = {
     errors.ModelNotFound: Code.INVALID_GROUP_NAME,

@@ -79,6 +79,40 @@ class Limits:
         )
 
 
+@dataclass
+class SessionsConfig:
+    """Streaming sessions of this instance (the TOML ``[sessions]`` table).
+
+    Attributes:
+        max_sessions: most sessions open at once (SESSION_LIMIT past it).
+        threads: tick threads; sessions are spread over them.
+        realtime_priority: ``SCHED_FIFO`` priority of the tick threads, 1-99; 0 keeps the normal
+            policy. Where the OS refuses (no root or ``CAP_SYS_NICE``) the threads log a warning
+            and run normally; they sleep until each deadline either way, so this only makes
+            their wake-ups punctual on a busy machine.
+        switch_interval: ``sys.setswitchinterval`` of the service process [s] (set at start):
+            shorter makes tick wake-ups less late when other Python threads compute.
+    """
+
+    max_sessions: int = 64
+    threads: int = 1
+    realtime_priority: int = 10
+    switch_interval: float = 0.001
+
+    def validate(self) -> None:
+        """Check the values (InvalidOptions naming the bad one and the valid range)."""
+        checks = {
+            "max_sessions": (isinstance(self.max_sessions, int), 1, 10_000),
+            "threads": (isinstance(self.threads, int), 1, 64),
+            "realtime_priority": (isinstance(self.realtime_priority, int), 0, 99),
+            "switch_interval": (isinstance(self.switch_interval, int | float), 1e-5, 0.1),
+        }
+        for name, (typed, lo, hi) in checks.items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not typed or not lo <= value <= hi:
+                raise InvalidOptions(f"sessions.{name} must be in [{lo:g}, {hi:g}], got {value!r}")
+
+
 def default_data_dir() -> str:
     """The per-user data directory: ``$XDG_STATE_HOME/ik-service``, else ``~/.local/state/...``.
 
@@ -104,6 +138,7 @@ class ServiceConfig:
         data_dir: where registered models are stored (``ik_service.wire.store``); None keeps
             them in memory only (lost on restart). Default: :func:`default_data_dir`.
         limits: see :class:`Limits`.
+        sessions: see :class:`SessionsConfig`.
         zenoh: zenoh settings from the TOML ``[zenoh]`` table (``mode``, ``connect``, ``listen``,
             ``config``, ``multicast_scouting``, ``cfg``); flags override them.
     """
@@ -114,6 +149,7 @@ class ServiceConfig:
     fast_path: bool = True
     data_dir: str | None = field(default_factory=default_data_dir)
     limits: Limits = field(default_factory=Limits)
+    sessions: SessionsConfig = field(default_factory=SessionsConfig)
     zenoh: dict[str, Any] = field(default_factory=dict)
 
     def validate(self) -> ServiceConfig:
@@ -136,6 +172,7 @@ class ServiceConfig:
             value = getattr(self.limits, f.name)
             if not isinstance(value, int | float) or value <= 0:
                 raise InvalidOptions(f"limits.{f.name} must be a positive number, got {value!r}")
+        self.sessions.validate()
         lim = self.limits
         if lim.max_queued_targets < lim.max_batch:
             raise InvalidOptions(
@@ -155,7 +192,8 @@ def load_toml(path: str | Path) -> ServiceConfig:
 
     The file has a ``[service]`` table (``models``, ``workers``, ``log_level``, ``fast_path``,
     ``data_dir``: a path, ``~`` expanded, or ``""`` for no data directory), a ``[limits]`` table
-    (the fields of :class:`Limits`) and a ``[zenoh]`` table.
+    (the fields of :class:`Limits`), a ``[sessions]`` table (the fields of
+    :class:`SessionsConfig`) and a ``[zenoh]`` table.
 
     Raises:
         InvalidOptions: on an unreadable file or an unknown key.
@@ -164,7 +202,7 @@ def load_toml(path: str | Path) -> ServiceConfig:
         data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
     except (OSError, tomllib.TOMLDecodeError) as exc:
         raise InvalidOptions(f"cannot read config file {path}: {exc}") from exc
-    known = {"service", "limits", "zenoh"}
+    known = {"service", "limits", "sessions", "zenoh"}
     unknown = set(data) - known
     if unknown:
         raise InvalidOptions(f"unknown tables {sorted(unknown)} in {path}; valid: {sorted(known)}")
@@ -180,7 +218,15 @@ def load_toml(path: str | Path) -> ServiceConfig:
         raise InvalidOptions(
             f"unknown [limits] keys {sorted(set(lim) - lim_valid)}; valid: {sorted(lim_valid)}"
         )
-    cfg = ServiceConfig(limits=Limits(**lim), zenoh=dict(data.get("zenoh", {})))
+    sess = dict(data.get("sessions", {}))
+    sess_valid = {f.name for f in fields(SessionsConfig)}
+    if set(sess) - sess_valid:
+        raise InvalidOptions(
+            f"unknown [sessions] keys {sorted(set(sess) - sess_valid)}; valid: {sorted(sess_valid)}"
+        )
+    cfg = ServiceConfig(
+        limits=Limits(**lim), sessions=SessionsConfig(**sess), zenoh=dict(data.get("zenoh", {}))
+    )
     for key, value in svc.items():
         setattr(cfg, key, value)
     if isinstance(cfg.data_dir, str):
@@ -188,4 +234,4 @@ def load_toml(path: str | Path) -> ServiceConfig:
     return cfg.validate()
 
 
-__all__ = ["Limits", "ServiceConfig", "default_data_dir", "load_toml"]
+__all__ = ["Limits", "ServiceConfig", "SessionsConfig", "default_data_dir", "load_toml"]

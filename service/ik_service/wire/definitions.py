@@ -22,17 +22,18 @@ import threading
 import time
 from typing import Any
 
-import ik_schemas
-import msgpack
+import ik_contract
 import zenoh
+from ik_contract import keys
+from ik_contract.codes import Code
 
-from ik_service.errors import IKError
-from ik_service.wire import codec
-from ik_service.wire.store import BadRecord, Record
+from ik_service.errors import IKError, ModelNotFound, ModelReadOnly
+from ik_service.models import Registry
+from ik_service.wire import codec, queries
+from ik_service.wire.store import BadRecord, Record, Store
 
 log = logging.getLogger("ik_service.wire.definitions")
 
-PREFIX = "ik/v1"
 WAIT_S = 1.0
 """How long a starting instance connected to something waits to see another instance [s]."""
 TIMEOUT_S = 5.0
@@ -41,7 +42,7 @@ TIMEOUT_S = 5.0
 
 def other_services(session: zenoh.Session) -> list[str]:
     """Zenoh ids of the service instances whose liveliness token is visible."""
-    replies = session.liveliness().get(f"{PREFIX}/alive/service/*", timeout=1.0)
+    replies = session.liveliness().get(keys.service_alive(), timeout=1.0)
     return sorted(str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None)
 
 
@@ -74,11 +75,11 @@ def fetch(
         if time.monotonic() > deadline:
             return [], []
         pause.wait(0.01)
-    validate = ik_schemas.validator("definition_reply")
+    validate = ik_contract.validator("definition_reply")
     records: list[Record] = []
     replies = session.get(
-        f"{PREFIX}/*/svc/definition",
-        payload=msgpack.packb({"v": codec.VERSION}),
+        keys.svc("*", "definition"),
+        payload=codec.encode({"v": codec.VERSION}),
         target=zenoh.QueryTarget.ALL,
         consolidation=zenoh.ConsolidationMode.NONE,
         timeout=timeout_s,
@@ -90,11 +91,11 @@ def fetch(
         try:
             message: Any = codec.decode(reply.ok.payload.to_bytes(), max_bytes)
             validate(message)
-            if message.get("error_code") != 1:
+            if message.get("error_code") != Code.SUCCESS:
                 continue
-            parts = key.split("/")
-            records.append(Record.from_wire(message, parts[2] if len(parts) == 5 else ""))
-        except (codec.Undecodable, IKError, ik_schemas.JsonSchemaValueException, BadRecord) as exc:
+            parsed = keys.parse_svc(key)
+            records.append(Record.from_wire(message, parsed[0] if parsed else ""))
+        except (codec.Undecodable, IKError, ik_contract.JsonSchemaValueException, BadRecord) as exc:
             log.error(
                 "definition from another instance skipped",
                 extra={"key": key, "reason": f"{type(exc).__name__}: {exc}"},
@@ -102,4 +103,44 @@ def fetch(
     return seen, records
 
 
-__all__ = ["TIMEOUT_S", "WAIT_S", "fetch", "other_services"]
+def answer(
+    query: zenoh.Query,
+    key: str,
+    request: dict[str, Any],
+    store: Store,
+    registry: Registry,
+    presets: frozenset[str],
+    zid: str,
+) -> None:
+    """Answer ``ik/v1/<model or *>/svc/definition``: one reply per matching record.
+
+    A concrete model id with no record gets one error reply (a preset: MODEL_READ_ONLY, else
+    INVALID_GROUP_NAME); a wildcard query with no match gets none (other instances answer).
+    """
+    rid = request.get("request_id")
+    wanted = zenoh.KeyExpr(key)
+    sent = 0
+    try:
+        for rec in store.records():
+            if rec.registered and (rec.model not in registry or rec.model in presets):
+                continue  # not served here (it failed to load)
+            rkey = zenoh.KeyExpr(keys.svc(rec.model, "definition"))
+            if wanted.intersects(rkey):
+                body = codec.body(rid, Code.SUCCESS, "", **rec.to_wire(), service=zid)
+                query.reply(rkey, codec.encode(body), encoding=queries.ENCODING)
+                sent += 1
+        parsed = keys.parse_svc(key)
+        if not sent and parsed is not None:
+            model = parsed[0]
+            exc: IKError = (
+                ModelReadOnly(model, "sent as a definition")
+                if model in presets
+                else ModelNotFound(model, [m for m in registry.ids() if m not in presets])
+            )
+            query.reply(query.key_expr, codec.encode(codec.error_body(rid, exc)),
+                        encoding=queries.ENCODING)  # fmt: skip
+    finally:
+        query.drop()
+
+
+__all__ = ["TIMEOUT_S", "WAIT_S", "answer", "fetch", "other_services"]

@@ -27,7 +27,7 @@ from collections import OrderedDict, deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
-import msgpack
+from ik_service.wire import jobs
 
 _ANON = itertools.count(1)
 
@@ -37,28 +37,15 @@ def anonymous_client() -> str:
     return f"request-{next(_ANON)}"
 
 
-def pool_answer(code: int, message: str) -> bytes:
-    """A pool-made answer to a job: ``X`` + ``[code, message]``.
-
-    For a job never started, or whose worker failed; ``done`` callbacks get it like a worker's.
-    """
-    return b"X" + msgpack.packb([int(code), message], use_bin_type=True)
-
-
-def parse_pool_answer(answer: bytes) -> tuple[int, str]:
-    """``(code, message)`` of an answer made by :func:`pool_answer`."""
-    code, message = msgpack.unpackb(answer[1:], raw=False)
-    return int(code), str(message)
-
-
 @dataclass(eq=False)
 class Job:
     """One message for a worker and what to do with its answer.
 
     Attributes:
-        message: op byte + msgpack (see :mod:`ik_service.wire.worker`).
-        done: called once with the worker's answer bytes, or with a :func:`pool_answer` when the
-            job was never started or its worker died or stopped responding.
+        message: the encoded job (:func:`ik_service.wire.jobs.encode`).
+        done: called once with the worker's answer, or with a pool-made
+            :class:`~ik_service.wire.jobs.Failed` when the job was never started or its worker
+            died or stopped responding.
         internal: a registration replay (not counted against the queue bound).
         budget_ms: the job's time budget [ms]: the watchdog replaces a worker that has not
             answered within it plus ``limits.watchdog_margin_ms``.
@@ -68,7 +55,7 @@ class Job:
     """
 
     message: bytes
-    done: Callable[[bytes], None]
+    done: Callable[[jobs.Answer], None]
     internal: bool = False
     budget_ms: float = 60_000.0
     client: str = ""
@@ -123,7 +110,7 @@ class SingleTask(Task):
 
     Args:
         client, deadline, budget_ms, long: see :class:`Task`.
-        message: builds the job's message for a budget [ms], or for None (the full budget).
+        job: builds the job for a budget [ms], or for None (the full budget).
         done: its answer callback (see :class:`Job`).
     """
 
@@ -133,32 +120,32 @@ class SingleTask(Task):
         deadline: float,
         budget_ms: float,
         long: bool,
-        message: Callable[[float | None], bytes],
-        done: Callable[[bytes], None],
+        job: Callable[[float | None], jobs.SolveJob],
+        done: Callable[[jobs.Answer], None],
     ) -> None:
         super().__init__(client, deadline, budget_ms, long)
-        self._message: Callable[[float | None], bytes] | None = message
+        self._job: Callable[[float | None], jobs.SolveJob] | None = job
         self._done = done
 
     def next_job(self, now: float) -> Job | None:
         """The one job (then None), its budget cut to the time left."""
-        if self._message is None:
+        if self._job is None:
             return None
         left_ms = (self.deadline - now) * 1e3
         budget = min(self.budget_ms, left_ms)
-        message = self._message(None if budget >= self.budget_ms else budget)
-        self._message = None
-        return Job(message, self._done, False, budget, self.client, self.long)
+        job = self._job(None if budget >= self.budget_ms else budget)
+        self._job = None
+        return Job(jobs.encode(job), self._done, False, budget, self.client, self.long)
 
     def waiting(self) -> int:
         """1 until the job is handed out, then 0."""
-        return 0 if self._message is None else 1
+        return 0 if self._job is None else 1
 
     def drop(self, code: int, message: str) -> None:
         """Answer the job with ``code`` and ``message`` unless it was handed out."""
-        if self._message is not None:
-            self._message = None
-            self._done(pool_answer(code, message))
+        if self._job is not None:
+            self._job = None
+            self._done(jobs.Failed(int(code), message))
 
 
 @dataclass
@@ -276,6 +263,4 @@ __all__ = [
     "SingleTask",
     "Task",
     "anonymous_client",
-    "parse_pool_answer",
-    "pool_answer",
 ]

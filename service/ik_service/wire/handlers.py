@@ -75,14 +75,14 @@ def options(request: dict[str, Any], limits: Limits, record: bool = False) -> So
     """
     base = base_options(request, limits, record)
     rng_seed = request.get("rng_seed")
-    return base if rng_seed is None else with_rng_seed(base, rng_seed)
+    return base.with_rng_seed(rng_seed)
 
 
 def base_options(request: dict[str, Any], limits: Limits, record: bool = False) -> SolveOptions:
     """:func:`options` without the request's ``rng_seed`` (cached per distinct option set).
 
     Clients often send a new ``rng_seed`` with every request, so the cache leaves it out and
-    :func:`with_rng_seed` adds it.
+    :meth:`SolveOptions.with_rng_seed` adds it.
 
     Raises:
         InvalidOptions: on a value outside its range (including the service's limits).
@@ -98,21 +98,6 @@ def base_options(request: dict[str, Any], limits: Limits, record: bool = False) 
             _OPTIONS_CACHE.clear()
         _OPTIONS_CACHE[key] = cached
     return cached
-
-
-def with_rng_seed(opts: SolveOptions, rng_seed: int | None) -> SolveOptions:
-    """``opts`` with another ``rng_seed``: ``dataclasses.replace`` without its ~14 us.
-
-    ``SolveOptions.__post_init__`` does not check ``rng_seed`` (any integer or None; the schema
-    checked it is an integer) and every other field comes from the validated ``opts``, so the
-    copy skips the validation.
-    """
-    if opts.rng_seed == rng_seed:
-        return opts
-    out = object.__new__(SolveOptions)
-    out.__dict__.update(opts.__dict__)
-    out.__dict__["rng_seed"] = rng_seed
-    return out
 
 
 def _freeze(value: Any) -> Any:
@@ -325,5 +310,4 @@ __all__ = [
     "result_fields",
     "seed",
     "target_pose",
-    "with_rng_seed",
 ]

@@ -17,7 +17,13 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from ik_client.zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, options_from_args
+from ik_contract.zconfig import (
+    DEFAULT_ENDPOINT,
+    add_zenoh_arguments,
+    connect_problem,
+    options_from_args,
+)
+
 from ik_service.errors import IKError
 from ik_service.wire.config import ServiceConfig, load_toml
 from ik_service.wire.logs import setup_logging
@@ -93,6 +99,18 @@ def parser() -> argparse.ArgumentParser:
         help="a worker that has not answered within its job's budget plus this [ms] is "
         "replaced (default 2000)",
     )
+    g = p.add_argument_group("sessions ([sessions] table)")
+    g.add_argument("--max-sessions", type=int, help="most streaming sessions open at once")
+    g.add_argument("--session-threads", type=int, help="tick threads the sessions share")
+    g.add_argument(
+        "--realtime",
+        type=int,
+        metavar="PRIO",
+        help="SCHED_FIFO priority of the tick threads, 1-99 (0: the normal policy)",
+    )
+    g.add_argument(
+        "--switch-interval", type=float, metavar="S", help="the process's GIL switch interval [s]"
+    )
     p.add_argument("--log-level", choices=("debug", "info", "warning", "error"))
     try:
         from ik_service.trace import add_trace_arguments
@@ -137,6 +155,15 @@ def build(args: argparse.Namespace) -> tuple[ServiceConfig, Any]:
         value = getattr(args, name)
         if value is not None:
             setattr(cfg.limits, name, value)
+    for flag, name in (
+        ("max_sessions", "max_sessions"),
+        ("session_threads", "threads"),
+        ("realtime", "realtime_priority"),
+        ("switch_interval", "switch_interval"),
+    ):
+        value = getattr(args, flag)
+        if value is not None:
+            setattr(cfg.sessions, name, value)
     cfg.validate()
     zopts = options_from_args(
         args, default_mode="peer", default_listen=[DEFAULT_ENDPOINT], base=cfg.zenoh
@@ -145,17 +172,22 @@ def build(args: argparse.Namespace) -> tuple[ServiceConfig, Any]:
 
 
 def attach_tracer(args: argparse.Namespace, service: Any) -> Any:
-    """Connect the ``--rerun-*`` tracer (``ik_service.trace``) to the service's hooks, if asked."""
+    """Connect the ``--rerun-*`` tracer (``ik_service.trace``) to the service, if asked."""
     if not any(getattr(args, a, None) for a in ("rerun_save", "rerun_connect", "rerun_serve")):
         return None
     from ik_service.trace import tracer_from_args
+    from ik_service.wire.service import Hooks
 
     tracer = tracer_from_args(args, service.registry.get)
     if tracer is None:
         return None
-    service.tracer = lambda ev: tracer.log_solve(ev.model, None, ev.to_result(), ev.target_pose())
-    service.row_factory = tracer.row_factory
-    service.on_session_closed = tracer.end_session
+    service.attach(
+        Hooks(
+            solve=lambda ev: tracer.log_solve(ev.model, None, ev.to_result(), ev.target_pose()),
+            row_factory=tracer.row_factory,
+            on_session_closed=tracer.end_session,
+        )
+    )
     return tracer
 
 
@@ -165,9 +197,7 @@ def start_error(exc: Exception, zconf: Any) -> str:
     That is: an unreadable TLS file, a router that refused the certificate, or nothing listening.
     """
     if "Unable to connect" in str(exc):
-        from ik_client.diagnose import connect_error
-
-        return str(connect_error(zconf, exc))
+        return connect_problem(zconf, exc)
     return str(exc)
 
 

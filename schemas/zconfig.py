@@ -12,6 +12,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import re
+import socket
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -168,10 +171,90 @@ def zenoh_config(opts: ZenohOptions) -> zenoh.Config:
     return conf
 
 
+def _endpoints(conf: zenoh.Config) -> list[str]:
+    """The connect endpoints of a zenoh config (a list, or lists per mode)."""
+    try:
+        value = json.loads(conf.get_json("connect/endpoints"))
+    except Exception:
+        return []
+    if isinstance(value, dict):
+        return [str(e) for v in value.values() for e in (v or [])]
+    return [str(e) for e in value or []]
+
+
+def _tcp_reachable(endpoint: str, timeout: float = 0.5) -> bool | None:
+    """Whether a TCP connection to a ``tcp/``, ``tls/`` or ``ws/`` endpoint succeeds (else None)."""
+    proto, _, rest = endpoint.partition("/")
+    if proto not in ("tcp", "tls", "ws"):
+        return None
+    host, sep, port = rest.split("#", 1)[0].split("?", 1)[0].rpartition(":")
+    if not sep or not port.isdigit():
+        return None
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout):
+            return True
+    except OSError:
+        return False
+
+
+TLS_FILES = (
+    "root_ca_certificate",
+    "connect_certificate",
+    "connect_private_key",
+    "listen_certificate",
+    "listen_private_key",
+)
+"""The ``transport/link/tls`` settings that name files."""
+
+
+def _unreadable_tls_files(conf: zenoh.Config) -> list[str]:
+    """``setting: path`` for each TLS file the config names that cannot be read."""
+    out = []
+    for name in TLS_FILES:
+        try:
+            path = json.loads(conf.get_json(f"transport/link/tls/{name}"))
+        except Exception:
+            continue
+        if isinstance(path, str) and path and not os.access(path, os.R_OK):
+            out.append(f"transport/link/tls/{name}: {path}")
+    return out
+
+
+def connect_problem(conf: zenoh.Config, exc: Exception | str) -> str:
+    """Why ``zenoh.open(conf)`` failed, in one line a user can act on.
+
+    Checks the TLS files the config names, then probes the connect endpoints over TCP: nothing
+    listening, or something listening that refused the zenoh link (credentials, or ``tcp/``
+    against a ``tls/`` listener).
+    """
+    detail = re.sub(r"\s+at \S+\.rs:\d+\.?$", "", str(exc).strip())  # drop zenoh's source line
+    missing = _unreadable_tls_files(conf)
+    if missing:
+        return f"could not open a zenoh session: cannot read {'; '.join(missing)} (zenoh: {detail})"
+    endpoints = _endpoints(conf)
+    where = ", ".join(endpoints) or "the configured endpoints"
+    probes = [_tcp_reachable(e) for e in endpoints]
+    if any(p is True for p in probes):
+        return (
+            f"could not open a zenoh session: {where} accepts TCP connections but refused the "
+            "zenoh link. With TLS client certificates or user/password (SECURITY.md) the router "
+            "did not accept this client's credentials: no certificate, one from another CA or "
+            "expired, a router name the certificate does not match, a wrong password; or tcp/ "
+            f"was used against a tls/ listener (zenoh: {detail})"
+        )
+    if probes and all(p is False for p in probes):
+        return (
+            f"could not open a zenoh session: nothing accepts connections at {where}; start the"
+            f" router or ik-service there, or check --connect (zenoh: {detail})"
+        )
+    return f"could not open a zenoh session with {where}: {detail}"
+
+
 __all__ = [
     "DEFAULT_ENDPOINT",
     "ZenohOptions",
     "add_zenoh_arguments",
+    "connect_problem",
     "options_from_args",
     "zenoh_config",
 ]
