@@ -16,7 +16,8 @@ import sys
 
 import zenoh
 
-from ik_client.session import open_session, stream_figure_eight
+from ik_client.figure_eight import stream_figure_eight
+from ik_client.session import open_session
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -33,7 +33,7 @@ from ik_contract.zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, options_f
 
 from ik_client.client import IKClient
 from ik_client.errors import AccessDeniedError, IKClientError, ServiceError, TransportError
-from ik_client.session import add_stream_parser, cmd_stream
+from ik_client.figure_eight import add_stream_parser, cmd_stream
 from ik_client.types import ModelInfo, SolveResult
 
 

@@ -20,9 +20,11 @@ and a session that cannot be opened :class:`~ik_client.errors.ConnectError`
 
 The client tells the service who it is and how long it waits, so the service can share its
 workers fairly and drop work nobody waits for: every query carries the session's zenoh id as
-``source_info``, the session holds the liveliness token ``ik/v1/alive/client/<zid>`` (when it
+``source_info``, the session holds the liveliness token ``<prefix>/alive/client/<zid>`` (when it
 vanishes, the service cancels the client's waiting work), and a solve carries ``deadline_ms``
 (most of the transport timeout).
+
+``<prefix>`` is :data:`ik_contract.keys.PREFIX`; :mod:`ik_contract.keys` builds every key.
 """
 
 from __future__ import annotations
@@ -33,11 +35,11 @@ import time
 from collections.abc import Iterable, Sequence
 from typing import Any
 
-import msgpack
 import zenoh
 from ik_contract import keys
 from ik_contract.zconfig import DEFAULT_ENDPOINT, ZenohOptions
 
+from ik_client import transport
 from ik_client.diagnose import alive_services, connect_error, no_reply_error
 from ik_client.errors import (
     CODES,
@@ -54,22 +56,16 @@ from ik_client.types import (
     Unregistered,
     as_joints,
     as_pose,
+    solve_options,
 )
 
 DEADLINE_SHARE = 0.9
 """A solve's ``deadline_ms``: this share of its transport timeout (the reply must get back)."""
-ENCODING = zenoh.Encoding("application/msgpack")
-VERSION = 1
 
 
 def _deadline_ms(timeout_s: float, timeout_ms: float | None) -> float:
     """A solve's ``deadline_ms``: most of the transport timeout, never below the time budget."""
     return max(float(timeout_ms or 5.0), round(timeout_s * 1000.0 * DEADLINE_SHARE, 3))
-
-
-def _is_timeout(reply: Any) -> bool:
-    """True for the error reply zenoh itself delivers when a query times out."""
-    return reply.ok is None and reply.err is not None and reply.err.payload.to_bytes() == b"Timeout"
 
 
 class IKClient:
@@ -116,10 +112,9 @@ class IKClient:
         self.session: zenoh.Session | None = None
         self._ids = itertools.count(1)
         self._prefix = f"{os.getpid()}-"
-        self._queriers: dict[tuple[str, float], tuple[Any, Any]] = {}
+        self._queriers: transport.Queriers | None = None
         self._info: dict[str, ModelInfo] = {}
         self._token: Any = None
-        self._sn = itertools.count(1)
 
     # -- life cycle ------------------------------------------------------------------------------
 
@@ -139,6 +134,8 @@ class IKClient:
             self._token = self.session.liveliness().declare_token(
                 keys.client_alive(str(self.session.zid()))
             )
+            where = ", ".join(self.options.connect) or "the configured endpoints"
+            self._queriers = transport.Queriers(self.session, where)
             deadline = time.monotonic() + wait_s
             while time.monotonic() < deadline and not self.services(timeout=0.2):
                 time.sleep(0.02)
@@ -146,9 +143,9 @@ class IKClient:
 
     def close(self) -> None:
         """Close the zenoh session."""
-        for q, _ in self._queriers.values():
-            q.undeclare()
-        self._queriers.clear()
+        if self._queriers is not None:
+            self._queriers.close()
+            self._queriers = None
         self._token = None
         if self.session is not None:
             self.session.close()
@@ -172,31 +169,13 @@ class IKClient:
         """Zenoh ids of the service instances alive (their liveliness tokens)."""
         return alive_services(self._z(), timeout)
 
-    def _querier(self, key: str, timeout: float) -> tuple[Any, Any]:
-        """A querier for ``key`` and its entity id (the ``source_info`` of its queries)."""
-        entry = self._queriers.get((key, timeout))
-        if entry is None:
-            if len(self._queriers) > 256:
-                for old, _ in self._queriers.values():
-                    old.undeclare()
-                self._queriers.clear()
-            q = self._z().declare_querier(
-                key,
-                target=zenoh.QueryTarget.BEST_MATCHING,
-                consolidation=zenoh.ConsolidationMode.NONE,
-                timeout=timeout,
-                express=True,
-            )
-            entry = self._queriers[(key, timeout)] = (q, q.id)
-        return entry
-
     def request(
         self, key: str, body: dict[str, Any], timeout: float | None = None
     ) -> dict[str, Any]:
         """Send one request and return the first reply map (raises the typed error unless SUCCESS).
 
         Args:
-            key: full key expression, e.g. ``ik/v1/panda/svc/solve``.
+            key: full key expression, e.g. ``ik_contract.keys.svc("panda", "solve")``.
             body: request fields (``v`` and ``request_id`` are added when missing).
             timeout: [s] (default: the client's).
 
@@ -208,47 +187,17 @@ class IKClient:
             ProtocolError: the reply could not be decoded or was a ``reply_err``.
             ServiceError: (a subclass per code) the service answered with an error code.
         """
-        reply = self.request_raw(key, body, timeout)
-        if reply.get("error_code") != CODES["SUCCESS"]:
-            raise error_for(reply)
-        return reply
+        return transport.succeeded(self.request_raw(key, body, timeout))
 
     def request_raw(
         self, key: str, body: dict[str, Any], timeout: float | None = None
     ) -> dict[str, Any]:
         """As :meth:`request`, but return the reply map whatever its code."""
         timeout = float(self.timeout if timeout is None else timeout)
-        msg = {"v": VERSION, "request_id": f"{self._prefix}{next(self._ids)}", **body}
-        payload = msgpack.packb(msg, use_bin_type=True)
-        querier, source = self._querier(key, round(timeout, 3))
-        t0 = time.monotonic()
-        info = zenoh.SourceInfo(source, next(self._sn))
-        for reply in querier.get(payload=payload, encoding=ENCODING, source_info=info):
-            if not _is_timeout(reply):
-                return self._decode(key, reply)
-        elapsed = time.monotonic() - t0
-        raise self._no_reply(key, querier, elapsed, timeout)
-
-    def _no_reply(self, key: str, querier: Any, elapsed: float, timeout: float) -> Exception:
-        where = ", ".join(self.options.connect) or "the configured endpoints"
-        return no_reply_error(self._z(), key, elapsed, timeout, querier, where)
-
-    @staticmethod
-    def _decode(key: str, reply: Any) -> dict[str, Any]:
-        if reply.ok is None:
-            text = reply.err.payload.to_bytes() if reply.err is not None else b""
-            try:
-                detail = msgpack.unpackb(text, raw=False).get("message", text)
-            except Exception:
-                detail = text
-            raise ProtocolError(f"{key}: service rejected the request bytes: {detail}")
-        try:
-            out: dict[str, Any] = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
-        except Exception as exc:
-            raise ProtocolError(f"{key}: reply is not msgpack: {exc}") from exc
-        if not isinstance(out, dict) or "error_code" not in out:
-            raise ProtocolError(f"{key}: reply is not a v1 reply map")
-        return out
+        payload = transport.envelope(body, f"{self._prefix}{next(self._ids)}")
+        self._z()
+        assert self._queriers is not None
+        return self._queriers.ask(key, payload, timeout)
 
     # -- API -------------------------------------------------------------------------------------
 
@@ -264,24 +213,18 @@ class IKClient:
         t0 = time.monotonic()
         replies = self._z().get(
             key,
-            payload=msgpack.packb({"v": VERSION}),
-            encoding=ENCODING,
+            payload=transport.envelope({}),
+            encoding=transport.ENCODING,
             consolidation=zenoh.ConsolidationMode.NONE,
             timeout=timeout,
         )
         found: dict[str, ModelInfo] = {}
         for reply in replies:
-            if reply.ok is None:  # a zenoh timeout or a rejected request
+            try:  # a zenoh timeout, a rejected request, or a bad reply: not a model
+                r = transport.decode_reply(key, reply)
+            except ProtocolError:
                 continue
-            try:
-                r = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
-            except Exception:
-                continue
-            if (
-                isinstance(r, dict)
-                and r.get("error_code") == CODES["SUCCESS"]
-                and r.get("model") not in found
-            ):
+            if r.get("error_code") == CODES["SUCCESS"] and r.get("model") not in found:
                 found[r["model"]] = ModelInfo.from_wire(r)
         if not found:
             err = no_reply_error(self._z(), key, time.monotonic() - t0, timeout)
@@ -321,25 +264,12 @@ class IKClient:
         r = self.request(keys.svc(model, "fk"), body, timeout)
         return FKResult(Pose.from_wire(r["pose"]), r["tip"])
 
-    def _solve_body(self, model: str, seed: Any, options: dict[str, Any]) -> dict[str, Any]:
-        body: dict[str, Any] = {}
-        if seed is not None:
-            names = None if isinstance(seed, dict) else self._names(model)
-            body["seed"] = as_joints(seed, names)
-        tol = options.pop("tolerance", None)
-        if tol is not None:
-            body["tolerance"] = (
-                dict(tol) if isinstance(tol, dict) else {"position": tol[0], "rotation": tol[1]}
-            )
-        weights = options.pop("weights", None)
-        if weights is not None:
-            body["weights"] = (
-                dict(weights)
-                if isinstance(weights, dict)
-                else {"position": weights[0], "orientation": weights[1]}
-            )
-        body.update({k: v for k, v in options.items() if v is not None})
-        return body
+    def _seed(self, model: str, seed: Any) -> dict[str, Any]:
+        """The ``seed`` field of a solve request (none when ``seed`` is None)."""
+        if seed is None:
+            return {}
+        names = None if isinstance(seed, dict) else self._names(model)
+        return {"seed": as_joints(seed, names)}
 
     def solve(
         self,
@@ -379,19 +309,10 @@ class IKClient:
             TIMED_OUT. Request errors raise the typed :class:`~ik_client.errors.ServiceError`.
         """
         target = as_pose(position if orientation is None else (position, orientation))
-        body = self._solve_body(
-            model,
-            seed,
-            {
-                "tolerance": tolerance,
-                "weights": weights,
-                "tip": tip,
-                "timeout_ms": timeout_ms,
-                "mode": mode,
-                "rng_seed": rng_seed,
-                "max_iterations": max_iterations,
-            },
-        )
+        body = self._seed(model, seed) | solve_options(
+            tolerance, weights, tip=tip, timeout_ms=timeout_ms, mode=mode, rng_seed=rng_seed,
+            max_iterations=max_iterations,
+        )  # fmt: skip
         body["target"] = target
         if timeout is None:
             timeout = self.timeout + (timeout_ms or 5.0) / 1000.0
@@ -431,19 +352,10 @@ class IKClient:
             One result per target; an invalid target gives a result with its error code.
         """
         wire = [as_pose(t) for t in targets]
-        body = self._solve_body(
-            model,
-            seed,
-            {
-                "tolerance": tolerance,
-                "weights": weights,
-                "tip": tip,
-                "timeout_ms": timeout_ms,
-                "mode": mode,
-                "rng_seed": rng_seed,
-                "max_iterations": max_iterations,
-            },
-        )
+        body = self._seed(model, seed) | solve_options(
+            tolerance, weights, tip=tip, timeout_ms=timeout_ms, mode=mode, rng_seed=rng_seed,
+            max_iterations=max_iterations,
+        )  # fmt: skip
         body["targets"] = wire
         if timeout is None:
             timeout = self.timeout + len(wire) * (timeout_ms or 5.0) / 1000.0

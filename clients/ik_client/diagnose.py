@@ -7,7 +7,7 @@ an unreachable endpoint. What the client can observe, and how this module reads 
 
 | observed | error |
 |---|---|
-| no service liveliness token ``ik/v1/alive/service/*`` | :class:`NoServiceError` |
+| no service liveliness token ``<prefix>/alive/service/*`` | :class:`NoServiceError` |
 | a token, no queryable matching the key | :class:`NoServiceError` (nothing serves the key) |
 | a token, a matching queryable, zero replies before the timeout | :class:`AccessDeniedError` |
 | a token, a matching queryable, the timeout ran out | :class:`ServiceTimeoutError` |
@@ -15,10 +15,12 @@ an unreachable endpoint. What the client can observe, and how this module reads 
 | ``zenoh.open`` fails, the endpoint accepts TCP | :class:`ConnectError`: link refused |
 | ``zenoh.open`` fails, nothing accepts TCP | :class:`ConnectError`: nothing listens |
 
-The inference holds because ik-service answers every concrete key under ``ik/v1/<model>/svc/``
+The inference holds because ik-service answers every concrete key under ``<prefix>/<model>/svc/``
 (an unknown model or endpoint gets an error code) and declares its token once it serves. It needs
 the ACL to let the client see the service's token and queryable declarations (the profile in
 ``docker/secure/`` does); an ACL that hides them makes a denial look like :class:`NoServiceError`.
+
+``<prefix>`` is :data:`ik_contract.keys.PREFIX`; :mod:`ik_contract.keys` builds every key.
 """
 
 from __future__ import annotations
@@ -45,7 +47,7 @@ EARLY = 0.9
 
 
 def alive_services(z: zenoh.Session, timeout: float = 1.0) -> list[str]:
-    """Zenoh ids of the service instances seen alive (tokens ``ik/v1/alive/service/<zid>``)."""
+    """Zenoh ids of the service instances seen alive (tokens ``<prefix>/alive/service/<zid>``)."""
     replies = z.liveliness().get(ALIVE, timeout=timeout)
     return sorted({str(r.ok.key_expr).rsplit("/", 1)[-1] for r in replies if r.ok is not None})
 
@@ -80,7 +82,8 @@ def no_reply_error(
     - the query ended early (zenoh's final reply came before the timeout) and a queryable matching
       ``key`` is declared: :class:`AccessDeniedError`; a zenoh ACL that denies a query (or its
       reply) answers it at once with zero replies, and a reachable ik-service answers every
-      concrete key under ``ik/v1/<model>/svc/`` (unknown models and endpoints with an error code);
+      concrete key under ``<prefix>/<model>/svc/`` (unknown models and endpoints with an error
+      code);
     - no matching queryable: :class:`NoServiceError` (nothing serves this key);
     - the timeout ran out with a queryable matching: :class:`ServiceTimeoutError`.
 

@@ -18,7 +18,6 @@ Depends on zenoh, msgpack and the schemas only (never on the service's code).
 from __future__ import annotations
 
 import collections
-import math
 import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -27,20 +26,14 @@ from typing import Any
 import msgpack
 import zenoh
 from ik_contract import keys
-from ik_contract.codes import Code
 
-from ik_client.diagnose import no_reply_error
 from ik_client.errors import (
     ModelNotFoundError,
-    ProtocolError,
     ServiceError,
     UnknownSessionError,
-    error_for,
 )
+from ik_client.transport import ENCODING, request
 
-ENCODING = zenoh.Encoding("application/msgpack")
-TIMEOUT = b"Timeout"
-"""Payload of the error reply zenoh itself delivers when a query times out."""
 Pose = Mapping[str, Sequence[float]] | tuple[Sequence[float], Sequence[float]]
 """``{"position": [x, y, z], "orientation": [qx, qy, qz, qw]}`` or ``(position, orientation)``."""
 RefCallback = Callable[[dict[str, Any]], None]
@@ -60,39 +53,6 @@ def _zenoh_session(client: Any) -> zenoh.Session:
         if isinstance(z, zenoh.Session):
             return z
     raise TypeError("open_session needs a zenoh.Session or an ik_client client holding one")
-
-
-def request(
-    z: zenoh.Session, key: str, body: Mapping[str, Any], timeout: float = 5.0
-) -> dict[str, Any]:
-    """Send one query and return its reply map.
-
-    Raises:
-        ServiceError: (a typed subclass) unless the reply is SUCCESS.
-        ServiceTimeoutError: no reply within ``timeout`` [s].
-        AccessDeniedError: no reply at once although the service is alive and serves ``key``
-            (how zenoh reports a query that an access control list denies).
-        NoServiceError: no service is alive, or none serves ``key``.
-        ProtocolError: undecodable reply, or the service rejected the bytes.
-
-    """
-    t0 = time.monotonic()
-    replies = z.get(key, payload=msgpack.packb(dict(body)), encoding=ENCODING, timeout=timeout)
-    for reply in replies:
-        if reply.ok is None and reply.err is not None and reply.err.payload.to_bytes() == TIMEOUT:
-            continue  # zenoh's own error reply when the query times out
-        if reply.ok is None:
-            err = reply.err
-            text = err.payload.to_bytes() if err is not None else b""
-            raise ProtocolError(f"{key}: the service rejected the request bytes: {text!r}")
-        try:
-            out: dict[str, Any] = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
-        except Exception as exc:
-            raise ProtocolError(f"{key}: undecodable reply: {exc}") from exc
-        if out.get("error_code") != Code.SUCCESS:
-            raise error_for(out)
-        return out
-    raise no_reply_error(z, key, time.monotonic() - t0, timeout)
 
 
 def _pose_map(pose: Pose) -> dict[str, list[float]]:
@@ -378,163 +338,3 @@ class Session:
         with self._status_cond:
             self._status = status
             self._status_cond.notify_all()
-
-
-def figure_eight(
-    center: Sequence[float], size: float, period: float, t: float, ease_in: float = 0.0
-) -> tuple[list[float], list[float]]:
-    """Point of a figure eight in the y-z plane around ``center`` at time ``t``, and its velocity.
-
-    With ``ease_in > 0`` the path starts from rest: it is followed at the speed factor
-    ``s(t) = 3 x^2 - 2 x^3`` (``x = t / ease_in``) until ``ease_in``, then at full speed, so the
-    velocity and the acceleration start at zero and stay continuous (a robot's reference has
-    acceleration limits: a path that starts at speed would be a velocity step).
-
-    Args:
-        center: ``[x, y, z]`` [m].
-        size: half-width [m] (the height is half of it).
-        period: one eight [s].
-        t: time [s].
-        ease_in: duration of the smooth start [s] (0: the path starts at full speed).
-
-    Returns:
-        (position [m], linear velocity [m/s]).
-
-    """
-    if 0.0 < ease_in and t < ease_in:
-        x = max(t, 0.0) / ease_in
-        phase, rate = ease_in * (x**3 - 0.5 * x**4), 3 * x * x - 2 * x**3
-    else:
-        phase, rate = t - 0.5 * ease_in, 1.0
-    w = 2.0 * math.pi / period
-    c = center
-    position = [
-        c[0],
-        c[1] + size * math.sin(w * phase),
-        c[2] + 0.5 * size * math.sin(2 * w * phase),
-    ]
-    velocity = [
-        0.0,
-        rate * size * w * math.cos(w * phase),
-        rate * size * w * math.cos(2 * w * phase),
-    ]
-    return position, velocity
-
-
-def stream_figure_eight(
-    session: Session,
-    *,
-    duration: float = 10.0,
-    size: float = 0.1,
-    period: float = 4.0,
-    target_rate: float = 100.0,
-    feed_forward: bool = True,
-    report: Callable[[str], None] | None = print,
-    ease_in: float = 1.0,
-) -> dict[str, Any]:
-    """Stream a figure eight around the initial tip position, reporting the error each second.
-
-    The eight starts from rest and reaches full speed after ``ease_in`` seconds
-    (:func:`figure_eight`).
-
-    Returns:
-        A summary: targets sent, tracking references seen, mean and max ``pos_err`` [m], the
-        session's overruns, rejected messages and halts.
-
-    """
-    assert session.pose is not None, "the open reply carries the initial tip pose"
-    center, quat = session.pose["position"], session.pose["orientation"]
-    errors: list[float] = []
-    lock = threading.Lock()
-
-    def on_ref(ref: dict[str, Any]) -> None:
-        if ref.get("state") == "tracking" and ref.get("pos_err") is not None:
-            with lock:
-                errors.append(ref["pos_err"])
-
-    session.on_ref(on_ref)
-    rate = float(session.params.get("rate_hz", 500.0))
-    pause = threading.Event()
-    t0 = time.monotonic()
-    next_t, last_report, sent = t0, t0, 0
-    while (now := time.monotonic()) - t0 < duration:
-        position, velocity = figure_eight(center, size, period, now - t0, ease_in)
-        twist = [*velocity, 0.0, 0.0, 0.0] if feed_forward else None
-        session.send_target({"position": position, "orientation": quat}, twist)
-        sent += 1
-        if report is not None and now - last_report >= 1.0:
-            last_report = now
-            with lock:
-                recent = errors[-int(rate) :]
-            if recent:
-                report(
-                    f"t={now - t0:5.1f} s  pos_err mean {1e3 * sum(recent) / len(recent):6.2f} mm"
-                    f"  max {1e3 * max(recent):6.2f} mm"
-                )
-        next_t += 1.0 / target_rate
-        pause.wait(max(0.0, next_t - time.monotonic()))
-    status = session.status or {}
-    with lock:
-        errs = list(errors)
-    return {
-        "session": session.sid,
-        "targets_sent": sent,
-        "refs_tracking": len(errs),
-        "pos_err_mean_m": sum(errs) / len(errs) if errs else None,
-        "pos_err_max_m": max(errs) if errs else None,
-        "overruns": status.get("overruns"),
-        "rejected": status.get("rejected"),
-        "halts": status.get("halts"),
-    }
-
-
-# -- `ik stream MODEL` (the ik CLI adds these two to its parser and command table) ---------------
-
-
-def add_stream_parser(subparsers: Any) -> Any:
-    """Add the ``stream`` sub-command to the ``ik`` parser's subparsers."""
-    s = subparsers.add_parser(
-        "stream", help="stream a figure-eight target to a session and print the tracking error"
-    )
-    s.add_argument("model")
-    s.add_argument("--rate", type=float, default=500.0, help="session tick rate [Hz]")
-    s.add_argument("--tau", type=float, default=0.05, help="error time constant [s]")
-    s.add_argument("--duration", type=float, default=10.0, help="[s]")
-    s.add_argument("--size", type=float, default=0.1, help="half-width of the eight [m]")
-    s.add_argument("--period", type=float, default=4.0, help="one eight [s]")
-    s.add_argument("--target-rate", type=float, default=100.0, help="targets per second")
-    s.add_argument("--tip")
-    s.add_argument("--no-feed-forward", action="store_true")
-    s.add_argument("--json", action="store_true", help="print the summary as JSON")
-    return s
-
-
-def cmd_stream(client: Any, args: Any) -> int:
-    """``ik stream MODEL``: open a session, stream a figure eight, print the error, close."""
-    import json
-
-    params: dict[str, Any] = {"rate_hz": args.rate, "tau": args.tau}
-    if args.tip:
-        params["tip"] = args.tip
-    with open_session(client, args.model, queue_size=1, **params) as s:
-        print(f"session {s.sid} on {args.model} at {args.rate:g} Hz", flush=True)
-        summary = stream_figure_eight(
-            s,
-            duration=args.duration,
-            size=args.size,
-            period=args.period,
-            target_rate=args.target_rate,
-            feed_forward=not args.no_feed_forward,
-            report=lambda line: print(line, flush=True),
-        )
-    if args.json:
-        print(json.dumps(summary))
-    else:
-        mean, peak = summary["pos_err_mean_m"], summary["pos_err_max_m"]
-        if mean is not None:
-            print(f"tracking error: mean {1e3 * mean:.2f} mm, max {1e3 * peak:.2f} mm")
-        print(
-            f"targets sent {summary['targets_sent']}, overruns {summary['overruns']}, "
-            f"rejected {summary['rejected']}, halts {summary['halts']}"
-        )
-    return 0

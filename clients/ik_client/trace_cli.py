@@ -1,6 +1,6 @@
 """``ik trace``: watch a session's references from another process and log them to Rerun.
 
-Subscribes to ``ik/v1/<model>/sess/<sid>/ref`` (``<sid>`` may be ``*``: every session of the
+Subscribes to ``<prefix>/<model>/sess/<sid>/ref`` (``<sid>`` may be ``*``: every session of the
 model) over zenoh and logs, per reference: the position and rotation error, the reference joints
 and velocities, the state (a text line at each change), the delivery latency (receive time minus
 the reference's ``stamp_ns``, both wall clocks) and the gaps in ``seq`` (references this process
@@ -15,6 +15,8 @@ With ``--urdf FILE`` the robot is drawn too, moved by the references (joints mat
 The zenoh callback only appends the decoded message to a list; the main thread sends the
 collected references as columns every 100 ms. Depends on zenoh, msgpack and rerun-sdk (never on
 the service's code).
+
+``<prefix>`` is :data:`ik_contract.keys.PREFIX`; :mod:`ik_contract.keys` builds every key.
 """
 
 from __future__ import annotations

@@ -226,6 +226,30 @@ def as_joints(values: Any, names: Sequence[str] | None = None) -> dict[str, list
     return {"name": list(names), "position": [float(x) for x in values]}
 
 
+def solve_options(tolerance: Any = None, weights: Any = None, **options: Any) -> dict[str, Any]:
+    """The option fields of a solve request; options that are None are left out.
+
+    Args:
+        tolerance: ``(position [m], rotation [rad])`` or ``{"position", "rotation"}``.
+        weights: ``(position, orientation)`` or ``{"position", "orientation"}``.
+        options: further fields as they go on the wire (``tip``, ``timeout_ms``, ``mode``, ...).
+    """
+    body = {k: v for k, v in options.items() if v is not None}
+    if tolerance is not None:
+        body["tolerance"] = (
+            dict(tolerance)
+            if isinstance(tolerance, dict)
+            else {"position": tolerance[0], "rotation": tolerance[1]}
+        )
+    if weights is not None:
+        body["weights"] = (
+            dict(weights)
+            if isinstance(weights, dict)
+            else {"position": weights[0], "orientation": weights[1]}
+        )
+    return body
+
+
 __all__ = [
     "FKResult",
     "JointSpec",
@@ -235,4 +259,5 @@ __all__ = [
     "Unregistered",
     "as_joints",
     "as_pose",
+    "solve_options",
 ]

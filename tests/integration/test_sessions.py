@@ -576,7 +576,7 @@ def test_forgotten_sessions_close_themselves(z):
 
 
 def test_figure_eight_velocity_is_its_derivative():
-    from ik_client.session import figure_eight
+    from ik_client.figure_eight import figure_eight
 
     h = 1e-6
     for ease in (0.0, 1.0):

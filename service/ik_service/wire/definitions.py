@@ -1,9 +1,9 @@
-"""Registered models shared between instances over zenoh: ``ik/v1/<model>/svc/definition``.
+"""Registered models shared between instances over zenoh: ``<prefix>/<model>/svc/definition``.
 
-Every instance answers ``ik/v1/<model>/svc/definition`` (its fallback queryable, not complete, so
+Every instance answers ``<prefix>/<model>/svc/definition`` (its fallback queryable, not complete, so
 a query reaches every instance) with the record it holds for that id (``definition_reply.json``):
 the registration and its hash, or that the model was unregistered, and when. A wildcard query
-(``ik/v1/*/svc/definition``) gets one reply per record and instance.
+(``<prefix>/*/svc/definition``) gets one reply per record and instance.
 
 An instance that starts while others run asks them (:func:`fetch`) after it has loaded its own
 data directory and before it declares itself alive; per model id the newest record wins
@@ -13,6 +13,8 @@ the in-process build), because nothing received over the network is trusted. Why
 shared directory: instances on other machines (behind a router) see the same models, a peer's bad
 or hostile record costs one child process, and no file system has to be shared or locked between
 instances.
+
+``<prefix>`` is :data:`ik_contract.keys.PREFIX`; :mod:`ik_contract.keys` builds every key.
 """
 
 from __future__ import annotations
@@ -54,7 +56,7 @@ def fetch(
     Nothing is asked when the session is connected to no router and no peer. Otherwise this
     waits up to ``wait_s`` for another instance's liveliness token (declarations reach a peer
     behind a router a few milliseconds after it connects), then queries
-    ``ik/v1/*/svc/definition`` with target ALL for up to ``timeout_s``. A reply that fails a
+    ``<prefix>/*/svc/definition`` with target ALL for up to ``timeout_s``. A reply that fails a
     check is skipped with a log line.
 
     Args:
@@ -112,7 +114,7 @@ def answer(
     presets: frozenset[str],
     zid: str,
 ) -> None:
-    """Answer ``ik/v1/<model or *>/svc/definition``: one reply per matching record.
+    """Answer ``<prefix>/<model or *>/svc/definition``: one reply per matching record.
 
     A concrete model id with no record gets one error reply (a preset: MODEL_READ_ONLY, else
     INVALID_GROUP_NAME); a wildcard query with no match gets none (other instances answer).

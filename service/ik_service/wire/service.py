@@ -2,20 +2,22 @@
 
 Keys (:mod:`ik_contract.keys`):
 
-- ``ik/v1/<model>/svc/{info,fk,solve}``: one queryable each per model, declared ``complete`` so a
+- ``<prefix>/<model>/svc/{info,fk,solve}``: one queryable each per model, declared ``complete`` so a
   query with the default target (BEST_MATCHING) reaches exactly one instance when several serve
   the model; ``svc/session/{open,close,update}`` likewise, handled by the session manager
   (:mod:`ik_service.wire.sessions`);
-- ``ik/v1/*/svc/**`` (not complete): answers registrations, unregistrations, definitions
+- ``<prefix>/*/svc/**`` (not complete): answers registrations, unregistrations, definitions
   (:mod:`ik_service.wire.registrations`), unknown models and unknown endpoints; silent for the
   keys the per-model queryables serve and for other wildcard queries, so it never doubles an
   answer;
-- ``ik/v1/alive/service/<zid>``: the instance's liveliness token, declared last at start;
-- the clients' tokens ``ik/v1/alive/client/<zid>`` are watched: when one vanishes, that
+- ``<prefix>/alive/service/<zid>``: the instance's liveliness token, declared last at start;
+- the clients' tokens ``<prefix>/alive/client/<zid>`` are watched: when one vanishes, that
   client's waiting work is cancelled.
 
 Info and fk are answered in the zenoh callback; solves by :mod:`ik_service.wire.solves`.
 ``ARCHITECTURE.md`` follows a query through these modules.
+
+``<prefix>`` is :data:`ik_contract.keys.PREFIX`; :mod:`ik_contract.keys` builds every key.
 """
 
 from __future__ import annotations

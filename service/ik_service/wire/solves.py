@@ -25,6 +25,8 @@ to the workers. Replies have the same content either way (``handlers.result_fiel
 The first pass is one compiled call that holds the GIL: :data:`FAST_BUDGET_MS` stops new
 attempts and :data:`FAST_MAX_ITERATIONS` bounds one attempt, so the session tick threads of this
 process wait at most about that long for it (``bench/RESULTS.md`` has the measured holds).
+
+``<prefix>`` is :data:`ik_contract.keys.PREFIX`; :mod:`ik_contract.keys` builds every key.
 """
 
 from __future__ import annotations
@@ -153,7 +155,7 @@ class Solves:
         self._first_options: dict[SolveOptions, SolveOptions] = {}
 
     def on_solve(self, query: zenoh.Query, model: str, key: Any) -> None:
-        """Answer one solve query (the zenoh callback of ``ik/v1/<model>/svc/solve``)."""
+        """Answer one solve query (the zenoh callback of ``<prefix>/<model>/svc/solve``)."""
         t0, received = time.perf_counter(), time.monotonic()
         raw = queries.payload_of(query)
         limits = self.limits
