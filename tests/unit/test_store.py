@@ -16,7 +16,8 @@ from hypothesis import strategies as st
 from ik_service.wire import main as service_main
 from ik_service.wire import store as store_mod
 from ik_service.wire.config import Limits, ServiceConfig, default_data_dir, load_toml
-from ik_service.wire.store import BuildCaps, Record, Registration, Store, StoreError, newest
+from ik_service.wire.records import BuildCaps, Record, Registration, newest
+from ik_service.wire.store import Store, StoreError
 
 URDF = "<robot name='t'><link name='a'/></robot>"
 CAPS = BuildCaps(2048, 30.0)

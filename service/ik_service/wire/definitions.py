@@ -7,7 +7,7 @@ the registration and its hash, or that the model was unregistered, and when. A w
 
 An instance that starts while others run asks them (:func:`fetch`) after it has loaded its own
 data directory and before it declares itself alive; per model id the newest record wins
-(:func:`ik_service.wire.store.newest`), and every registration taken from another instance is
+(:func:`ik_service.wire.records.newest`), and every registration taken from another instance is
 validated again here exactly as a register request is (structure checks, the capped child build,
 the in-process build), because nothing received over the network is trusted. Why zenoh and not a
 shared directory: instances on other machines (behind a router) see the same models, a peer's bad
@@ -32,7 +32,8 @@ from ik_contract.codes import Code
 from ik_service.errors import IKError, ModelNotFound, ModelReadOnly
 from ik_service.models import Registry
 from ik_service.wire import codec, queries
-from ik_service.wire.store import BadRecord, Record, Store
+from ik_service.wire.records import BadRecord, Record
+from ik_service.wire.store import Store
 
 log = logging.getLogger("ik_service.wire.definitions")
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 from typing import Any, NamedTuple
 
 import msgpack
+from ik_contract.codes import Code
 
 
 class SolveJob(NamedTuple):
@@ -160,6 +161,29 @@ def decode(data: bytes) -> Job | Answer:
         raise ValueError(f"{cls.__name__}: {exc}") from None
 
 
+def decode_job(data: bytes) -> Job:
+    """The job of some pipe bytes (the worker's side of :func:`decode`).
+
+    Raises:
+        ValueError: not a job's bytes.
+    """
+    job = decode(data)
+    if not isinstance(job, SolveJob | ChunkJob | RegisterJob | UnregisterJob):
+        raise ValueError(f"a worker takes jobs, got an answer: {type(job).__name__}")
+    return job
+
+
+def answer_of(data: bytes) -> Answer:
+    """The answer of some pipe bytes (the pool's side); bytes that are none are a failure."""
+    try:
+        answer = decode(data)
+    except ValueError as exc:
+        return Failed(int(Code.FAILURE), f"worker answered something unreadable: {exc}")
+    if isinstance(answer, SolveJob | ChunkJob | RegisterJob | UnregisterJob):
+        return Failed(int(Code.FAILURE), f"worker answered a job: {type(answer).__name__}")
+    return answer
+
+
 __all__ = [
     "Ack",
     "Answer",
@@ -171,6 +195,8 @@ __all__ = [
     "SolveAnswer",
     "SolveJob",
     "UnregisterJob",
+    "answer_of",
     "decode",
+    "decode_job",
     "encode",
 ]

@@ -1,11 +1,9 @@
 """The pool of solver worker processes, shared fairly between clients (the service side).
 
-A fixed number of worker processes (:mod:`ik_service.wire.worker`), each on one persistent pipe
-carrying the jobs and answers of :mod:`ik_service.wire.jobs`. Requests come in as tasks
-(:class:`~ik_service.wire.fairq.Task`) and wait in a :class:`~ik_service.wire.fairq.FairQueue`;
-see :class:`WorkerPool` for the bounds, the dispatch, the watchdog and the restarts. Besides the
-workers' answers, a job's ``done`` callback may get a pool-made
-:class:`~ik_service.wire.jobs.Failed`: never started, or its worker died or stopped responding.
+Worker processes (:mod:`ik_service.wire.worker`) each on one persistent pipe carrying the jobs
+and answers of :mod:`ik_service.wire.jobs`; :class:`WorkerPool` has the bounds, the dispatch, the
+watchdog and the restarts. A job's ``done`` callback gets the worker's answer or a pool-made
+:class:`~ik_service.wire.jobs.Failed` (never started, or its worker died or stopped responding).
 """
 
 from __future__ import annotations
@@ -27,7 +25,7 @@ from ik_service.errors import Busy
 from ik_service.wire import jobs
 from ik_service.wire.config import Limits
 from ik_service.wire.fairq import FairQueue, Job, Task
-from ik_service.wire.worker import READY, worker_main
+from ik_service.wire.worker import READY, spawn
 
 log = logging.getLogger("ik_service.wire.pool")
 
@@ -40,6 +38,7 @@ NOT_STARTED = (
     "not started: the request's deadline passed while it waited for a worker (ask for less "
     "work, give a longer deadline_ms, or retry later)"
 )
+GONE = "cancelled: client {} went away (its liveliness token vanished)"
 
 
 @dataclass
@@ -74,8 +73,7 @@ class WorkerPool:
     Registrations are kept in a log replayed to every worker before its next job, so a model
     registered while a worker was busy (or before a crashed worker was restarted) is there when
     it is needed; an unregistration is logged the same way (after it, a replace logs the new
-    registration), and the registrations it undoes become no-ops in the log (``P``), so replacing
-    a model again and again does not grow the log.
+    registration), and the registrations it undoes become no-ops (None) in the log.
     """
 
     def __init__(
@@ -133,17 +131,8 @@ class WorkerPool:
         self._watcher.start()
 
     def _spawn(self, w: _Worker) -> None:
-        parent, child = self._ctx.Pipe(duplex=True)
-        limits = {k: getattr(self.limits, k) for k in self.limits.__dataclass_fields__}
-        p = self._ctx.Process(
-            target=worker_main,
-            args=(child, self.presets, limits, self.log_level),
-            name=f"ik-worker-{w.index}",
-            daemon=True,
-        )
-        p.start()
-        child.close()
-        w.process, w.conn, w.synced = p, parent, 0
+        w.process, w.conn = spawn(self._ctx, w.index, self.presets, self.limits, self.log_level)
+        w.synced = 0
 
     def close(self, timeout_s: float = 5.0) -> None:
         """Stop the workers; every request not yet answered is answered FAILURE."""
@@ -204,7 +193,7 @@ class WorkerPool:
             if self._closed:
                 reason: tuple[int, str] | None = (Code.FAILURE, "the service is shutting down")
             elif task.client in self._gone:
-                reason = (Code.TIMED_OUT, self._gone_message(task.client))
+                reason = (Code.TIMED_OUT, GONE.format(task.client))
             elif task.expired(now):
                 reason = (Code.TIMED_OUT, NOT_STARTED)
             else:
@@ -228,17 +217,13 @@ class WorkerPool:
                 self._gone.popitem(last=False)
             tasks = self._queue.remove_client(client)
             targets = sum(t.waiting() for t in tasks)
-        self._drop(tasks, Code.TIMED_OUT, self._gone_message(client))
+        self._drop(tasks, Code.TIMED_OUT, GONE.format(client))
         if tasks:
             log.info(
                 "client gone: its waiting work is cancelled",
                 extra={"client": client, "requests": len(tasks), "targets": targets},
             )
         return targets
-
-    @staticmethod
-    def _gone_message(client: str) -> str:
-        return f"cancelled: client {client} went away (its liveliness token vanished)"
 
     @staticmethod
     def _drop(tasks: list[Task], code: int, message: str) -> None:
@@ -359,7 +344,7 @@ class WorkerPool:
                 now = time.monotonic()
                 if w.inflight:
                     w.inflight[0].started = now
-            self._complete(job, _answer(data))
+            self._complete(job, jobs.answer_of(data))
             with self._lock:
                 expired = self._dispatch(time.monotonic())
             self._drop(expired, Code.TIMED_OUT, NOT_STARTED)
@@ -452,17 +437,6 @@ class WorkerPool:
     def pids(self) -> list[int]:
         """Process ids of the workers (for tests and logs)."""
         return [int(w.process.pid) for w in self._workers if w.process is not None]
-
-
-def _answer(data: bytes) -> jobs.Answer:
-    """A worker's answer (a message that is not one is a worker's failure)."""
-    try:
-        answer = jobs.decode(data)
-    except ValueError as exc:
-        return jobs.Failed(int(Code.FAILURE), f"worker answered something unreadable: {exc}")
-    if isinstance(answer, jobs.SolveAnswer | jobs.ChunkAnswer | jobs.Ack | jobs.Failed):
-        return answer
-    return jobs.Failed(int(Code.FAILURE), f"worker answered a job: {type(answer).__name__}")
 
 
 __all__ = ["NOT_STARTED", "REGISTER_BUDGET_MS", "WorkerPool"]

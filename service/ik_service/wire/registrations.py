@@ -30,8 +30,9 @@ from ik_service.models.urdf import check_urdf_text
 from ik_service.wire import builder, codec, definitions, handlers, jobs, queries
 from ik_service.wire.config import Limits
 from ik_service.wire.pool import WorkerPool
+from ik_service.wire.records import BuildCaps, Record, Registration, newest
 from ik_service.wire.registrar import Registrar
-from ik_service.wire.store import BuildCaps, Record, Registration, Store, StoreError, newest
+from ik_service.wire.store import Store, StoreError
 from ik_service.wire.worker import SolverState
 
 log = logging.getLogger("ik_service.wire.registrations")

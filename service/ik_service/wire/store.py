@@ -4,51 +4,32 @@ Layout of a data directory (``ik-service --data-dir DIR``)::
 
     DIR/lock              held (flock) by the one service instance using DIR
     DIR/loading           the id of the stored model being built in-process at start, if any
-    DIR/models/<id>.json  one record per model id
+    DIR/models/<id>.json  one record per model id (:mod:`ik_service.wire.records`)
 
-A record is a JSON object::
-
-    {"format": 1, "model": id, "state": "registered" | "unregistered", "stamp_ns": int,
-     "sha256": hex | null, "registration": {urdf, tip, tips, lock, description} | null,
-     "checked": {"build_memory_mb": int, "build_timeout_s": float} | null}
-
-``sha256`` is the SHA-256 of the canonical registration (:meth:`Registration.canonical`: the
-five fields as compact JSON with sorted keys, ASCII only, ``lock`` sorted). ``stamp_ns`` is the
-wall-clock time [ns] at which the accepting instance registered or unregistered the model; between
-two records of one id the newer wins (:func:`newest`). An ``unregistered`` record (no
-registration) keeps an instance that restarts with an old copy from bringing the model back; at
-most :data:`MAX_UNREGISTERED` are kept. ``checked`` names the caps of the capped child build
-(``ik_service.wire.builder``) the registration passed on this instance; it is never sent to other
-instances.
-
-Writes go to a temporary file in the same directory, are fsynced, renamed over the record and the
-directory is fsynced, so a crash leaves the old record or the new one, never a mix. Reading skips,
-with one log line each, leftover temporary files (deleted), records that are not valid JSON (a
-truncated file), whose hash does not match their registration, or whose name does not match their
-model; nothing read is served before the service has validated it again (``wire/service.py``).
+At most :data:`MAX_UNREGISTERED` ``unregistered`` records are kept. Writes go to a temporary file
+in the same directory, are fsynced, renamed over the record and the directory is fsynced, so a
+crash leaves the old record or the new one, never a mix. Reading skips, with one log line each,
+leftover temporary files (deleted), records that are not valid JSON (a truncated file), whose hash
+does not match their registration, or whose name does not match their model; nothing read is
+served before the service has validated it again (:mod:`ik_service.wire.registrations`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import fcntl
-import functools
-import hashlib
 import json
 import logging
 import os
 import re
 import secrets
 import threading
-from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+
+from ik_service.wire.records import BadRecord, Record, rank
 
 log = logging.getLogger("ik_service.wire.store")
 
-FORMAT = 1
-"""Version of the record format."""
 MAX_UNREGISTERED = 1000
 """Most ``unregistered`` records kept (the oldest are deleted first)."""
 _RECORD = re.compile(r"^([a-z0-9_-]{1,64})\.json$")
@@ -58,206 +39,6 @@ _FAULT = "IK_SERVICE_TEST_FAULT"
 
 class StoreError(Exception):
     """The data directory cannot be used (locked by another instance, unwritable, full)."""
-
-
-class BadRecord(ValueError):
-    """A record that is not what this module writes (reason in the message)."""
-
-
-@dataclass(frozen=True)
-class Registration:
-    """The content of a register request that defines a model (canonical form).
-
-    Attributes:
-        urdf: URDF text.
-        tip: default tip frame.
-        tips: further tip frames, in the order given.
-        lock: joints locked at neutral, sorted (their order does not matter).
-        description: one line for listings.
-    """
-
-    urdf: str
-    tip: str
-    tips: tuple[str, ...] = ()
-    lock: tuple[str, ...] = ()
-    description: str = ""
-
-    @classmethod
-    def of(cls, request: Mapping[str, Any]) -> Registration:
-        """The registration of a (schema-checked) register request or stored registration."""
-        return cls(
-            urdf=str(request["urdf"]),
-            tip=str(request["tip"]),
-            tips=tuple(str(t) for t in request.get("tips") or ()),
-            lock=tuple(sorted(str(j) for j in request.get("lock") or ())),
-            description=str(request.get("description") or ""),
-        )
-
-    def request(self) -> dict[str, Any]:
-        """The register request fields (without ``v``)."""
-        return {
-            "urdf": self.urdf,
-            "tip": self.tip,
-            "tips": list(self.tips),
-            "lock": list(self.lock),
-            "description": self.description,
-        }
-
-    def canonical(self) -> bytes:
-        """Compact JSON of :meth:`request`, sorted keys, ASCII only: what :attr:`sha256` hashes."""
-        text = json.dumps(self.request(), sort_keys=True, separators=(",", ":"), ensure_ascii=True)
-        return text.encode("ascii")
-
-    @functools.cached_property
-    def sha256(self) -> str:
-        """SHA-256 of :meth:`canonical` (hex)."""
-        return hashlib.sha256(self.canonical()).hexdigest()
-
-
-@dataclass(frozen=True)
-class BuildCaps:
-    """The caps of the child build a registration passed (``Limits`` fields of the same name)."""
-
-    build_memory_mb: int
-    build_timeout_s: float
-
-    def within(self, limits: Any) -> bool:
-        """True if a build under these caps proves as much as one under ``limits``' caps."""
-        return (
-            self.build_memory_mb <= limits.build_memory_mb
-            and self.build_timeout_s <= limits.build_timeout_s
-        )
-
-    @classmethod
-    def of(cls, limits: Any) -> BuildCaps:
-        """The caps of ``limits`` (a ``Limits``)."""
-        return cls(int(limits.build_memory_mb), float(limits.build_timeout_s))
-
-
-@dataclass(frozen=True)
-class Record:
-    """What an instance holds for one model id: its registration, or that it was unregistered.
-
-    Attributes:
-        model: model id.
-        stamp_ns: when the accepting instance registered or unregistered it [ns since the epoch].
-        registration: the registration, or None when the model was unregistered.
-        checked: caps of the child build it passed on this instance (None: not known to).
-    """
-
-    model: str
-    stamp_ns: int
-    registration: Registration | None = None
-    checked: BuildCaps | None = None
-
-    @property
-    def registered(self) -> bool:
-        """True for a registered model (False: it was unregistered)."""
-        return self.registration is not None
-
-    @property
-    def sha256(self) -> str | None:
-        """The registration's hash (None when unregistered)."""
-        return None if self.registration is None else self.registration.sha256
-
-    def to_wire(self) -> dict[str, Any]:
-        """The record's fields as sent to other instances (``definition_reply.json``)."""
-        return {
-            "model": self.model,
-            "state": "registered" if self.registered else "unregistered",
-            "stamp_ns": self.stamp_ns,
-            "sha256": self.sha256,
-            "registration": None if self.registration is None else self.registration.request(),
-        }
-
-    def to_json(self) -> dict[str, Any]:
-        """The record as stored (:meth:`to_wire` plus ``format`` and ``checked``)."""
-        caps = self.checked
-        return {
-            "format": FORMAT,
-            **self.to_wire(),
-            "checked": None if caps is None else {
-                "build_memory_mb": caps.build_memory_mb,
-                "build_timeout_s": caps.build_timeout_s,
-            },
-        }  # fmt: skip
-
-    @classmethod
-    def from_wire(cls, data: Any, model: str | None = None, trust: bool = False) -> Record:
-        """Parse a stored record (``trust``: keep its ``checked``) or a definition reply.
-
-        Args:
-            data: the decoded JSON object or reply map.
-            model: the id it must carry (from its file name or key), or None.
-            trust: keep ``checked`` (only for records this instance wrote).
-
-        Raises:
-            BadRecord: a missing or mistyped field, another model id, or a hash that does not
-                match the registration.
-        """
-        if not isinstance(data, dict):
-            raise BadRecord("not a JSON object")
-        if trust and data.get("format") != FORMAT:
-            raise BadRecord(f"format {data.get('format')!r}, expected {FORMAT}")
-        mid = data.get("model")
-        if not isinstance(mid, str) or (model is not None and mid != model):
-            raise BadRecord(f"model {mid!r} does not match its name {model!r}")
-        stamp = data.get("stamp_ns")
-        if not isinstance(stamp, int) or isinstance(stamp, bool) or stamp < 0:
-            raise BadRecord(f"stamp_ns {stamp!r} is not a non-negative integer")
-        state = data.get("state")
-        raw = data.get("registration")
-        if state == "unregistered" and raw is None:
-            return cls(mid, stamp)
-        if state != "registered" or not isinstance(raw, dict):
-            raise BadRecord(f"state {state!r} with registration of type {type(raw).__name__}")
-        try:
-            reg = Registration.of(_typed(raw))
-        except (KeyError, TypeError) as exc:
-            raise BadRecord(f"registration: {exc}") from None
-        if data.get("sha256") != reg.sha256:
-            raise BadRecord(
-                f"sha256 {data.get('sha256')!r} does not match its registration ({reg.sha256})"
-            )
-        checked = None
-        caps = data.get("checked")
-        if trust and isinstance(caps, dict):
-            try:
-                checked = BuildCaps(int(caps["build_memory_mb"]), float(caps["build_timeout_s"]))
-            except (KeyError, TypeError, ValueError):
-                checked = None
-        return cls(mid, stamp, reg, checked)
-
-
-def _typed(raw: dict[str, Any]) -> dict[str, Any]:
-    """``raw`` if its fields have the register request's types, else TypeError."""
-    if not (isinstance(raw.get("urdf"), str) and isinstance(raw.get("tip"), str)):
-        raise TypeError("urdf and tip must be strings")
-    for name in ("tips", "lock"):
-        items = raw.get(name, [])
-        if not (isinstance(items, list) and all(isinstance(x, str) for x in items)):
-            raise TypeError(f"{name} must be a list of strings")
-    if not isinstance(raw.get("description", ""), str):
-        raise TypeError("description must be a string")
-    return raw
-
-
-def newest(records: Iterable[Record]) -> dict[str, Record]:
-    """Per model id, the record that wins: the newest ``stamp_ns``.
-
-    Ties go to a registration over an unregistration, then to the larger hash, so every instance
-    picks the same record from the same set, in any order.
-    """
-    out: dict[str, Record] = {}
-    for r in records:
-        held = out.get(r.model)
-        if held is None or _rank(r) > _rank(held):
-            out[r.model] = r
-    return out
-
-
-def _rank(r: Record) -> tuple[int, bool, str]:
-    return (r.stamp_ns, r.registered, r.sha256 or "")
 
 
 class Store:
@@ -380,7 +161,7 @@ class Store:
         with self._lock:
             self._records[record.model] = record
             gone = [r for r in self._records.values() if not r.registered]
-            gone.sort(key=_rank)
+            gone.sort(key=rank)
             drop = gone[: max(0, len(gone) - MAX_UNREGISTERED)]
             for r in drop:
                 del self._records[r.model]
@@ -443,11 +224,6 @@ def _fsync_dir(folder: Path) -> None:
 
 __all__ = [
     "MAX_UNREGISTERED",
-    "BadRecord",
-    "BuildCaps",
-    "Record",
-    "Registration",
     "Store",
     "StoreError",
-    "newest",
 ]

@@ -234,14 +234,35 @@ def worker_main(
         except (EOFError, OSError):
             return
         try:
-            job = jobs.decode(data)
-            if isinstance(job, jobs.SolveAnswer | jobs.ChunkAnswer | jobs.Ack | jobs.Failed):
-                raise ValueError(f"a worker takes jobs, got an answer: {type(job).__name__}")
-            answer = state.handle(job)
+            answer = state.handle(jobs.decode_job(data))
         except Exception as exc:  # a bug in a handler must not kill the worker
             log.error("worker error: %s", traceback.format_exc())
             answer = jobs.Failed(int(Code.FAILURE), f"internal error in the worker: {exc}")
         conn.send_bytes(jobs.encode(answer))
 
 
-__all__ = ["READY", "SolverState", "trace_of", "worker_main"]
+def spawn(
+    ctx: Any, index: int, presets: list[str] | None, limits: Limits, level: int
+) -> tuple[Any, Connection]:
+    """Start worker process ``index`` (daemon) and return it with the service's end of its pipe.
+
+    Args:
+        ctx: the multiprocessing context (``spawn``: no state inherited from the service).
+        index: the worker's number (its process name).
+        presets: the preset models it loads.
+        limits: the service's limits.
+        level: its logging level.
+    """
+    parent, child = ctx.Pipe(duplex=True)
+    process = ctx.Process(
+        target=worker_main,
+        args=(child, presets, dataclasses.asdict(limits), level),
+        name=f"ik-worker-{index}",
+        daemon=True,
+    )
+    process.start()
+    child.close()
+    return process, parent
+
+
+__all__ = ["READY", "SolverState", "spawn", "trace_of", "worker_main"]
