@@ -36,7 +36,7 @@ bench-all: bench
 	$(BIN)/python bench/persist_bench.py
 
 # make demo: ik-service with tracing to a file, a figure eight streamed to panda for 10 s, then an
-# .rrd to open with `rerun FILE` (issue 5). DEMO_ENDPOINT keeps it off `make run`'s port.
+# .rrd to open with `rerun FILE`. DEMO_ENDPOINT keeps it off `make run`'s port.
 DEMO_DIR ?= bench/out/demo
 DEMO_ENDPOINT ?= tcp/127.0.0.1:7448
 demo: $(STAMP)

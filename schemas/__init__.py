@@ -1,7 +1,7 @@
 """The wire contract v1 of the IK service: one JSON Schema per message, with examples.
 
 The schemas are package data (``ik_contract/*.json``), so an installed (non-editable) package finds
-them. Validators are compiled once with fastjsonschema (a few microseconds per message)::
+them. Validators are compiled once with fastjsonschema (cost per message: ``bench/RESULTS.md``)::
 
     from ik_contract import validator
     validate = validator("solve_request")

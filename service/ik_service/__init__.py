@@ -1,3 +1,3 @@
-"""A networked inverse-kinematics service over zenoh (see DESIGN.md)."""
+"""A networked inverse-kinematics service over zenoh (see ARCHITECTURE.md)."""
 
 __version__ = "0.1.0"

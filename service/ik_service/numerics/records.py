@@ -1,7 +1,7 @@
 """NamedTuples as numpy records: how named values cross into and out of compiled kernels.
 
-numba takes NamedTuples, but checking their type on every call costs microseconds (each field is
-inspected); a one-element structured array costs a fraction of that, and numba reads and writes
+numba takes NamedTuples, but it checks their type on every call (each field is inspected); a
+one-element structured array is checked once as a whole, and numba reads and writes
 its fields by name (``params[0].alpha``). So a kernel's options and statistics are NamedTuples on
 the Python side and records at the call: :func:`record` encodes, :func:`from_record` decodes,
 with the dtype derived from the NamedTuple's annotations (:func:`dtype_of`).

@@ -217,7 +217,7 @@ def parse_pose(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Check a position ``[x, y, z]`` [m] and quaternion ``[qx, qy, qz, qw]``; return ``(R, p)``.
 
-    Plain Python on the 7 numbers (a few microseconds): it runs for every target of a stream.
+    Plain Python on the 7 numbers (no numpy on the way in): it runs for every target of a stream.
 
     Raises:
         InvalidTarget: if a value is not finite, the sizes are wrong, or the quaternion is zero or

@@ -236,8 +236,8 @@ def target_pose(target: dict[str, Any], what: str = "target") -> pin.SE3:
 
     The schema already guarantees three and four numbers; this fast path checks finiteness and
     the quaternion norm in plain Python and builds the pose with ``pin.XYZQUATToSE3`` on the
-    normalised quaternion (~3 us, against ~10 us for a rotation matrix built in numpy); every
-    rejected input falls back to :func:`make_pose`, so the error raised is the core's.
+    normalised quaternion (cheaper than a rotation matrix built in numpy: ``bench/RESULTS.md``);
+    every rejected input falls back to :func:`make_pose`, so the error raised is the core's.
 
     Raises:
         InvalidTarget: on NaN, inf, or a zero or non-unit quaternion.
@@ -254,7 +254,7 @@ def target_pose(target: dict[str, Any], what: str = "target") -> pin.SE3:
             position, orientation, what
         )  # raises InvalidTarget with the core's message
     s = 1.0 / math.sqrt(n2)
-    return pin.XYZQUATToSE3([px, py, pz, x * s, y * s, z * s, w * s])  # ~1 us
+    return pin.XYZQUATToSE3([px, py, pz, x * s, y * s, z * s, w * s])
 
 
 def register(
