@@ -25,6 +25,8 @@ from typing import Any, NamedTuple
 import msgpack
 from ik_contract.codes import Code
 
+from ik_service.wire.records import Registration
+
 
 class SolveJob(NamedTuple):
     """One solve.
@@ -64,7 +66,7 @@ class ChunkJob(NamedTuple):
 
 
 class RegisterJob(NamedTuple):
-    """Add a model from URDF text (the fields of a register request)."""
+    """Add a model: its id and the fields of its :class:`~ik_service.wire.records.Registration`."""
 
     model: str
     urdf: str
@@ -73,15 +75,17 @@ class RegisterJob(NamedTuple):
     tips: list[str]
     description: str
 
-    def request(self) -> dict[str, Any]:
-        """The register request these fields came from."""
-        return {
-            "urdf": self.urdf,
-            "tip": self.tip,
-            "lock": list(self.lock),
-            "tips": list(self.tips),
-            "description": self.description,
-        }
+    @classmethod
+    def of(cls, model: str, reg: Registration) -> RegisterJob:
+        """The job that adds ``reg`` under ``model``."""
+        return cls(model, reg.urdf, reg.tip, list(reg.lock), list(reg.tips), reg.description)
+
+    def registration(self) -> Registration:
+        """The registration these fields carry."""
+        return Registration.of(
+            {"urdf": self.urdf, "tip": self.tip, "lock": self.lock, "tips": self.tips,
+             "description": self.description}
+        )  # fmt: skip
 
 
 class UnregisterJob(NamedTuple):

@@ -238,7 +238,7 @@ class Registrations:
         if replacing:
             self._retire(model, "model_replaced")
         self.registry.add(robot, replace=True)
-        self.pool.register(registration_job(model, reg))
+        self.pool.register(jobs.RegisterJob.of(model, reg))
         if self.local is not None:
             try:
                 self.local.warm(model)  # before the queryables: fast from the first query
@@ -377,11 +377,4 @@ class Registrations:
         )
 
 
-def registration_job(model: str, reg: Registration) -> jobs.RegisterJob:
-    """The workers' job that adds a registered model."""
-    return jobs.RegisterJob(
-        model, reg.urdf, reg.tip, list(reg.lock), list(reg.tips), reg.description
-    )
-
-
-__all__ = ["Host", "Registrations", "registration_job"]
+__all__ = ["Host", "Registrations"]

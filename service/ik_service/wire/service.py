@@ -33,10 +33,10 @@ from ik_contract import keys
 
 from ik_service.errors import IKError, MalformedRequest, ModelNotFound, TooLarge
 from ik_service.models import Registry, RobotModel
-from ik_service.wire import codec, handlers, queries
+from ik_service.wire import codec, handlers, jobs, queries
 from ik_service.wire.config import ServiceConfig
 from ik_service.wire.pool import WorkerPool
-from ik_service.wire.registrations import Registrations, registration_job
+from ik_service.wire.registrations import Registrations
 from ik_service.wire.sessions import RowFactory, SessionManager
 from ik_service.wire.solves import Solves, SolveTrace
 from ik_service.wire.store import Store
@@ -125,7 +125,7 @@ class IKService:
         stored = self.store.open()
         self.pool.start(while_waiting=lambda: self._prepare(stored))
         for model, reg in self.models.loaded:
-            self.pool.register(registration_job(model, reg))
+            self.pool.register(jobs.RegisterJob.of(model, reg))
         self.session = zenoh.open(self.zconf)
         self.zid = str(self.session.zid())
         self._queryables.append(

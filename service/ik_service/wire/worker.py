@@ -207,7 +207,7 @@ class SolverState:
 
     def _register(self, job: jobs.RegisterJob) -> jobs.Answer:
         try:
-            handlers.register(self.registry, job.model, job.request(), self.limits)
+            handlers.register(self.registry, job.model, job.registration().request(), self.limits)
             self.warm(job.model)
         except Exception as exc:  # recorded: its solves get a clear error, not a traceback
             reason = exc.message if isinstance(exc, IKError) else f"{type(exc).__name__}: {exc}"
