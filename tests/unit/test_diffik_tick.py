@@ -47,21 +47,6 @@ def offset(pose: pin.SE3, dp, axis=(0.0, 0.0, 1.0), angle=0.0) -> pin.SE3:
     return pin.SE3(R @ pose.rotation, pose.translation + np.asarray(dp, float))
 
 
-def test_linearize_matches_pose_error_module(panda, wrist):
-    rng = np.random.default_rng(1)
-    for robot in (panda, wrist):
-        for exact in (True, False):
-            core = DiffIK(robot, SessionParams(exact_jacobian=exact), robot.mid_values())
-            for _ in range(10):
-                core.q[:] = robot.random_values(rng)
-                target = robot.fk(robot.random_values(rng))
-                pose, e, J = core.linearize(target)
-                ref = linearize_world(robot, core.q, core.frame_id, target, exact=exact)
-                np.testing.assert_allclose(e, ref.e, atol=1e-12)
-                np.testing.assert_allclose(J, ref.J, atol=1e-12)
-                np.testing.assert_allclose(pose.homogeneous, ref.pose.homogeneous, atol=1e-12)
-
-
 def braking(d, a, dt):
     """Numpy twin of the kernel's braking rate: the largest v with v dt + v^2 / (2 a) <= d."""
     return np.where(d > 0, a * (np.sqrt(dt * dt + 2 * np.maximum(d, 0) / a) - dt), 0.0)
@@ -170,7 +155,7 @@ def test_velocity_scaling_keeps_direction(panda):
     q0[3] = -1.6
     target = offset(panda.fk(q0), [0.2, 0.0, 0.0])
     core = DiffIK(panda, params, q0)
-    _, e, J = core.linearize(target)
+    _, e, J = linearize_world(panda, core.q, core.frame_id, target, exact=core.exact)
     V = core.gain * e
     free = J.T @ np.linalg.solve(J @ J.T + params.damping * np.eye(6), V)
     info = core.track(target, None, params.dt)
@@ -186,7 +171,8 @@ def test_feed_forward_twist_moves_without_error(panda):
     core = DiffIK(panda, params, q0)
     p0 = panda.fk(q0)
     twist = np.array([0.05, 0, 0, 0, 0, 0])
-    _, _, J = core.linearize(p0)  # already moving with the twist: no acceleration in this tick
+    # already moving with the twist: no acceleration in this tick
+    _, _, J = linearize_world(panda, core.q, core.frame_id, p0)
     core.dq[:] = J.T @ np.linalg.solve(J @ J.T + params.damping * np.eye(6), twist)
     info = core.track(p0, twist, params.dt)
     assert info.accel_limited == 0
@@ -389,7 +375,7 @@ def test_qp_step_matches_qpsolvers(panda):
         core.dq[:] = rng.uniform(-core.vmax, core.vmax)  # moving: the acceleration bounds matter
         target = panda.fk(panda.random_values(rng))
         q_before, dq_before, dt = core.q.copy(), core.dq.copy(), params.dt
-        _, e, J = core.linearize(target)
+        _, e, J = linearize_world(panda, core.q, core.frame_id, target, exact=core.exact)
         V = core.gain * e
         pl = np.maximum(-core.vmax, -braking(q_before - core.lo, core.amax, dt))
         pu = np.minimum(core.vmax, braking(core.hi - q_before, core.amax, dt))

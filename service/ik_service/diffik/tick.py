@@ -28,7 +28,6 @@ error obeys ``de/dt = -K e`` to first order: it decays at the time constants ``t
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import NamedTuple, TypeAlias
 
@@ -41,8 +40,6 @@ from ik_service.diffik.params import SessionParams
 from ik_service.errors import InvalidTarget
 from ik_service.models.robot import RobotModel
 from ik_service.numerics.lie import quaternion
-
-_WORLD = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
 
 def warmup() -> None:
@@ -130,20 +127,22 @@ def target_arrays(target: Target) -> tuple[np.ndarray, np.ndarray]:
 class DiffIK:
     """The differential-IK core of one session: the reference ``q_ref`` and the tick.
 
-    It owns a private ``pinocchio.Data`` (a shallow copy of the robot model), so several sessions
-    and the query handlers may share one :class:`RobotModel`.
+    Its state (``q``, ``dq``, the tick's buffers and its own writable copies of the chain arrays
+    and limits it hands to the compiled kernels) belongs to the session. The
+    :class:`RobotModel` is immutable and shared with every other session and query handler; the
+    tick itself writes no ``pin.Data`` (:meth:`pose` uses the calling thread's).
     """
 
     def __init__(self, robot: RobotModel, params: SessionParams, initial: np.ndarray) -> None:
         """Create the core.
 
         Args:
-            robot: the model (its ``pin.Model`` is shared, read-only).
+            robot: the model (shared, immutable).
             params: session parameters (``tip`` resolved or ``None`` for the default tip).
             initial: initial joint values [rad] or [m]; must be within the hard limits.
 
         """
-        self.robot = dataclasses.replace(robot)
+        self.robot = robot
         self.tip = robot.check_tip(params.tip)
         self.frame_id = robot.frame_id(self.tip)
         self.n = robot.n
@@ -151,9 +150,6 @@ class DiffIK:
         self.dq = np.zeros(self.n)
         self._wrap = np.array([j.type == "continuous" for j in robot.joints], dtype=np.bool_)
         _wrap_angles(self.q, self._wrap)
-        self._values_are_q = robot.nq == robot.n
-        self._model = self.robot.model
-        self._data = self.robot.data
         self._e = np.zeros(6)
         self._V = np.zeros(6)
         self._J = np.zeros((6, self.n))
@@ -163,14 +159,14 @@ class DiffIK:
         n = self.n
         self._qp_buf = (np.zeros((n, n)), np.zeros(n), np.zeros(n), np.zeros(n))
         self._qp_A = np.zeros((0, n))
-        chain = robot.chain(self.tip)
+        chain = robot.chain(self.tip).copy()
         self._chain = (chain.placement, chain.axis, chain.kind, chain.tip_placement, chain.index)
         self._eye6 = np.eye(6)
         self._qp_failures = 0
         self._q_prev = np.empty(n)
         self._dq_prev = np.empty(n)
-        self._hard_lo = robot.lower
-        self._hard_hi = robot.upper
+        self._hard_lo = robot.lower.copy()
+        self._hard_hi = robot.upper.copy()
         self.max_distance, self.max_linear_speed, self.max_angular_speed = input_bounds(
             robot, self.tip
         )
@@ -231,29 +227,12 @@ class DiffIK:
 
     # -- ticks -----------------------------------------------------------------------------------
 
-    def linearize(self, target: pin.SE3) -> tuple[pin.SE3, np.ndarray, np.ndarray]:
-        """Tip pose, world-aligned split error and matching Jacobian at :attr:`q`.
-
-        Pinocchio version, on this session's own ``pin.Data``: the reference that the unit tests
-        hold the compiled :meth:`evaluate` (used by the ticks) and
-        :func:`ik_service.solver.pose_error.linearize_world` to. The error array is reused.
-        """
-        model, data, fid = self._model, self._data, self.frame_id
-        q = self.q if self._values_are_q else self.robot.to_q(self.q)
-        pin.computeJointJacobians(model, data, q)
-        pose = pin.updateFramePlacement(model, data, fid)
-        J = pin.getFrameJacobian(model, data, fid, _WORLD)
-        R = pose.rotation
-        R_err = target.rotation @ R.T
-        e = np.empty(6)
-        e[:3] = target.translation - pose.translation
-        e[3:] = pin.log3(R_err)
-        if self.exact:
-            J[3:] = pin.Jlog3(R_err) @ J[3:]
-        return pose, e, J
-
     def evaluate(self, target: Target) -> StepInfo:
-        """Tip pose, error and Jacobian at :attr:`q` (compiled; no step)."""
+        """Tip pose, error and Jacobian at :attr:`q` (compiled; no step).
+
+        What :func:`ik_service.solver.pose_error.linearize_world` computes with Pinocchio at
+        ``(q, frame_id, target, exact)``; the tests hold the two equal.
+        """
         R_d, p_d = target_arrays(target)
         e, J, R, p = self._e, self._J, self._R, self._p
         _kernels.linearize_chain(*self._chain, self.q, p_d, R_d, self.exact, e, J, R, p)

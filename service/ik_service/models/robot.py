@@ -3,129 +3,77 @@
 The API speaks *joint values*: one number per degree of freedom (radians or metres), in the order
 of :attr:`RobotModel.joint_names`. Pinocchio's configuration ``q`` differs for continuous joints
 (``nq = 2``: cos and sin); :meth:`RobotModel.to_q` and :meth:`RobotModel.to_values` convert.
+
+Sharing. One model serves every thread of a process at once (the service's zenoh callbacks, its
+in-process solver, session tick threads, status queries), so it is immutable after construction:
+a frozen dataclass with read-only arrays, every frame id resolved and every advertised tip's chain
+built at construction (another frame's chain is built once, under a lock, on first use), and a
+``pin.Model`` that nothing writes.
+
+What Pinocchio writes, a ``pin.Data``, is per thread (:meth:`RobotModel.thread_data`, created on a
+thread's first kinematics call). No function leaves state in it for a later call: each fills it
+from the values it is given and copies out what it returns. So two calls can only collide when they
+run at once, on two threads, and then they write two ``Data``. Chosen over a workspace argument
+because the common calls stay as they are and as cheap (``robot.fk(values, tip)``: one thread-local
+read, no allocation) and no caller can hand its scratch to another thread; the threads are few and
+long-lived, and a thread's ``Data`` goes with it. Compiled callers (the solver kernel, the tick)
+take writable copies of the arrays they pass in (:meth:`Chain.copy`).
 """
 
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass, field
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
 import pinocchio as pin
 
 from ik_service.errors import FrameNotFound, InvalidModel, InvalidSeed, JointNotFound
+from ik_service.models.chain import PRISMATIC, Chain, build_chain, read_only
+from ik_service.models.reduce import JointInfo, reduce_model
 
-REVOLUTE, PRISMATIC = 0, 1
-"""Joint kind codes of a :class:`Chain` (continuous joints are revolute without limits)."""
-
-_UNBOUNDED = 1e10
 TWO_PI = math.tau
 
 MAX_UNBOUNDED_VALUE = 1e6
 """Largest magnitude accepted for the value of a joint without limits (a continuous joint) [rad]
 or [m]: multi-turn encoder readings fit, and nothing near overflow reaches the math."""
 
-
-@dataclass(frozen=True)
-class JointInfo:
-    """One movable joint of a model.
-
-    Attributes:
-        name: joint name as in the URDF.
-        type: ``revolute``, ``continuous`` or ``prismatic``.
-        lower: lower position limit [rad] or [m]; ``-inf`` for a continuous joint.
-        upper: upper position limit [rad] or [m]; ``+inf`` for a continuous joint.
-        velocity: velocity limit [rad/s] or [m/s].
-        index: position of the joint's value in the joint-value vector (``idx_v``).
-        idx_q: first index of the joint in Pinocchio's configuration vector.
-        pin_id: Pinocchio joint id.
-        acceleration: acceleration limit [rad/s^2] or [m/s^2]; NaN when the model does not know
-            it (URDF has no such field).
-
-    """
-
-    name: str
-    type: str
-    lower: float
-    upper: float
-    velocity: float
-    index: int
-    idx_q: int
-    pin_id: int
-    acceleration: float = math.nan
+_TARGETABLE = (pin.FrameType.BODY, pin.FrameType.OP_FRAME, pin.FrameType.FIXED_JOINT)
+"""Frame types a tip may be, in order of preference when a name is used by several frames."""
 
 
-@dataclass(frozen=True)
-class Chain:
-    """The kinematic path from the world to one tip frame, as flat arrays for the fast solver.
+class _ThreadData(threading.local):
+    """One ``pin.Data`` per thread, created on the thread's first access."""
 
-    The tip pose is ``prod_k (M[k] @ exp(S[k] * x[k])) @ tip``, with ``x[k] = values[index[k]]``.
-
-    Attributes:
-        tip: tip frame name.
-        placement: (n, 4, 4) joint placements relative to the parent joint.
-        axis: (n, 3) unit joint axes in the joint frame.
-        kind: (n,) :data:`REVOLUTE` or :data:`PRISMATIC`.
-        index: (n,) index of each chain joint in the joint-value vector.
-        tip_placement: (4, 4) tip frame relative to the last joint.
-        lower, upper: (n,) limits of the chain joints (``+-inf`` when unbounded).
-        wrap: (n,) True where a revolute joint's range spans a full turn, so a value may be shifted
-            by 2 pi to re-enter the limits.
-
-    """
-
-    tip: str
-    placement: np.ndarray
-    axis: np.ndarray
-    kind: np.ndarray
-    index: np.ndarray
-    tip_placement: np.ndarray
-    lower: np.ndarray
-    upper: np.ndarray
-    wrap: np.ndarray
+    def __init__(self, model: pin.Model) -> None:
+        self.data = model.createData()
 
 
-def _joint_type(jmodel: Any) -> str:
-    short = jmodel.shortname()
-    if jmodel.nv != 1:
-        return short
-    if jmodel.nq == 2:
-        return "continuous"
-    if "Prismatic" in short or short.startswith("JointModelP"):
-        return "prismatic"
-    if "Revolute" in short or short.startswith("JointModelR"):
-        return "revolute"
-    return short
-
-
-def _rename_colliding_joints(full: pin.Model, joint_ids: list[int]) -> pin.Model:
-    """Rename locked joints whose name is also a body frame's (e.g. so100's ``gripper``).
-
-    Reduction turns a locked joint into a fixed frame of the same name, which would make the body
-    frame's name ambiguous. The locked joint (never visible through the API) gets a suffix.
-    """
-    body_names = {f.name for f in full.frames if f.type != pin.FrameType.JOINT}
-    colliding = [j for j in joint_ids if full.names[j] in body_names]
-    if not colliding:
-        return full
-    full = full.copy()
-    for jid in colliding:
-        old = full.names[jid]
-        for i, frame in enumerate(full.frames):
-            if frame.name == old and frame.type == pin.FrameType.JOINT:
-                frame.name = f"{old}__locked"
-                full.frames[i] = frame
-        full.names[jid] = f"{old}__locked"
-    return full
-
-
-@dataclass
+@dataclass(frozen=True, eq=False)
 class RobotModel:
-    """A model the service can solve on (see module docstring).
+    """A model the service can solve on, immutable and safe to share between threads.
 
     Build it with :meth:`from_pinocchio`; models are usually obtained from a
-    :class:`~ik_service.models.registry.Registry`.
+    :class:`~ik_service.models.registry.Registry`. See the module docstring for what may be shared
+    and how the kinematics calls stay apart.
+
+    Attributes:
+        id: the id the model is served under.
+        model: the reduced Pinocchio model (shared, read-only: nothing writes it).
+        joints: the movable joints, in value order.
+        tips: the advertised tip frames, default first.
+        source: where the model came from.
+        description: one line for listings.
+        lower, upper: (n,) joint limits [rad] or [m], ``+-inf`` where unbounded (read-only).
+        velocity: (n,) velocity limits [rad/s] or [m/s] (read-only).
+        acceleration: (n,) acceleration limits [rad/s^2] or [m/s^2], NaN where unknown
+            (read-only).
+        full_turn: (n,) True for a revolute joint whose range spans a full turn (a value may be
+            shifted by 2 pi and stay within limits) (read-only).
+
     """
 
     id: str
@@ -134,37 +82,53 @@ class RobotModel:
     tips: tuple[str, ...]
     source: str
     description: str = ""
-    data: pin.Data = field(init=False, repr=False)
     lower: np.ndarray = field(init=False, repr=False)
     upper: np.ndarray = field(init=False, repr=False)
     velocity: np.ndarray = field(init=False, repr=False)
     acceleration: np.ndarray = field(init=False, repr=False)
-    """Per joint: acceleration limit [rad/s^2] or [m/s^2], NaN where unknown."""
     full_turn: np.ndarray = field(init=False, repr=False)
-    """Per joint: a revolute joint whose range spans a full turn (a value may be shifted by 2 pi
-    and stay within limits)."""
-    _chains: dict[str, Chain] = field(init=False, repr=False, default_factory=dict)
-    _frame_ids: dict[str, int] = field(init=False, repr=False, default_factory=dict)
-    _continuous: bool = field(init=False, repr=False, default=False)
-    _index_of: dict[str, int] = field(init=False, repr=False, default_factory=dict)
+    _frame_ids: MappingProxyType[str, int] = field(init=False, repr=False)
+    _frame_names: tuple[str, ...] = field(init=False, repr=False)
+    _chains: dict[str, Chain] = field(init=False, repr=False)
+    _chain_lock: threading.Lock = field(init=False, repr=False)
+    _thread: _ThreadData = field(init=False, repr=False)
+    _continuous: bool = field(init=False, repr=False)
+    _index_of: MappingProxyType[str, int] = field(init=False, repr=False)
     _lower_tol: np.ndarray = field(init=False, repr=False)
     _upper_tol: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        self.data = self.model.createData()
-        self._continuous = any(j.type == "continuous" for j in self.joints)
-        self._index_of = {j.name: j.index for j in self.joints}
-        self.lower = np.array([j.lower for j in self.joints])
-        self.upper = np.array([j.upper for j in self.joints])
-        self.velocity = np.array([j.velocity for j in self.joints])
-        self.acceleration = np.array([j.acceleration for j in self.joints])
-        self._lower_tol = np.maximum(self.lower - 1e-9, -MAX_UNBOUNDED_VALUE)
-        self._upper_tol = np.minimum(self.upper + 1e-9, MAX_UNBOUNDED_VALUE)
-        self.full_turn = np.array(
-            [j.type != "prismatic" and j.upper - j.lower >= TWO_PI - 1e-9 for j in self.joints]
-        )
+        init = object.__setattr__  # a frozen dataclass sets its derived fields once, here
+        init(self, "joints", tuple(self.joints))
+        init(self, "tips", tuple(self.tips))
+        joints = self.joints
+        init(self, "_continuous", any(j.type == "continuous" for j in joints))
+        init(self, "_index_of", MappingProxyType({j.name: j.index for j in joints}))
+        lower = np.array([j.lower for j in joints], dtype=float)
+        upper = np.array([j.upper for j in joints], dtype=float)
+        init(self, "lower", read_only(lower))
+        init(self, "upper", read_only(upper))
+        init(self, "velocity", read_only(np.array([j.velocity for j in joints], dtype=float)))
+        accel = np.array([j.acceleration for j in joints], dtype=float)
+        init(self, "acceleration", read_only(accel))
+        init(self, "_lower_tol", read_only(np.maximum(lower - 1e-9, -MAX_UNBOUNDED_VALUE)))
+        init(self, "_upper_tol", read_only(np.minimum(upper + 1e-9, MAX_UNBOUNDED_VALUE)))
+        full_turn = [j.type != "prismatic" and j.upper - j.lower >= TWO_PI - 1e-9 for j in joints]
+        init(self, "full_turn", read_only(np.array(full_turn, dtype=np.bool_)))
+        ids: dict[str, int] = {}
+        for ftype in _TARGETABLE:  # the first frame of the preferred type, as getFrameId
+            for fid, frame in enumerate(self.model.frames):
+                if frame.type == ftype:
+                    ids.setdefault(frame.name, fid)
+        names = dict.fromkeys(f.name for f in self.model.frames if f.type in _TARGETABLE)
+        init(self, "_frame_ids", MappingProxyType(ids))
+        init(self, "_frame_names", tuple(names))
+        init(self, "_chain_lock", threading.Lock())
+        init(self, "_thread", _ThreadData(self.model))
+        chains = {}
         for tip in self.tips:
-            self.frame_id(tip)
+            chains[tip] = build_chain(self.model, joints, self.full_turn, tip, self.frame_id(tip))
+        init(self, "_chains", chains)
 
     # -- construction ----------------------------------------------------------------------------
 
@@ -202,44 +166,8 @@ class RobotModel:
         """
         if not tips:
             raise InvalidModel("a model needs at least one tip frame")
-        names = [full.names[j] for j in range(1, full.njoints)]
-        for name in list(keep or ()) + list(lock or ()):
-            if name not in names:
-                raise JointNotFound(name, names)
-        if keep is not None:
-            locked = [n for n in names if n not in keep]
-        else:
-            locked = list(lock or ())
-        q_ref = pin.neutral(full)
-        q_ref = np.clip(q_ref, full.lowerPositionLimit, full.upperPositionLimit)
-        lock_ids = [full.getJointId(n) for n in locked]
-        full = _rename_colliding_joints(full, lock_ids)
-        model = pin.buildReducedModel(full, lock_ids, q_ref) if lock_ids else full.copy()
-        joints = []
-        for j in range(1, model.njoints):
-            jm = model.joints[j]
-            kind = _joint_type(jm)
-            if kind not in ("revolute", "continuous", "prismatic"):
-                raise InvalidModel(
-                    f"joint '{model.names[j]}' is of type {kind}; only revolute, continuous and "
-                    "prismatic joints can be solved: lock it"
-                )
-            lo = float(model.lowerPositionLimit[jm.idx_q])
-            hi = float(model.upperPositionLimit[jm.idx_q])
-            if kind == "continuous" or lo <= -_UNBOUNDED:
-                lo = -math.inf
-            if kind == "continuous" or hi >= _UNBOUNDED:
-                hi = math.inf
-            if lo > hi:
-                raise InvalidModel(f"joint '{model.names[j]}' has lower limit {lo} > upper {hi}")
-            vel = float(model.velocityLimit[jm.idx_v])
-            acc = float((acceleration or {}).get(model.names[j], math.nan))
-            joints.append(
-                JointInfo(model.names[j], kind, lo, hi, vel, jm.idx_v, jm.idx_q, j, acc),
-            )
-        if not joints:
-            raise InvalidModel("no movable joint is left after locking")
-        return cls(model_id, model, tuple(joints), tuple(tips), source, description)
+        model, joints = reduce_model(full, keep=keep, lock=lock, acceleration=acceleration)
+        return cls(model_id, model, joints, tuple(tips), source, description)
 
     # -- names and sizes -------------------------------------------------------------------------
 
@@ -271,11 +199,7 @@ class RobotModel:
     @property
     def frames(self) -> list[str]:
         """Names of the model's body and fixed frames (operational-frame candidates)."""
-        seen: dict[str, None] = {}
-        for f in self.model.frames:
-            if f.type in (pin.FrameType.BODY, pin.FrameType.OP_FRAME, pin.FrameType.FIXED_JOINT):
-                seen.setdefault(f.name, None)
-        return list(seen)
+        return list(self._frame_names)
 
     def frame_id(self, name: str) -> int:
         """Pinocchio id of a frame, preferring the BODY frame when a name is used twice.
@@ -284,16 +208,10 @@ class RobotModel:
             FrameNotFound: if the model has no such frame.
 
         """
-        fid = self._frame_ids.get(name)
-        if fid is not None:
-            return fid
-        if isinstance(name, str):
-            for ftype in (pin.FrameType.BODY, pin.FrameType.OP_FRAME, pin.FrameType.FIXED_JOINT):
-                if self.model.existFrame(name, ftype):
-                    fid = int(self.model.getFrameId(name, ftype))
-                    self._frame_ids[name] = fid
-                    return fid
-        raise FrameNotFound(str(name), self.frames)
+        fid = self._frame_ids.get(name) if isinstance(name, str) else None
+        if fid is None:
+            raise FrameNotFound(str(name), self.frames)
+        return fid
 
     def check_tip(self, tip: str | None) -> str:
         """Return ``tip`` (or the default tip) after checking that it is a frame of the model.
@@ -425,54 +343,35 @@ class RobotModel:
 
     # -- kinematics ------------------------------------------------------------------------------
 
+    def thread_data(self) -> pin.Data:
+        """The calling thread's own ``pin.Data`` of this model (created on first use).
+
+        Scratch for one call at a time: fill it and read it within one function, and never hand
+        it to another thread (see the module docstring).
+        """
+        return self._thread.data
+
     def fk(self, values: np.ndarray, tip: str | None = None) -> pin.SE3:
-        """World pose of a tip frame at the given joint values."""
+        """World pose of a tip frame at the given joint values (a new ``SE3``)."""
         fid = self.frame_id(self.default_tip if tip is None else tip)
         q = self.to_q(np.asarray(values, dtype=float))
-        pin.forwardKinematics(self.model, self.data, q)
-        return pin.updateFramePlacement(self.model, self.data, fid).copy()
+        data = self._thread.data
+        pin.forwardKinematics(self.model, data, q)
+        return pin.updateFramePlacement(self.model, data, fid).copy()
 
     def chain(self, tip: str | None = None) -> Chain:
-        """The flat kinematic chain to a tip (cached)."""
+        """The flat kinematic chain to a tip (read-only; built once per tip and shared)."""
         tip = self.check_tip(tip)
         cached = self._chains.get(tip)
         if cached is not None:
             return cached
-        fid = self.frame_id(tip)
-        frame = self.model.frames[fid]
-        path = [j for j in self.model.supports[frame.parentJoint] if j > 0]
-        by_pin = {j.pin_id: j for j in self.joints}
-        data = self.model.createData()
-        pin.forwardKinematics(self.model, data, pin.neutral(self.model))
-        placement, axis, kind, index, lower, upper, wrap = [], [], [], [], [], [], []
-        for jid in path:
-            info = by_pin[jid]
-            motion = np.asarray(data.joints[jid].S).reshape(6, -1)[:, 0]
-            lin, ang = motion[:3], motion[3:]
-            if info.type == "prismatic":
-                kind.append(PRISMATIC)
-                axis.append(lin / np.linalg.norm(lin))
-            else:
-                kind.append(REVOLUTE)
-                axis.append(ang / np.linalg.norm(ang))
-            placement.append(self.model.jointPlacements[jid].homogeneous)
-            index.append(info.index)
-            lower.append(info.lower)
-            upper.append(info.upper)
-            wrap.append(bool(self.full_turn[info.index]))
-        chain = Chain(
-            tip=tip,
-            placement=np.ascontiguousarray(np.array(placement).reshape(-1, 4, 4)),
-            axis=np.ascontiguousarray(np.array(axis).reshape(-1, 3)),
-            kind=np.array(kind, dtype=np.int64),
-            index=np.array(index, dtype=np.int64),
-            tip_placement=np.ascontiguousarray(frame.placement.homogeneous),
-            lower=np.array(lower, dtype=float),
-            upper=np.array(upper, dtype=float),
-            wrap=np.array(wrap, dtype=np.bool_),
-        )
-        self._chains[tip] = chain
-        return chain
+        with self._chain_lock:  # a frame that is not an advertised tip: built on first use
+            cached = self._chains.get(tip)
+            if cached is None:
+                fid = self.frame_id(tip)
+                cached = build_chain(self.model, self.joints, self.full_turn, tip, fid)
+                self._chains[tip] = cached
+            return cached
 
     def reach(self, tip: str | None = None) -> float:
         """An upper bound of the distance from the world origin to the tip [m].

@@ -2,7 +2,7 @@
 
 This is the fast path of :class:`~ik_service.solver.IKSolver` for the default options (world-
 aligned split error, task-space DLS step, adaptive damping). It works on a
-:class:`~ik_service.models.robot.Chain` (joint placements and axes extracted from the Pinocchio
+:class:`~ik_service.models.chain.Chain` (joint placements and axes extracted from the Pinocchio
 model) and is checked against the Pinocchio implementation (``reference.py``) in the tests. For
 1-DoF joints the joint value is the tangent coordinate, so ``x + dx`` is Pinocchio's
 ``integrate`` (continuous joints included).

@@ -47,12 +47,13 @@ def body_error(pose: pin.SE3, target: pin.SE3) -> np.ndarray:
 def tip_jacobians(
     robot: RobotModel, values: np.ndarray, frame_id: int, frames: tuple[pin.ReferenceFrame, ...]
 ) -> tuple[pin.SE3, list[np.ndarray]]:
-    """Tip pose and its Jacobians with respect to the joint values, one per reference frame.
+    """Tip pose and its Jacobians (6, n) with respect to the joint values, one per reference frame.
 
     Uses ``computeJointJacobians`` + ``updateFramePlacement`` + ``getFrameJacobian`` (Pinocchio's
-    ``computeFrameJacobian`` does not update ``data.oMf``).
+    ``computeFrameJacobian`` does not update ``data.oMf``) on the calling thread's ``pin.Data``
+    (:meth:`RobotModel.thread_data`); the pose and the Jacobians returned are copies.
     """
-    model, data = robot.model, robot.data
+    model, data = robot.model, robot.thread_data()
     q = robot.to_q(values)
     pin.computeJointJacobians(model, data, q)
     pose = pin.updateFramePlacement(model, data, frame_id).copy()

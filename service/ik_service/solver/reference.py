@@ -36,9 +36,14 @@ def dls_step_joint(J: np.ndarray, e: np.ndarray, rho: float) -> np.ndarray:
 
 
 def apply_limits(
-    robot: RobotModel, values: np.ndarray, wrap: np.ndarray
+    values: np.ndarray, lower: np.ndarray, upper: np.ndarray, wrap: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Values brought within limits (:func:`ik_service.numerics.turns.limit_values`).
+
+    Args:
+        values: (n,) joint values.
+        lower, upper, wrap: (n,) limits and full-turn mask (writable arrays: the compiled rule
+            is compiled for those).
 
     Returns:
         (values within limits, mask of joints that were clamped).
@@ -46,7 +51,7 @@ def apply_limits(
     """
     out = np.array(values, dtype=float)
     blocked = np.zeros(out.shape, dtype=np.bool_)
-    limit_values(out, robot.lower, robot.upper, wrap, blocked)
+    limit_values(out, lower, upper, wrap, blocked)
     return out, blocked
 
 
@@ -101,6 +106,7 @@ def lm_attempt(
         return linearize_body(robot, values, frame_id, target)
 
     cont = np.array([j.type == "continuous" for j in robot.joints])
+    lower, upper = robot.lower.copy(), robot.upper.copy()  # the model's are read-only
     x = start.copy()
     lin = linearize(x)
     E = 0.5 * float(np.sum((sw * lin.e) ** 2))
@@ -121,7 +127,7 @@ def lm_attempt(
         Jw, ew = sw[:, None] * lin.J, sw * lin.e
         dx = step(Jw, ew, rho)
         q_new = pin.integrate(model, robot.to_q(x), options.alpha * dx)
-        x_new, blocked = apply_limits(robot, robot.to_values(q_new), wrap)
+        x_new, blocked = apply_limits(robot.to_values(q_new), lower, upper, wrap)
         _continuous(x_new, x, cont)
         if blocked.any():
             J_free = Jw.copy()
@@ -129,7 +135,7 @@ def lm_attempt(
             dx = step(J_free, ew, rho)
             dx[blocked] = 0.0
             q_new = pin.integrate(model, robot.to_q(x), options.alpha * dx)
-            x_new, _ = apply_limits(robot, robot.to_values(q_new), wrap)
+            x_new, _ = apply_limits(robot.to_values(q_new), lower, upper, wrap)
             _continuous(x_new, x, cont)
         lin_new = linearize(x_new)
         E_new = 0.5 * float(np.sum((sw * lin_new.e) ** 2))

@@ -13,7 +13,8 @@ import numpy as np
 import pinocchio as pin
 from scipy.spatial import cKDTree
 
-from ik_service.models.robot import Chain, RobotModel
+from ik_service.models.chain import Chain
+from ik_service.models.robot import RobotModel
 from ik_service.numerics.chain import fk_batch
 from ik_service.numerics.turns import nearest_turns
 from ik_service.solver import kernel, reference
@@ -99,6 +100,11 @@ class _Search(NamedTuple):
 class IKSolver:
     """Numerical IK on one model (pure: no I/O, no threads; not thread-safe).
 
+    The model is shared and immutable; what a solve writes (the per-tip contexts and seed
+    databases, and its own writable copies of the chain arrays and limits that it hands to the
+    compiled kernel) belongs to the solver, so one solver serves one caller at a time while other
+    threads use the same model.
+
     Args:
         robot: the model.
         database_size: FK samples per tip in the seed database (0 disables it).
@@ -111,7 +117,9 @@ class IKSolver:
         self.database_size = database_size
         self.database_seed = database_seed
         self._tips: dict[str, _TipContext] = {}
-        self._wrap = robot.full_turn
+        self._wrap = robot.full_turn.copy()
+        self._lower = robot.lower.copy()
+        self._upper = robot.upper.copy()
         self._mid = robot.mid_values()
         self._names = robot.joint_names
 
@@ -120,7 +128,7 @@ class IKSolver:
         ctx = self._tips.get(key)
         if ctx is None:
             key = self.robot.check_tip(tip)
-            chain = self.robot.chain(key)
+            chain = self.robot.chain(key).copy()
             lim = np.ascontiguousarray(
                 np.column_stack([chain.lower, chain.upper, chain.wrap.astype(float)])
             )
@@ -319,7 +327,7 @@ class IKSolver:
                 best = (score, res.values, res.position_error, res.rotation_error)
             if res.converged:
                 values = res.values.copy()
-                nearest_turns(values, seed, self.robot.lower, self.robot.upper, self._wrap)
+                nearest_turns(values, seed, self._lower, self._upper, self._wrap)
                 solutions.append(values)
                 if opts.mode == "speed":
                     break
