@@ -25,7 +25,6 @@ from __future__ import annotations
 import math
 import threading
 from dataclasses import dataclass, field
-from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -87,13 +86,13 @@ class RobotModel:
     velocity: np.ndarray = field(init=False, repr=False)
     acceleration: np.ndarray = field(init=False, repr=False)
     full_turn: np.ndarray = field(init=False, repr=False)
-    _frame_ids: MappingProxyType[str, int] = field(init=False, repr=False)
+    _frame_ids: dict[str, int] = field(init=False, repr=False)  # never written after __init__
     _frame_names: tuple[str, ...] = field(init=False, repr=False)
     _chains: dict[str, Chain] = field(init=False, repr=False)
     _chain_lock: threading.Lock = field(init=False, repr=False)
     _thread: _ThreadData = field(init=False, repr=False)
     _continuous: bool = field(init=False, repr=False)
-    _index_of: MappingProxyType[str, int] = field(init=False, repr=False)
+    _index_of: dict[str, int] = field(init=False, repr=False)  # never written after __init__
     _lower_tol: np.ndarray = field(init=False, repr=False)
     _upper_tol: np.ndarray = field(init=False, repr=False)
 
@@ -103,7 +102,7 @@ class RobotModel:
         init(self, "tips", tuple(self.tips))
         joints = self.joints
         init(self, "_continuous", any(j.type == "continuous" for j in joints))
-        init(self, "_index_of", MappingProxyType({j.name: j.index for j in joints}))
+        init(self, "_index_of", {j.name: j.index for j in joints})
         lower = np.array([j.lower for j in joints], dtype=float)
         upper = np.array([j.upper for j in joints], dtype=float)
         init(self, "lower", read_only(lower))
@@ -121,7 +120,7 @@ class RobotModel:
                 if frame.type == ftype:
                     ids.setdefault(frame.name, fid)
         names = dict.fromkeys(f.name for f in self.model.frames if f.type in _TARGETABLE)
-        init(self, "_frame_ids", MappingProxyType(ids))
+        init(self, "_frame_ids", ids)
         init(self, "_frame_names", tuple(names))
         init(self, "_chain_lock", threading.Lock())
         init(self, "_thread", _ThreadData(self.model))
@@ -208,7 +207,10 @@ class RobotModel:
             FrameNotFound: if the model has no such frame.
 
         """
-        fid = self._frame_ids.get(name) if isinstance(name, str) else None
+        try:
+            fid = self._frame_ids.get(name)
+        except TypeError:  # not hashable: not a frame name either
+            fid = None
         if fid is None:
             raise FrameNotFound(str(name), self.frames)
         return fid
@@ -353,8 +355,10 @@ class RobotModel:
 
     def fk(self, values: np.ndarray, tip: str | None = None) -> pin.SE3:
         """World pose of a tip frame at the given joint values (a new ``SE3``)."""
-        fid = self.frame_id(self.default_tip if tip is None else tip)
-        q = self.to_q(np.asarray(values, dtype=float))
+        fid = self.frame_id(self.tips[0] if tip is None else tip)
+        q = np.asarray(values, dtype=float)  # Pinocchio only reads it
+        if self._continuous:
+            q = self.to_q(q)
         data = self._thread.data
         pin.forwardKinematics(self.model, data, q)
         return pin.updateFramePlacement(self.model, data, fid).copy()
