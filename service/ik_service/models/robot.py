@@ -108,8 +108,7 @@ class RobotModel:
         init(self, "lower", read_only(lower))
         init(self, "upper", read_only(upper))
         init(self, "velocity", read_only(np.array([j.velocity for j in joints], dtype=float)))
-        accel = np.array([j.acceleration for j in joints], dtype=float)
-        init(self, "acceleration", read_only(accel))
+        init(self, "acceleration", read_only(np.array([j.acceleration for j in joints], float)))
         init(self, "_lower_tol", read_only(np.maximum(lower - 1e-9, -MAX_UNBOUNDED_VALUE)))
         init(self, "_upper_tol", read_only(np.minimum(upper + 1e-9, MAX_UNBOUNDED_VALUE)))
         full_turn = [j.type != "prismatic" and j.upper - j.lower >= TWO_PI - 1e-9 for j in joints]
@@ -124,9 +123,8 @@ class RobotModel:
         init(self, "_frame_names", tuple(names))
         init(self, "_chain_lock", threading.Lock())
         init(self, "_thread", _ThreadData(self.model))
-        chains = {}
-        for tip in self.tips:
-            chains[tip] = build_chain(self.model, joints, self.full_turn, tip, self.frame_id(tip))
+        turns = self.full_turn
+        chains = {t: build_chain(self.model, joints, turns, t, self.frame_id(t)) for t in self.tips}
         init(self, "_chains", chains)
 
     # -- construction ----------------------------------------------------------------------------
