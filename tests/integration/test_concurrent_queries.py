@@ -2,11 +2,11 @@
 
 One real ``ik-service`` (panda and ur5, 2 workers, the in-process fast path and sessions on) on a
 free loopback port. First every query is asked once, one at a time, from one zenoh session: that is
-the reference. Then 8 clients, each a thread with its own zenoh session, fire the whole set twice,
-each in its own order, in bursts of several queries in flight. Three kinds of query run Pinocchio
-or the solver on the same models at the same time in the service, each kind on its own zenoh
-callback thread: fk (``RobotModel.fk``), session open (its reply carries the FK of the initial
-joints) and solve (the in-process first pass, or a worker).
+the reference. Then 8 clients, each a thread with its own zenoh session, fire the whole set three
+times, each in its own order, in bursts of several queries in flight. Three kinds of query run
+Pinocchio or the solver on the same models at the same time in the service, each kind on its own
+zenoh callback thread: fk (``RobotModel.fk``), session open (its reply carries the FK of the
+initial joints) and solve (the in-process first pass, or a worker).
 
 What must hold, for every reply:
 
@@ -50,11 +50,11 @@ from ik_service.solver.types import pose_to_lists
 pytestmark = pytest.mark.integration
 
 CLIENTS = 8
-ROUNDS = 2
+ROUNDS = 3
 BURST = 6  # queries in flight per client
 TOL = 1e-5  # the default tolerances [m], [rad]
 TIPS = {"panda": ("panda_hand_tcp", "panda_hand", "panda_link8"), "ur5": ("tool0", "ee_link")}
-PER_ROUND = {"fk": 48, "solve": 24, "open": 8}
+PER_ROUND = {"fk": 48, "solve": 24, "open": 12}
 
 PREEMPTIVE = (
     "-c",
@@ -88,7 +88,7 @@ def _queries() -> list[tuple[str, dict[str, Any]]]:
             joints = {"name": robot.joint_names, "position": values.tolist()}
             tip = tips[i % len(tips)]
             out.append((f"ik/v1/{name}/svc/fk", {"v": 1, "joints": joints, "tip": tip}))
-            if i % 6 == 1:
+            if i % 4 == 1:
                 opened = {"v": 1, "initial": joints, "tip": tip, "liveliness_grace": 10}
                 out.append((f"ik/v1/{name}/svc/session/open", opened))
             if i % 2 == 0:
