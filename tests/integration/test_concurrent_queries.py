@@ -2,7 +2,7 @@
 
 One real ``ik-service`` (panda and ur5, 2 workers, the in-process fast path and sessions on) on a
 free loopback port. First every query is asked once, one at a time, from one zenoh session: that is
-the reference. Then 8 clients, each a thread with its own zenoh session, fire the whole set three
+the reference. Then 8 clients, each a thread with its own zenoh session, fire the whole set several
 times, each in its own order, in bursts of several queries in flight. Three kinds of query run
 Pinocchio or the solver on the same models at the same time in the service, each kind on its own
 zenoh callback thread: fk (``RobotModel.fk``), session open (its reply carries the FK of the
@@ -20,13 +20,12 @@ What must hold, for every reply:
   pass or worker) changes it. The reference solves are also checked to solve, within limits, with
   their FK (computed here) on the target within the default tolerances.
 
-The service runs twice: as shipped, and in an interpreter that switches threads every 10 us (the
-service's own 1 ms setting kept from taking effect). As shipped, a shared ``pin.Data`` would go
-unseen: zenoh runs each queryable's callbacks one at a time on a thread of its own, and a 1 ms
-switch interval almost never preempts a callback between ``forwardKinematics`` and
-``updateFramePlacement``. With 10 us switches it is preempted there many times per run, so a
-``pin.Data`` shared between the fk and session-open threads gives wrong poses that this test
-reports (checked by reintroducing one).
+The service runs twice: as shipped, and with ``--switch-interval 1e-5`` (the interpreter switches
+threads every 10 us instead of 1 ms). As shipped, a shared ``pin.Data`` would go unseen: zenoh
+runs each queryable's callbacks one at a time on a thread of its own, and a 1 ms switch interval
+almost never preempts a callback between ``forwardKinematics`` and ``updateFramePlacement``. With
+10 us switches it is preempted there many times per run, so a ``pin.Data`` shared between the fk
+and session-open threads gives wrong poses that this test reports (checked by reintroducing one).
 """
 
 from __future__ import annotations
@@ -35,7 +34,7 @@ import random
 import threading
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import msgpack
 import numpy as np
@@ -50,21 +49,14 @@ from ik_service.solver.types import pose_to_lists
 pytestmark = pytest.mark.integration
 
 CLIENTS = 8
-ROUNDS = 3
+ROUNDS = {"shipped": 2, "preemptive": 4}  # times each client fires the whole set
 BURST = 6  # queries in flight per client
 TOL = 1e-5  # the default tolerances [m], [rad]
 TIPS = {"panda": ("panda_hand_tcp", "panda_hand", "panda_link8"), "ur5": ("tool0", "ee_link")}
-PER_ROUND = {"fk": 48, "solve": 24, "open": 12}
+PER_ROUND = {"fk": 48, "solve": 24, "open": 16}
 
-PREEMPTIVE = (
-    "-c",
-    "import sys\n"
-    "sys.setswitchinterval(1e-5)\n"
-    "sys.setswitchinterval = lambda interval: None  # keep it: the service sets its own\n"
-    "from ik_service.wire.main import main\n"
-    "sys.exit(main(sys.argv[1:]))\n",
-)
-"""How the interpreter starts ``ik-service`` with a 10 us thread switch interval."""
+PREEMPTIVE = ("--switch-interval", "1e-5")
+"""Flags of a service whose interpreter switches threads every 10 us (the lowest it accepts)."""
 
 _VARIES = {"solve_us", "session", "token", "keys"}
 """Reply fields that differ between two answers to one query: a solve's timing, a new session's
@@ -88,7 +80,7 @@ def _queries() -> list[tuple[str, dict[str, Any]]]:
             joints = {"name": robot.joint_names, "position": values.tolist()}
             tip = tips[i % len(tips)]
             out.append((f"ik/v1/{name}/svc/fk", {"v": 1, "joints": joints, "tip": tip}))
-            if i % 4 == 1:
+            if i % 3 == 1:
                 opened = {"v": 1, "initial": joints, "tip": tip, "liveliness_grace": 10}
                 out.append((f"ik/v1/{name}/svc/session/open", opened))
             if i % 2 == 0:
@@ -158,28 +150,34 @@ def _wait_for_service(z: zenoh.Session) -> None:
     )
 
 
+class Run(NamedTuple):
+    """The service under test and how many times each client fires the whole set at it."""
+
+    service: Service
+    rounds: int
+
+
 @pytest.fixture(scope="module", params=["shipped", "preemptive"])
-def service(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator:
+def run(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Run]:
     tmp: Path = tmp_path_factory.mktemp(request.param)
-    launch = PREEMPTIVE if request.param == "preemptive" else ("-m", "ik_service.wire.main")
-    svc = Service(
-        tmp, "--models", "panda,ur5", "--workers", "2", "--max-timeout-ms", "3000", launch=launch
-    )
+    flags = PREEMPTIVE if request.param == "preemptive" else ()
+    args = ("--models", "panda,ur5", "--workers", "2", "--max-timeout-ms", "3000", *flags)
+    svc = Service(tmp, *args)
     try:
-        yield svc.ready()
+        yield Run(svc.ready(), ROUNDS[request.param])
     finally:
         rc = svc.stop()
     assert rc == 0, f"ik-service did not stop cleanly (rc {rc}):\n{svc.text()[-3000:]}"
 
 
 @pytest.fixture(scope="module")
-def reference(service: Service) -> tuple[list, dict[str, dict[str, Any]]]:
+def reference(run: Run) -> tuple[list, dict[str, dict[str, Any]]]:
     """Every query and its answer when asked alone, one after the other."""
     queries = _queries()
     assert {k: sum(r["request_id"].startswith(k) for _, r in queries) for k in PER_ROUND} == (
         PER_ROUND
     )
-    with zenoh.open(zconf(service.endpoint)) as z:
+    with zenoh.open(zconf(run.service.endpoint)) as z:
         _wait_for_service(z)
         answers = {req["request_id"]: _ask(z, [(key, req)])[0] for key, req in queries}
     return queries, answers
@@ -205,7 +203,7 @@ def test_reference_answers_are_right(reference):
         assert np.linalg.norm(pin.log3(R_d @ pose.rotation.T)) <= TOL
 
 
-def test_eight_concurrent_clients_get_the_answers_given_alone(service: Service, reference):
+def test_eight_concurrent_clients_get_the_answers_given_alone(run: Run, reference):
     queries, answers = reference
     start = threading.Barrier(CLIENTS, timeout=60)
     got: list[list[tuple[str, dict[str, Any]]]] = [[] for _ in range(CLIENTS)]
@@ -213,9 +211,9 @@ def test_eight_concurrent_clients_get_the_answers_given_alone(service: Service, 
 
     def client(k: int) -> None:
         try:
-            order = [q for _ in range(ROUNDS) for q in queries]
+            order = [q for _ in range(run.rounds) for q in queries]
             random.Random(k).shuffle(order)
-            with zenoh.open(zconf(service.endpoint)) as z:
+            with zenoh.open(zconf(run.service.endpoint)) as z:
                 _wait_for_service(z)
                 start.wait()
                 for i in range(0, len(order), BURST):
@@ -238,7 +236,7 @@ def test_eight_concurrent_clients_get_the_answers_given_alone(service: Service, 
     kinds = dict.fromkeys(PER_ROUND, 0)
     wrong = []
     for k, replies in enumerate(got):
-        assert len(replies) == ROUNDS * len(queries), f"client {k}"
+        assert len(replies) == run.rounds * len(queries), f"client {k}"
         for rid, reply in replies:
             assert reply.get("request_id") == rid
             kinds[rid.split("-")[0]] += 1
@@ -248,4 +246,4 @@ def test_eight_concurrent_clients_get_the_answers_given_alone(service: Service, 
         f"{len(wrong)} of {sum(kinds.values())} replies differ from the answers given alone; "
         f"first: client {wrong[0][0]}, {wrong[0][2]} instead of {answers[wrong[0][1]]}"
     )
-    assert kinds == {kind: CLIENTS * ROUNDS * n for kind, n in PER_ROUND.items()}
+    assert kinds == {kind: CLIENTS * run.rounds * n for kind, n in PER_ROUND.items()}
