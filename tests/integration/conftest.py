@@ -104,7 +104,7 @@ class Proc:
 
 class Service(Proc):
     """An ``ik-service`` subprocess with its own data dir ``tmp/<name>-data`` (unless ``args``
-    name one, or ``--no-data-dir``); ``launch``: what the interpreter runs before the arguments."""
+    name one, or ``--no-data-dir``)."""
 
     def __init__(
         self,
@@ -113,7 +113,6 @@ class Service(Proc):
         listen: str | None = None,
         name: str = "svc",
         env: dict[str, str] | None = None,
-        launch: tuple[str, ...] = ("-m", "ik_service.wire.main"),
     ) -> None:
         self.endpoint = listen or f"tcp/127.0.0.1:{free_port()}"
         self.data_dir: Path | None = None
@@ -127,7 +126,9 @@ class Service(Proc):
         while log.exists():  # a restarted service keeps the log of the one before
             n += 1
             log = tmp / f"{name}.{n}.log"
-        super().__init__([PY, *launch, "--listen", self.endpoint, *args], log, env)
+        super().__init__(
+            [PY, "-m", "ik_service.wire.main", "--listen", self.endpoint, *args], log, env
+        )
 
     def ready(self, timeout: float = 120.0) -> Service:
         self.wait_for('"msg": "ready"', timeout)
