@@ -11,7 +11,8 @@ from __future__ import annotations
 import numpy as np
 
 from ik_service.diffik.params import SessionParams
-from ik_service.models.robot import PRISMATIC, RobotModel
+from ik_service.models.chain import PRISMATIC
+from ik_service.models.robot import RobotModel
 
 DEFAULT_VELOCITY = 1.0
 """Velocity limit [rad/s] or [m/s] used for a joint whose URDF gives none (0 or not finite)."""

@@ -18,9 +18,9 @@ Per tick (seed, "Numerical IK versus Differential IK"), with the world-aligned s
 
 With ``solver="qp"`` steps 2-4 are one velocity-level QP:
 ``min_dq |J dq - V_cmd|^2 + rho |dq|^2`` subject to the velocity and position bounds of 3-4 as
-box constraints, solved by ``daqp`` (called directly: the ``qpsolvers`` wrapper cost ~100 us
-per tick; the tests check it against ``qpsolvers.solve_qp``); its solution need not keep the
-direction of the unconstrained step (that is the point: it is the best feasible step).
+box constraints, solved by ``daqp`` (called directly, without the ``qpsolvers`` wrapper's
+per-call overhead; the tests check it against ``qpsolvers.solve_qp``); its solution need not keep
+the direction of the unconstrained step (that is the point: it is the best feasible step).
 
 With the exact Jacobian (``Jlog3`` in the rotation rows, the default) and no active limit, the
 error obeys ``de/dt = -K e`` to first order: it decays at the time constants ``tau``.

@@ -231,12 +231,9 @@ class SessionManager:
             for e in entities:
                 _undeclare_quietly(e)
             raise
-        with self._lock:
-            self._live[sid] = live
-        self._schedulers[next(self._rr)].add(live.session)
         sess = live.session
         position, orientation = pose_to_lists(sess.core.pose())
-        return {
+        reply = {  # read before the first tick: the tick thread owns the reference from then on
             "session": sid,
             "token": token,
             "model": model,
@@ -252,6 +249,10 @@ class SessionManager:
             },
             "state": sess.state.value,
         }
+        with self._lock:
+            self._live[sid] = live
+        self._schedulers[next(self._rr)].add(sess)
+        return reply
 
     def _declare(
         self,
