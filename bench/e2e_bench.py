@@ -1,4 +1,4 @@
-"""End-to-end benchmark of the zenoh service (issue 3).
+"""End-to-end benchmark of the zenoh service.
 
 1. Single solves: latency from a client process (p50/p95/p99) over zenoh on loopback, beside the
    in-process ``IKSolver.solve`` on the same targets and options (``rng_seed = index``). Measured

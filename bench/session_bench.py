@@ -1,4 +1,4 @@
-"""Benchmark of streaming differential-IK sessions (issue 4).
+"""Benchmark of streaming differential-IK sessions.
 
 Measures
 1. tick compute time (in process, no I/O): the pure ``DiffIK.track`` step (dls and qp) and the
