@@ -285,3 +285,30 @@ def test_one_child_builds_many_models_and_a_crash_costs_only_its_model() -> None
     assert (a, b) == (2, 2)
     assert isinstance(bad_lock, JointNotFound) and "nope" in bad_lock.message
     assert isinstance(crash, InvalidModel) and "crashed" in crash.message
+
+
+def test_a_better_first_pass_replaces_the_workers_answer_and_its_trace() -> None:
+    """best_of keeps the better approximation; the emitted trace then shows the same solution."""
+    from ik_service.solver.types import SolveOptions, SolveResult, Status
+    from ik_service.wire.solves import answered, best_of
+
+    def result(values: list[float], err: float) -> SolveResult:
+        return SolveResult(
+            ["a", "b"], np.array(values), Status.NO_SOLUTION, err, err, 10, 3, 0.001, "tool"
+        )
+
+    opts = SolveOptions()
+    worker, first = result([0.1, 0.2], 0.05), result([0.3, 0.4], 0.01)
+    reply = codec.encode({"v": 1, "request_id": 5, **handlers.result_fields(worker)})
+    out, better = best_of(reply, first, opts)
+    assert better is first and msgpack.unpackb(out)["solution"]["position"] == [0.3, 0.4]
+    assert msgpack.unpackb(out)["iterations"] == 10 and msgpack.unpackb(out)["request_id"] == 5
+    trace = {"model": "m", "result": worker.to_dict(), "trace": [[0, 1.0, 1.0, 0.1]]}
+    patched = answered(first, trace)
+    assert patched is not None and patched["result"]["values"] == [0.3, 0.4]
+    assert patched["result"]["position_residual"] == 0.01 and trace["result"]["values"] == [
+        0.1,
+        0.2,
+    ]
+    assert best_of(reply, result([0.3, 0.4], 0.09), opts) == (reply, None)  # worse: kept as is
+    assert best_of(reply, None, opts) == (reply, None) and answered(first, None) is None

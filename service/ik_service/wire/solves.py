@@ -277,9 +277,14 @@ class Solves:
 
     def _answered(self, s: _Solve, answer: jobs.Answer, first: SolveResult | None) -> None:
         if isinstance(answer, jobs.SolveAnswer):
-            queries.reply_bytes(s.query, s.key, best_of(answer.reply, first, s.opts))
-            if answer.traces:
-                self._emit(answer.traces)
+            reply, better = best_of(answer.reply, first, s.opts)
+            queries.reply_bytes(s.query, s.key, reply)
+            if answer.traces:  # the trace shows what was answered
+                self._emit(
+                    answer.traces
+                    if better is None
+                    else [answered(better, t) for t in answer.traces]
+                )
         elif isinstance(answer, jobs.Failed):  # never started, or the worker died or hung
             queries.reply(s.query, codec.body(s.rid, Code(answer.code), answer.message), s.key)
         else:
@@ -314,7 +319,7 @@ class Solves:
             )
         )
 
-    def _emit(self, traces: list[dict[str, Any]]) -> None:
+    def _emit(self, traces: list[dict[str, Any] | None]) -> None:
         tracer = self.tracer
         if tracer is None:
             return
@@ -333,20 +338,38 @@ def client_of(query: zenoh.Query) -> str:
     return anonymous_client() if info is None else str(info.source_id.zid)
 
 
-def best_of(reply: bytes, first: SolveResult | None, opts: SolveOptions) -> bytes:
-    """A resumed search's reply, with the first pass's approximation where that was better."""
+def best_of(
+    reply: bytes, first: SolveResult | None, opts: SolveOptions
+) -> tuple[bytes, SolveResult | None]:
+    """A resumed search's reply, with the first pass's approximation where that was better.
+
+    Returns:
+        The reply to send, and ``first`` when its solution and residuals replaced the worker's
+        (else None).
+    """
     if first is None:
-        return reply
+        return reply, None
     out = codec.decode(reply, len(reply))
     if out.get("status") not in ("no_solution", "timed_out"):
-        return reply
+        return reply, None
     mine = approximation_score(first.position_residual, first.rotation_residual, opts)
     res = out["residual"]
     if mine >= approximation_score(res["position"], res["rotation"], opts):
-        return reply
+        return reply, None
     fields = handlers.result_fields(first)
     out["solution"], out["residual"] = fields["solution"], fields["residual"]
-    return codec.encode(out)
+    return codec.encode(out), first
+
+
+def answered(better: SolveResult, trace: dict[str, Any] | None) -> dict[str, Any] | None:
+    """A worker's trace of a solve whose answer took ``better``'s solution and residuals."""
+    if trace is None:
+        return None
+    result = dict(trace["result"])
+    result["values"] = [float(x) for x in better.values]
+    result["position_residual"] = better.position_residual
+    result["rotation_residual"] = better.rotation_residual
+    return {**trace, "result": result}
 
 
 __all__ = ["FAST_BUDGET_MS", "FAST_MAX_ITERATIONS", "FAST_RESTARTS", "SolveTrace", "Solves"]
