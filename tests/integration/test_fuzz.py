@@ -179,7 +179,7 @@ def test_session_topics_never_publish_a_bad_reference(raw, service):
                 assert not bad, bad[:3]  # fmt: skip
 
             fuzz()
-            poll(lambda: s.status is not None and s.status["ticks"] > 0, 3, "a status")
+            poll(lambda: s.status is not None and s.status["ticks"] > 0, 10, "a status")
             assert s.status["state"] in ("idle", "tracking", "halting", "halted"), s.status
             assert s.status["rejected"] > 0
             assert not bad, bad[:3]

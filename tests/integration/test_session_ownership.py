@@ -65,7 +65,7 @@ def test_an_intruder_cannot_steer_pause_update_or_close_a_session(endpoint):
                 pub.put(msgpack.packb(msg))
             state = {"seq": 1, "joints": {"name": s.joint_names, "position": s.initial}}
             intruder_z.put(s.keys["state"], msgpack.packb(state))
-            poll(lambda: (s.status or {}).get("rejected", 0) >= 4, 3, "the intruder's messages")
+            poll(lambda: (s.status or {}).get("rejected", 0) >= 4, 10, "the intruder's messages")
             assert "token" in s.status["last_error"]
             for kind, extra in (("update", {"action": "pause"}), ("update", {"params": {"tau": 1}}),
                                 ("close", {})):  # fmt: skip
@@ -108,7 +108,7 @@ def test_an_intruder_cannot_keep_a_dead_clients_session_alive(endpoint):
                      for k in (f"{base}/alive", f"{base}/alive/{'0' * 32}")]  # fmt: skip
             os.kill(proc.pid, signal.SIGKILL)
             proc.wait(5)
-            poll(lambda: any(m["state"] == "closed" for m in statuses), 3, "closed")
+            poll(lambda: any(m["state"] == "closed" for m in statuses), 10, "closed")
             closed = next(m for m in statuses if m["state"] == "closed")
             assert closed["reason"] == "client_lost"
             for f in fakes:

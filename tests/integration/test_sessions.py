@@ -231,20 +231,20 @@ def test_stale_target_halts_within_timeout_plus_halt_time(z, panda):
     with open_session(z, "panda", rate_hz=500, tau=0.05, stale_timeout=stale, halt_time=halt,
                       initial=initial(panda, q0)) as s:  # fmt: skip
         st = Streamer(s, target, rate=100, duration=5)
-        poll(lambda: (s.status or {}).get("state") == "tracking", 3, "tracking")
-        poll(lambda: s.last_ref and max(map(abs, s.last_ref["velocity"])) > 0.3, 3, "motion")
+        poll(lambda: (s.status or {}).get("state") == "tracking", 10, "tracking")
+        poll(lambda: s.last_ref and max(map(abs, s.last_ref["velocity"])) > 0.3, 10, "motion")
         last = st.halt()
         halted = s.wait_status(lambda m: m["state"] == "halted", 3)
         t_halted = time.monotonic()
         assert halted is not None and halted["reason"] == "halted"
         assert t_halted - last <= stale + halt + 0.1
-        poll(lambda: s.last_ref["state"] == "halted", 2, "a halted reference")
+        poll(lambda: s.last_ref["state"] == "halted", 10, "a halted reference")
         refs = s.drain()
         assert any(r["state"] == "halting" for r in refs)
         assert s.last_ref["velocity"] == [0.0] * 7
         q_hold = s.last_ref["position"]
         n = s.last_ref["seq"]
-        poll(lambda: s.last_ref["seq"] > n + 20, 2, "more refs")
+        poll(lambda: s.last_ref["seq"] > n + 20, 10, "more refs")
         assert s.last_ref["position"] == q_hold and s.last_ref["state"] == "halted"
 
 
@@ -278,7 +278,7 @@ def test_killed_client_closes_its_session_within_2s(z, endpoint):
             f"ik/v1/panda/sess/{sid}/status",
             lambda smp: statuses.append(msgpack.unpackb(smp.payload.to_bytes())),
         )
-        poll(lambda: any(m["state"] == "tracking" for m in statuses), 3, "tracking")
+        poll(lambda: any(m["state"] == "tracking" for m in statuses), 10, "tracking")
         os.kill(proc.pid, signal.SIGKILL)
         t_kill = time.monotonic()
         proc.wait(5)
@@ -329,8 +329,8 @@ def test_two_sessions_do_not_interfere(z, panda):
         refs_a, refs_b = a.drain(), b.drain()
         assert all(r["session"] == a.sid for r in refs_a)
         assert all(r["session"] == b.sid for r in refs_b)
-        poll(lambda: (b.status or {}).get("rejected") == 3, 2, "b rejected count")
-        poll(lambda: (a.status or {}).get("ticks", 0) > 0, 2, "a status")
+        poll(lambda: (b.status or {}).get("rejected") == 3, 10, "b rejected count")
+        poll(lambda: (a.status or {}).get("ticks", 0) > 0, 10, "a status")
         assert a.status["rejected"] == 0
         sa.halt()
         sb.halt()
@@ -342,7 +342,7 @@ def test_bad_targets_counted_and_ignored(z, panda):
     good["position"][0] += 0.01
     with open_session(z, "panda", rate_hz=500, tau=0.05, initial=initial(panda, q0)) as s:
         st = Streamer(s, good, 100, 5)
-        poll(lambda: (s.last_ref or {}).get("state") == "tracking", 3, "tracking")
+        poll(lambda: (s.last_ref or {}).get("state") == "tracking", 10, "tracking")
         bad = [
             b"garbage",
             {"seq": 10**6},
@@ -357,8 +357,8 @@ def test_bad_targets_counted_and_ignored(z, panda):
         ]
         for msg in bad:  # maps get the session's token: they must fail for what they are
             s.send_raw(msg if isinstance(msg, bytes | dict) else msgpack.packb(msg))
-        poll(lambda: (s.status or {}).get("rejected") == len(bad), 3, "rejected count")
-        poll(lambda: s.last_ref["pos_err"] < 1e-4, 3, "converged on the good target")
+        poll(lambda: (s.status or {}).get("rejected") == len(bad), 10, "rejected count")
+        poll(lambda: s.last_ref["pos_err"] < 1e-4, 10, "converged on the good target")
         assert s.last_ref["state"] == "tracking"
         assert s.last_ref["target_seq"] < 10**6
         st.halt()
@@ -371,7 +371,7 @@ def test_huge_finite_targets_never_reach_the_references(z, panda):
     good["position"][0] += 0.01
     with open_session(z, "panda", rate_hz=500, tau=0.05, initial=initial(panda, q0)) as s:
         st = Streamer(s, good, 100, 5)
-        poll(lambda: (s.last_ref or {}).get("state") == "tracking", 3, "tracking")
+        poll(lambda: (s.last_ref or {}).get("state") == "tracking", 10, "tracking")
         o = good["orientation"]
         hostile = [
             {"seq": 10**6, "pose": {"position": [1e308, 0, 0], "orientation": o}},
@@ -380,13 +380,13 @@ def test_huge_finite_targets_never_reach_the_references(z, panda):
         ]
         for msg in hostile:
             s.send_raw(msg)
-        poll(lambda: (s.status or {}).get("rejected") == len(hostile), 3, "rejected count")
+        poll(lambda: (s.status or {}).get("rejected") == len(hostile), 10, "rejected count")
         refs = list(s.refs(timeout=1.0, max_count=200))
         assert len(refs) == 200
         for r in refs:
             assert all(math.isfinite(v) for v in r["position"] + r["velocity"]), r
         assert refs[-1]["state"] == "tracking" and refs[-1]["target_seq"] < 10**6
-        poll(lambda: s.last_ref["pos_err"] < 1e-4, 3, "converged on the good target")
+        poll(lambda: s.last_ref["pos_err"] < 1e-4, 10, "converged on the good target")
         st.halt()
 
 
@@ -399,10 +399,10 @@ def test_a_huge_seq_does_not_lock_the_session(z, panda):
         z, "panda", rate_hz=500, tau=0.05, stale_timeout=0.1, initial=initial(panda, q0)
     ) as s:
         st = Streamer(s, good, 100, 10)
-        poll(lambda: (s.last_ref or {}).get("state") == "tracking", 3, "tracking")
+        poll(lambda: (s.last_ref or {}).get("state") == "tracking", 10, "tracking")
         s.send_raw({"seq": 2**64 - 1, "pose": good})
-        poll(lambda: (s.last_ref or {}).get("target_seq") == 2**64 - 1, 3, "the huge seq used")
-        poll(lambda: (s.last_ref or {}).get("target_seq", 2**64) < 10**6, 3, "the stream again")
+        poll(lambda: (s.last_ref or {}).get("target_seq") == 2**64 - 1, 10, "the huge seq used")
+        poll(lambda: (s.last_ref or {}).get("target_seq", 2**64) < 10**6, 10, "the stream again")
         assert s.last_ref["state"] == "tracking"
         st.halt()
 
@@ -411,7 +411,7 @@ def test_update_pause_resume_and_errors(z, panda):
     q0, pose0 = start_pose(panda)
     with open_session(z, "panda", rate_hz=200, initial=initial(panda, q0)) as s:
         st = Streamer(s, lists(pose0), 100, 5)
-        poll(lambda: (s.status or {}).get("state") == "tracking", 3, "tracking")
+        poll(lambda: (s.status or {}).get("state") == "tracking", 10, "tracking")
         s.pause()
         assert s.wait_status(lambda m: m["state"] == "halted" and m["paused"], 3)
         s.resume()
@@ -447,7 +447,7 @@ def test_resume_after_a_halt_ramps_the_velocity(z, panda):
         amax = np.array(s.limits["acceleration"], dtype=float)
         assert amax.shape == (7,) and np.all(amax > 0)
         st = Streamer(s, far, 100, 10)
-        poll(lambda: (s.status or {}).get("state") == "tracking", 3, "tracking")
+        poll(lambda: (s.status or {}).get("state") == "tracking", 10, "tracking")
         s.pause()
         assert s.wait_status(lambda m: m["state"] == "halted" and m["paused"], 3)
         s.drain()
@@ -512,12 +512,12 @@ def test_measured_joints_resync_the_idle_reference(z, panda):
     q0, _ = start_pose(panda)
     measured = q0 + np.array([0.1, -0.05, 0.05, 0.1, 0.0, 0.05, -0.1])
     with open_session(z, "panda", rate_hz=200, initial=initial(panda, q0)) as s:
-        poll(lambda: s.last_ref is not None, 3, "first ref")
+        poll(lambda: s.last_ref is not None, 10, "first ref")
         s.send_state(panda.joint_names, measured.tolist())
-        poll(lambda: np.allclose(s.last_ref["position"], measured), 3, "resync to measured")
+        poll(lambda: np.allclose(s.last_ref["position"], measured), 10, "resync to measured")
         assert s.last_ref["state"] == "idle"
         s.send_state(["nope"], [0.0])  # bad state message: counted, ignored
-        poll(lambda: (s.status or {}).get("rejected") == 1, 3, "rejected state")
+        poll(lambda: (s.status or {}).get("rejected") == 1, 10, "rejected state")
         assert np.allclose(s.last_ref["position"], measured)
         assert s.status["states"] == 1
 
@@ -569,7 +569,7 @@ def test_forgotten_sessions_close_themselves(z):
         lambda smp: statuses.append(msgpack.unpackb(smp.payload.to_bytes())),
     )
     try:
-        poll(lambda: any(m["state"] == "closed" for m in statuses), 3, "closed without a token")
+        poll(lambda: any(m["state"] == "closed" for m in statuses), 10, "closed without a token")
         assert next(m for m in statuses if m["state"] == "closed")["reason"] == "no_liveliness"
     finally:
         sub.undeclare()

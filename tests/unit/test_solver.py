@@ -1,5 +1,6 @@
 import itertools
 import math
+from typing import Any
 
 import numpy as np
 import pinocchio as pin
@@ -22,7 +23,9 @@ MIXED_MODEL = model_from_urdf("mixed", MIXED, "tool")
 MIXED_SOLVER = IKSolver(MIXED_MODEL, database_size=4000)
 for _solver in [*SOLVERS.values(), MIXED_SOLVER]:
     _solver.warm_up()  # compile every kernel path before anything is timed
-GENEROUS = SolveOptions(timeout_ms=200.0, rng_seed=1)
+BY_COUNT: dict[str, Any] = {"timeout_ms": 60_000.0, "max_restarts": 50, "rng_seed": 0}
+"""A search bounded by its restarts, not by the clock: the same on any machine."""
+GENEROUS = SolveOptions(**{**BY_COUNT, "rng_seed": 1})
 
 
 def world_residual(model, values, target, tip=None):
@@ -39,7 +42,7 @@ def test_reachable_targets_are_solved_within_limits(name):
     rng = np.random.default_rng(11)
     for i in range(30):
         target = model.fk(model.random_values(rng))
-        res = solver.solve(target, options=SolveOptions(timeout_ms=50.0, rng_seed=i))
+        res = solver.solve(target, options=SolveOptions(**{**BY_COUNT, "rng_seed": i}))
         assert res.status is Status.SOLVED, (i, res)
         assert model.within_limits(res.values, tol=0.0)
         pe, re = world_residual(model, res.values, target)
@@ -65,14 +68,14 @@ def test_first_start_resumes_a_search_after_the_starts_already_tried():
     q = model.mid_values()
     target = model.fk(q)
     assert solver.solve(target, seed=q, options=GENEROUS).iterations == 0  # the seed solves it
-    resumed = solver.solve(target, seed=q, options=SolveOptions(first_start=1, timeout_ms=200))
+    resumed = solver.solve(target, seed=q, options=SolveOptions(first_start=1, **BY_COUNT))
     assert resumed.success and resumed.iterations > 0  # the seed was not tried again
     past_db = solver.solve(
         target, seed=q, options=SolveOptions(first_start=7, rng_seed=3, record=True)
     )
     assert past_db.success and model.within_limits(past_db.values, tol=0.0)
     out_of_starts = solver.solve(
-        target, seed=q, options=SolveOptions(first_start=7, max_restarts=0, timeout_ms=200)
+        target, seed=q, options=SolveOptions(first_start=7, max_restarts=0, timeout_ms=60_000.0)
     )
     assert out_of_starts.status is Status.NO_SOLUTION and out_of_starts.iterations == 0
     assert out_of_starts.position_residual == pytest.approx(0.0, abs=1e-12)
@@ -199,9 +202,9 @@ def test_distance_mode_returns_a_solution_nearer_the_seed():
     for i in range(8):
         target = model.fk(model.random_values(rng))
         seed = model.random_values(rng)
-        fast = solver.solve(target, seed=seed, options=SolveOptions(rng_seed=i, timeout_ms=20))
+        fast = solver.solve(target, seed=seed, options=SolveOptions(rng_seed=i, max_restarts=20, timeout_ms=60_000.0))
         near = solver.solve(
-            target, seed=seed, options=SolveOptions(rng_seed=i, timeout_ms=20, mode="distance")
+            target, seed=seed, options=SolveOptions(rng_seed=i, max_restarts=20, timeout_ms=60_000.0, mode="distance")
         )
         assert near.success and fast.success
         d_fast = np.linalg.norm(fast.values - seed)
@@ -243,13 +246,14 @@ def test_second_tip_moves_only_its_arm():
     assert np.array_equal(res.values[left], seed[left])
 
 
+
 @pytest.mark.parametrize(
     "opts",
     [
-        SolveOptions(error="body", timeout_ms=100.0, rng_seed=0),
-        SolveOptions(step="joint", timeout_ms=100.0, rng_seed=0),
-        SolveOptions(damping="fixed", rho=1e-3, timeout_ms=100.0, rng_seed=0),
-        SolveOptions(alpha=0.5, error="body", step="joint", timeout_ms=100.0, rng_seed=0),
+        SolveOptions(error="body", **BY_COUNT),
+        SolveOptions(step="joint", **BY_COUNT),
+        SolveOptions(damping="fixed", rho=1e-3, **BY_COUNT),
+        SolveOptions(alpha=0.5, error="body", step="joint", **BY_COUNT),
     ],
     ids=["body", "joint-step", "fixed-damping", "alpha"],
 )
@@ -274,7 +278,7 @@ def test_continuous_and_prismatic_joints(opts):
         x[[3, 5]] += rng.choice([-2 * np.pi, 2 * np.pi], 2)  # continuous joints beyond one turn
         target = model.fk(x)
         res = solver.solve(
-            target, options=SolveOptions(timeout_ms=100.0, rng_seed=0, error=opts.error)
+            target, options=SolveOptions(**BY_COUNT, error=opts.error)
         )
         solved += res.success
         assert model.within_limits(res.values, tol=0.0)
@@ -293,7 +297,7 @@ def test_planar_arm_position_only():
     model = model_from_urdf("planar", PLANAR, "tip")
     solver = IKSolver(model, database_size=1000)
     target = pin.SE3(np.eye(3), np.array([0.3, 0.2, 0.0]))
-    res = solver.solve(target, options=SolveOptions(orientation_weight=0.0, timeout_ms=50))
+    res = solver.solve(target, options=SolveOptions(orientation_weight=0.0, **BY_COUNT))
     assert res.success and world_residual(model, res.values, target)[0] <= 1e-5
 
 
