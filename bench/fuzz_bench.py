@@ -30,7 +30,7 @@ from conftest import Raw, Service, poll, zconf  # noqa: E402
 from hypothesis import HealthCheck, Phase, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from ik_client.session import open_session  # noqa: E402
+from ik_client.session import mid_limit_initial, open_session  # noqa: E402
 
 ENDPOINTS = {
     "info": "info_request.basic",
@@ -81,7 +81,8 @@ def run(duration: float, tmp: Path) -> dict[str, Any]:
     try:
         with zenoh.open(zconf(svc.endpoint)) as z:
             raw = Raw(z)
-            with open_session(z, "panda", rate_hz=500, idle_timeout=3600) as s:
+            with open_session(z, "panda", rate_hz=500, idle_timeout=3600,
+                              initial=mid_limit_initial(z, "panda")) as s:  # fmt: skip
                 lo, hi = (np.array(s.limits[k], dtype=float) for k in ("lower", "upper"))
                 vmax = np.array(s.limits["velocity"], dtype=float)
 

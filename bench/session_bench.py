@@ -103,6 +103,7 @@ def bench_compute(n: int) -> list[dict[str, Any]]:
                 model,
                 robot,
                 SessionParams(rate_hz=500, stale_timeout=60, idle_timeout=1e4),
+                q0,
                 publish_ref=codec.ref_message,  # what the service does with each reference
                 publish_status=codec.status_message,
                 on_tick=(lambda r: None) if hook else None,  # the tracer's tick record
@@ -135,7 +136,7 @@ def client_main(args: argparse.Namespace) -> int:
     """Client process: open sessions, stream targets, measure target-to-reference latency."""
     import zenoh
 
-    from ik_client.session import open_session
+    from ik_client.session import mid_limit_initial, open_session
 
     lat: list[float] = []
     parts: list[tuple[float, float, float]] = []
@@ -161,10 +162,11 @@ def client_main(args: argparse.Namespace) -> int:
 
     with zenoh.open(zconf(connect=[args.connect])) as z:
         sessions = []
+        initial = mid_limit_initial(z, "panda")  # no robot in the benchmark: start mid-limit
         for i in range(args.sessions):
             sessions.append(
                 open_session(z, "panda", rate_hz=args.rate, stale_timeout=0.5, idle_timeout=600,
-                             on_ref=on_ref if i == 0 else None, queue_size=1)
+                             on_ref=on_ref if i == 0 else None, queue_size=1, initial=initial)
             )  # fmt: skip
         print("OPEN", json.dumps([s.sid for s in sessions]), flush=True)
         poses = [s.pose for s in sessions]

@@ -79,7 +79,7 @@ def run_one(
         "panda",
         robot,
         SessionParams(rate_hz=rate),
-        None,
+        robot.mid_values(),
         publish_ref=publish_ref,
         publish_status=publish_status,
         require_liveliness=False,

@@ -2,7 +2,10 @@
 
 It models a position-controlled arm as a first-order servo per joint
 (``q_meas += (q_ref - q_meas) * dt / T``) and publishes the measured joints on the session's
-``state`` key, which re-synchronises the reference while the session is idle.
+``state`` key from the start: a session opened without ``initial`` waits for them
+(``waiting_for_state``) and its first reference is exactly these joints; later they
+re-synchronise the reference while the session is idle. The arm starts at ``--q`` (default: the
+mid-limit pose from the model's info reply).
 
     python clients/examples/robot_standin.py --model panda --session <sid> --token <token>
 
@@ -22,6 +25,8 @@ import msgpack
 import zenoh
 from ik_contract import keys
 
+from ik_client.session import mid_limit_initial
+
 
 def zenoh_config(connect: list[str]) -> zenoh.Config:
     conf = zenoh.Config()
@@ -40,6 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate", type=float, default=100.0, help="measured-joint rate [Hz]")
     ap.add_argument("--servo-time", type=float, default=0.02, help="servo time constant T [s]")
     ap.add_argument("--duration", type=float, default=10.0, help="stop after this long [s]")
+    ap.add_argument("--q", type=float, nargs="+", help="the arm's joints at start [rad or m]")
     args = ap.parse_args(argv)
     connect = args.connect or ["tcp/127.0.0.1:7447"]
     base = keys.session_prefix(args.model, args.session)
@@ -65,8 +71,11 @@ def main(argv: list[str] | None = None) -> int:
             f"{base}/state", congestion_control=zenoh.CongestionControl.DROP, express=True
         )
         print(f"stand-in attached to {base}", flush=True)
-        q: list[float] | None = None
-        names: list[str] = []
+        start = mid_limit_initial(z, args.model)
+        names: list[str] = start["name"]
+        q: list[float] = list(args.q) if args.q else start["position"]
+        if len(q) != len(names):
+            ap.error(f"--q needs {len(names)} values ({' '.join(names)}), got {len(q)}")
         dt = 1.0 / args.rate
         seq = 0
         lag_max = 0.0
@@ -76,16 +85,14 @@ def main(argv: list[str] | None = None) -> int:
             with lock:
                 ref = latest.get("ref")
             if ref is not None:
-                if q is None:
-                    q, names = list(ref["position"]), list(ref["name"])
                 k = min(1.0, dt / args.servo_time)
                 q = [m + (r - m) * k for m, r in zip(q, ref["position"], strict=True)]
                 lag_max = max(
                     lag_max, max(abs(r - m) for m, r in zip(q, ref["position"], strict=True))
                 )
-                seq += 1
-                state = {"seq": seq, "token": args.token, "joints": {"name": names, "position": q}}
-                pub.put(msgpack.packb(state))
+            seq += 1
+            state = {"seq": seq, "token": args.token, "joints": {"name": names, "position": q}}
+            pub.put(msgpack.packb(state))
             next_t += dt
             closed.wait(max(0.0, next_t - time.monotonic()))
         for sub in subs:

@@ -17,7 +17,7 @@ import sys
 import zenoh
 
 from ik_client.figure_eight import stream_figure_eight
-from ik_client.session import open_session
+from ik_client.session import mid_limit_initial, open_session
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -37,7 +37,11 @@ def main(argv: list[str] | None = None) -> int:
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("connect/endpoints", json.dumps(args.connect or ["tcp/127.0.0.1:7447"]))
     with zenoh.open(conf) as z:
-        with open_session(z, args.model, rate_hz=args.rate, tau=args.tau, queue_size=1) as s:
+        # no robot here: the session starts at the mid-limit pose, given explicitly as `initial`
+        # (a real arm's session starts from its measured joints: see robot_standin.py)
+        initial = mid_limit_initial(z, args.model)
+        with open_session(z, args.model, rate_hz=args.rate, tau=args.tau, queue_size=1,
+                          initial=initial) as s:  # fmt: skip
             # the token lets a robot driver (robot_standin.py) publish measured joints
             print(f"session {s.sid} on {args.model} token {s.token}", flush=True)
             summary = stream_figure_eight(

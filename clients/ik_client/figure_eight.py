@@ -13,7 +13,7 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from ik_client.session import Session, open_session
+from ik_client.session import Session, mid_limit_initial, open_session
 
 
 def figure_eight(
@@ -146,13 +146,17 @@ def add_stream_parser(subparsers: Any) -> Any:
 
 
 def cmd_stream(client: Any, args: Any) -> int:
-    """``ik stream MODEL``: open a session, stream a figure eight, print the error, close."""
+    """``ik stream MODEL``: open a session, stream a figure eight, print the error, close.
+
+    A demo without a robot: the session starts at the mid-limit pose, given as ``initial``.
+    """
     import json
 
     params: dict[str, Any] = {"rate_hz": args.rate, "tau": args.tau}
     if args.tip:
         params["tip"] = args.tip
-    with open_session(client, args.model, queue_size=1, **params) as s:
+    initial = mid_limit_initial(client, args.model)  # no robot here: start mid-limit explicitly
+    with open_session(client, args.model, queue_size=1, initial=initial, **params) as s:
         print(f"session {s.sid} on {args.model} at {args.rate:g} Hz", flush=True)
         summary = stream_figure_eight(
             s,

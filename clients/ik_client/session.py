@@ -6,12 +6,17 @@
     from ik_client.session import open_session
 
     with zenoh.open(conf) as z, open_session(z, "panda", rate_hz=500, tau=0.05) as s:
-        s.send_target({"position": [0.5, 0.0, 0.4], "orientation": [1, 0, 0, 0]})
+        s.send_state(names, measured)  # the robot's joints: the first reference is these
+        s.wait_ready()
+        s.send_target({"position": [0.5, 0.0, 0.4], "orientation": [0, 1, 0, 0]})
         for ref in s.refs(timeout=1.0, max_count=100):
             print(ref["position"], ref["pos_err"])
 
-The session declares the liveliness token ``.../alive`` right after the open reply: if this process
-dies or closes its zenoh session, the service halts the session smoothly and closes it.
+A session opened without ``initial`` publishes no reference until the robot's measured joints
+arrive on its ``state`` stream (:meth:`Session.send_state`, or a robot driver holding the token):
+state ``waiting_for_state``. With ``initial`` it starts there. The session declares the
+liveliness token ``.../alive`` right after the open reply: if this process dies or closes its
+zenoh session, the service halts the session smoothly and closes it.
 Depends on zenoh, msgpack and the schemas only (never on the service's code).
 """
 
@@ -30,6 +35,7 @@ from ik_contract import keys
 from ik_client.errors import (
     ModelNotFoundError,
     ServiceError,
+    ServiceTimeoutError,
     UnknownSessionError,
 )
 from ik_client.transport import ENCODING, request
@@ -37,6 +43,8 @@ from ik_client.transport import ENCODING, request
 Pose = Mapping[str, Sequence[float]] | tuple[Sequence[float], Sequence[float]]
 """``{"position": [x, y, z], "orientation": [qx, qy, qz, qw]}`` or ``(position, orientation)``."""
 RefCallback = Callable[[dict[str, Any]], None]
+WAITING = "waiting_for_state"
+"""The state of a session opened without ``initial`` until the robot's measured joints arrive."""
 
 
 SessionError = ServiceError
@@ -84,7 +92,9 @@ def open_session(
         timeout: reply timeout [s].
         on_ref: optional callback for each reference (called on a zenoh thread: keep it short).
         queue_size: references buffered for :meth:`Session.refs` (oldest dropped beyond).
-        initial: initial joints ``{"name": [...], "position": [...]}``.
+        initial: initial joints ``{"name": [...], "position": [...]}``; without them the
+            session publishes nothing until measured joints arrive (:meth:`Session.send_state`)
+            and starts exactly there.
         **params: session parameters (``tip``, ``rate_hz``, ``tau``, ``damping``,
             ``velocity_scale``, ``limit_margin``, ``stale_timeout``, ``halt_time``,
             ``idle_timeout``, ``liveliness_grace``, ``solver``, ``exact_jacobian``).
@@ -101,6 +111,21 @@ def open_session(
         body["initial"] = {"name": list(initial["name"]), "position": list(initial["position"])}
     reply = request(z, keys.session_query(model, "open"), body, timeout)
     return Session(z, model, reply, on_ref=on_ref, queue_size=queue_size, timeout=timeout)
+
+
+def mid_limit_initial(client: Any, model: str, timeout: float = 5.0) -> dict[str, list[Any]]:
+    """The mid-limit configuration from the model's info reply, as ``initial`` joints.
+
+    For demos without a robot only: a real arm's session starts from its measured joints (open
+    without ``initial`` and publish them). Joints without limits take 0.
+    """
+    info = request(_zenoh_session(client), keys.svc(model, "info"), {"v": 1}, timeout)
+    names, values = [], []
+    for j in info["joints"]:
+        lo, hi = j["lower"], j["upper"]
+        names.append(j["name"])
+        values.append(0.5 * (lo + hi) if lo is not None and hi is not None else 0.0)
+    return {"name": names, "position": values}
 
 
 class Session:
@@ -128,7 +153,9 @@ class Session:
         self.joint_names: list[str] = list(joints.get("name") or [])
         self.initial: list[float] = list(joints.get("position") or [])
         self.pose: dict[str, list[float]] | None = reply.get("pose")
-        """Tip pose at the initial reference."""
+        """Tip pose at the initial reference (None while waiting for measured joints)."""
+        self.state: str = reply.get("state", "idle")
+        """The state of the open reply: ``idle`` with ``initial``, else ``waiting_for_state``."""
         self.limits: dict[str, list[float | None]] = dict(reply.get("limits") or {})
         self._timeout = timeout
         self._callbacks: list[RefCallback] = [on_ref] if on_ref is not None else []
@@ -252,6 +279,26 @@ class Session:
                 lambda: self._status is not None and predicate(self._status), timeout
             )
             return self._status if ok else None
+
+    def wait_ready(self, timeout: float = 5.0) -> dict[str, Any]:
+        """Wait until the session has a reference (its measured joints arrived); the status.
+
+        Raises:
+            ServiceTimeoutError: still ``waiting_for_state`` after ``timeout`` [s] (no valid
+                ``state`` message reached the service: ``status["last_error"]`` says why one
+                was refused).
+        """
+        if self.state != WAITING:
+            return self._status or {}
+        status = self.wait_status(lambda m: m.get("state") != WAITING, timeout)
+        if status is None:
+            last = (self._status or {}).get("last_error") or "no state message arrived"
+            raise ServiceTimeoutError(
+                f"session {self.sid} still {WAITING} after {timeout:g} s: "
+                f"publish the robot's measured joints on its state key ({last})"
+            )
+        self.state = status["state"]
+        return status
 
     # -- control ---------------------------------------------------------------------------------
 

@@ -21,7 +21,7 @@ from conftest import Raw, Service, poll, zconf
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ik_client.session import open_session
+from ik_client.session import mid_limit_initial, open_session
 
 pytestmark = pytest.mark.integration
 
@@ -149,7 +149,9 @@ def stream_messages(token: str):
 
 def test_session_topics_never_publish_a_bad_reference(raw, service):
     with zenoh.open(zconf(service.endpoint)) as z:
-        with open_session(z, "panda", rate_hz=500, idle_timeout=600, queue_size=200_000) as s:
+        initial = mid_limit_initial(z, "panda")
+        with open_session(z, "panda", rate_hz=500, idle_timeout=600, queue_size=200_000,
+                          initial=initial) as s:  # fmt: skip
             lo = np.array(s.limits["lower"], dtype=float)
             hi = np.array(s.limits["upper"], dtype=float)
             vmax = np.array(s.limits["velocity"], dtype=float)

@@ -25,6 +25,7 @@ from ik_client import (
     ModelNotFoundError,
     ModelReadOnlyError,
 )
+from ik_client.session import mid_limit_initial
 
 pytestmark = pytest.mark.integration
 
@@ -125,7 +126,9 @@ def test_registering_again_is_idempotent_and_replace_swaps_the_model(tmp_path: P
                 ik.register("panda", two_link(), "tool", replace=True)
             with pytest.raises(ModelExistsError, match="preset"):
                 ik.register("panda", two_link(), "tool")
-            with ik.open_session("arm", rate_hz=100) as session:
+            with ik.open_session(
+                "arm", rate_hz=100, initial=mid_limit_initial(ik, "arm")
+            ) as session:
                 poll(lambda: session.status, 10, "the session's first status")
                 new = ik.register("arm", two_link(upper=2.5, length=0.7), "tool", replace=True)
                 assert [j.upper for j in new.joints] == [2.5, 2.5]
@@ -158,7 +161,9 @@ def test_unregister_removes_the_model_and_closes_its_sessions(tmp_path: Path) ->
     try:
         with IKClient(svc.endpoint) as ik:
             ik.register("arm", two_link(), "tool")
-            with ik.open_session("arm", rate_hz=100) as session:
+            with ik.open_session(
+                "arm", rate_hz=100, initial=mid_limit_initial(ik, "arm")
+            ) as session:
                 poll(lambda: session.status, 10, "the session's first status")
                 gone = ik.unregister("arm")
                 assert gone.model == "arm" and gone.sessions_closed == 1

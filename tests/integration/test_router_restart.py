@@ -12,7 +12,7 @@ import zenoh
 from conftest import PY, Proc, Raw, Service, free_port, poll, zconf
 
 from ik_client.errors import UnknownSessionError
-from ik_client.session import open_session
+from ik_client.session import mid_limit_initial, open_session
 
 pytestmark = pytest.mark.integration
 
@@ -46,7 +46,8 @@ def test_service_and_clients_come_back_after_a_router_restart(tmp_path: Path) ->
         with zenoh.open(zconf(router_ep, mode="client")) as z:
             raw = Raw(z)
             poll(lambda: solves(raw), 15, "a solve through the router")
-            with open_session(z, "panda", rate_hz=200, stale_timeout=60, idle_timeout=600) as s:
+            with open_session(z, "panda", rate_hz=200, stale_timeout=60, idle_timeout=600,
+                              initial=mid_limit_initial(z, "panda")) as s:  # fmt: skip
                 poll(lambda: s.last_ref is not None, 5, "references")
                 router.proc.send_signal(signal.SIGKILL)
                 router.proc.wait(5)
@@ -65,7 +66,9 @@ def test_service_and_clients_come_back_after_a_router_restart(tmp_path: Path) ->
                     return False
 
                 poll(closed, 10, "the session to be closed")
-            with open_session(z, "panda", rate_hz=200) as s:  # a new one streams again
+            with open_session(
+                z, "panda", rate_hz=200, initial=mid_limit_initial(z, "panda")
+            ) as s:  # streams again
                 pause = threading.Event()
                 for _ in range(100):
                     s.send_target(s.pose)

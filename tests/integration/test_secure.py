@@ -31,6 +31,13 @@ import zenoh
 from conftest import PY, ROOT, Proc, free_port, poll
 
 from ik_client import AccessDeniedError, ConnectError, IKClient, NoServiceError
+from ik_client.session import mid_limit_initial
+
+
+def mid(client):
+    """A demo start (no robot here): the mid-limit pose of panda as ``initial``."""
+    return mid_limit_initial(client, "panda")
+
 
 pytestmark = pytest.mark.integration
 
@@ -332,7 +339,7 @@ def test_operator_solves_and_streams_end_to_end(secure: Secure) -> None:
             max(abs(a - b) for a, b in zip(fk.pose.position, TARGET["position"], strict=True))
             < 1e-4
         )
-        with ik.open_session("panda", rate_hz=100, stale_timeout=5.0) as s:
+        with ik.open_session("panda", rate_hz=100, stale_timeout=5.0, initial=mid(ik)) as s:
             start = s.pose
             assert start is not None
             x, y, z = start["position"]
@@ -363,7 +370,7 @@ def _status_after(s: Any, t_ns: int, timeout: float = 10.0) -> dict[str, Any]:
 
 def test_observer_targets_never_reach_the_service(secure: Secure) -> None:
     with secure.client("operator") as op, secure.open("observer") as zo, secure.open("eve") as ze:
-        s = op.open_session("panda", rate_hz=100, stale_timeout=5.0)
+        s = op.open_session("panda", rate_hz=100, stale_timeout=5.0, initial=mid(op))
         try:
             before = _status_after(s, time.time_ns())
 
@@ -408,7 +415,7 @@ def test_nobody_but_the_service_reads_targets_or_session_tokens(secure: Secure) 
             for n, z in sessions.items()
         ]
         with secure.client("operator") as op:
-            s = op.open_session("panda", rate_hz=100, stale_timeout=5.0)
+            s = op.open_session("panda", rate_hz=100, stale_timeout=5.0, initial=mid(op))
             try:
                 before = _status_after(s, time.time_ns())["targets"]
 
@@ -468,7 +475,7 @@ def test_forged_references_and_replies_are_impossible(secure: Secure) -> None:
             # sees the service's. Mallory publishes, makes a round trip, and then the next genuine
             # references (same priority from the router on) prove a forged one would have come.
             seen: list[dict[str, Any]] = []
-            s = op.open_session("panda", rate_hz=100, stale_timeout=5.0)
+            s = op.open_session("panda", rate_hz=100, stale_timeout=5.0, initial=mid(op))
             try:
                 sub = zo.declare_subscriber(
                     s.keys["ref"], lambda smp: seen.append(msgpack.unpackb(smp.payload.to_bytes()))

@@ -18,7 +18,7 @@ import pytest
 import zenoh
 from conftest import Raw, Service, poll, zconf
 
-from ik_client.session import open_session
+from ik_client.session import mid_limit_initial, open_session
 
 pytestmark = pytest.mark.integration
 
@@ -26,13 +26,14 @@ PY = sys.executable
 
 OWNER = r"""
 import json, sys, time, zenoh
-from ik_client.session import open_session
+from ik_client.session import mid_limit_initial, open_session
 conf = zenoh.Config()
 conf.insert_json5("mode", '"peer"')
 conf.insert_json5("scouting/multicast/enabled", "false")
 conf.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
 z = zenoh.open(conf)
-s = open_session(z, "panda", rate_hz=200, stale_timeout=30.0, idle_timeout=600.0)
+s = open_session(z, "panda", rate_hz=200, stale_timeout=30.0, idle_timeout=600.0,
+                 initial=mid_limit_initial(z, "panda"))
 print(s.sid, s.keys["alive"], flush=True)
 for _ in range(6000):  # until killed (bounded: 60 s)
     s.send_target(s.pose)
@@ -52,7 +53,8 @@ def endpoint(tmp_path_factory):
 def test_an_intruder_cannot_steer_pause_update_or_close_a_session(endpoint):
     with zenoh.open(zconf(endpoint)) as owner_z, zenoh.open(zconf(endpoint)) as intruder_z:
         intruder = Raw(intruder_z)
-        with open_session(owner_z, "panda", rate_hz=200, stale_timeout=1.0) as s:
+        with open_session(owner_z, "panda", rate_hz=200, stale_timeout=1.0,
+                          initial=mid_limit_initial(owner_z, "panda")) as s:  # fmt: skip
             assert len(s.token) >= 32
             home = s.pose
             away = {"position": [home["position"][0] + 0.05, *home["position"][1:]],
@@ -124,7 +126,7 @@ def test_the_token_is_unique_per_session(endpoint):
     with zenoh.open(zconf(endpoint)) as z:
         tokens = set()
         for _ in range(3):
-            with open_session(z, "panda") as s:
+            with open_session(z, "panda", initial=mid_limit_initial(z, "panda")) as s:
                 tokens.add(s.token)
                 assert s.keys["alive"].endswith(s.keys["alive"].rsplit("/", 1)[1])
         assert len(tokens) == 3

@@ -24,7 +24,7 @@ import pytest
 import zenoh
 from conftest import free_port, poll, zconf
 
-from ik_client.session import SessionError, open_session
+from ik_client.session import SessionError, mid_limit_initial, open_session
 from ik_service.models import load_preset
 from ik_service.solver.types import pose_to_lists
 
@@ -188,8 +188,9 @@ def test_error_decays_at_tau(z, panda):
 def test_references_respect_limits_under_jumping_targets(z, panda):
     rng = np.random.default_rng(7)
     rate = 500
+    mid = initial(panda, panda.mid_values())
     with open_session(z, "panda", rate_hz=rate, tau=0.01, velocity_scale=0.5,
-                      limit_margin=0.05, max_acceleration=1e4) as s:  # fmt: skip
+                      limit_margin=0.05, max_acceleration=1e4, initial=mid) as s:  # fmt: skip
         lo = np.array(s.limits["lower"], dtype=float)
         hi = np.array(s.limits["upper"], dtype=float)
         vmax = np.array(s.limits["velocity"])
@@ -250,13 +251,14 @@ def test_stale_target_halts_within_timeout_plus_halt_time(z, panda):
 
 KILLED_CLIENT = r"""
 import json, sys, time, zenoh
-from ik_client.session import open_session
+from ik_client.session import mid_limit_initial, open_session
 conf = zenoh.Config()
 conf.insert_json5("mode", '"peer"')
 conf.insert_json5("scouting/multicast/enabled", "false")
 conf.insert_json5("connect/endpoints", json.dumps([sys.argv[1]]))
 z = zenoh.open(conf)
-s = open_session(z, "panda", rate_hz=200, stale_timeout=30.0, idle_timeout=600.0)
+s = open_session(z, "panda", rate_hz=200, stale_timeout=30.0, idle_timeout=600.0,
+                 initial=mid_limit_initial(z, "panda"))
 pose = s.pose
 pose["position"][2] += 0.1
 s.send_target(pose)
@@ -522,6 +524,29 @@ def test_measured_joints_resync_the_idle_reference(z, panda):
         assert s.status["states"] == 1
 
 
+def test_without_initial_the_first_reference_is_the_measured_joints(z, panda):
+    q0, _ = start_pose(panda)
+    measured = q0 + np.array([0.1, -0.05, 0.05, 0.1, 0.0, 0.05, -0.1])
+    target = lists(panda.fk(measured))
+    target["position"][2] += 0.02
+    with open_session(z, "panda", rate_hz=200) as s:
+        assert s.state == "waiting_for_state" and s.initial == [] and s.pose is None
+        streamer = Streamer(s, target, 100, 20)  # targets before the robot's state: held back
+        try:
+            waiting = s.wait_status(lambda m: m["targets"] >= 5, 10)
+            assert waiting is not None and waiting["state"] == "waiting_for_state"
+            assert s.last_ref is None
+            s.send_state(panda.joint_names, measured.tolist())
+            status = s.wait_ready(10)
+            assert status["state"] in ("idle", "tracking")
+            poll(lambda: s.last_ref is not None, 10, "first ref")
+            first = next(s.refs(timeout=10, max_count=1))
+            assert first["position"] == measured.tolist() and first["state"] == "idle"
+            poll(lambda: s.last_ref["state"] == "tracking", 10, "tracking from there")
+        finally:
+            streamer.halt()
+
+
 def test_malformed_session_requests_get_clear_errors(z):
     from ik_client.session import request
 
@@ -548,19 +573,27 @@ def test_malformed_session_requests_get_clear_errors(z):
     for payload in (msgpack.packb([1, 2, 3]), b"\xc1\xff"):
         replies = list(z.get("ik/v1/panda/svc/session/open", payload=payload, timeout=5))
         assert len(replies) == 1
-    with open_session(z, "panda") as s:
-        assert list(s.refs(timeout=2.0, max_count=1))
+    with open_session(z, "panda", initial=mid_limit_initial(z, "panda")) as s:
+        assert list(s.refs(timeout=10.0, max_count=1))
 
 
 def test_forgotten_sessions_close_themselves(z):
     from ik_client.session import request
 
     # idle timeout: a session that never gets a target closes
-    with open_session(z, "panda", rate_hz=100, idle_timeout=0.5) as s:
-        closed = s.wait_status(lambda m: m["state"] == "closed", 3)
+    mid = mid_limit_initial(z, "panda")
+    with open_session(z, "panda", rate_hz=100, idle_timeout=0.5, initial=mid) as s:
+        closed = s.wait_status(lambda m: m["state"] == "closed", 10)
         assert closed is not None and closed["reason"] == "idle_timeout"
         elapsed = (closed["ticks"] + closed["overruns"]) / 100  # deadlines passed, at 100 Hz
         assert 0.5 - 0.02 <= elapsed <= 0.5 + 0.2
+    # a session waiting for measured joints that never come closes, having published nothing
+    with open_session(z, "panda", rate_hz=100, idle_timeout=0.5) as s:
+        assert s.state == "waiting_for_state" and s.pose is None
+        s.send_target({"position": [0.4, 0.1, 0.5], "orientation": [1, 0, 0, 0]})
+        closed = s.wait_status(lambda m: m["state"] == "closed", 10)
+        assert closed is not None and closed["reason"] == "no_state"
+        assert s.last_ref is None
     # a client that never declares its liveliness token loses the session after the grace time
     reply = request(z, "ik/v1/panda/svc/session/open", {"v": 1, "liveliness_grace": 0.3})
     statuses: list[dict] = []

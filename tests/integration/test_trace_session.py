@@ -34,7 +34,7 @@ PY = sys.executable
 RERUN = str(Path(PY).with_name("rerun"))
 
 pytest.importorskip("ik_service.wire.main")
-from ik_client.session import open_session, request  # noqa: E402
+from ik_client.session import mid_limit_initial, open_session, request  # noqa: E402
 from ik_service.models import PRESETS  # noqa: E402
 from ik_service.models.catalogue import urdf_path  # noqa: E402
 
@@ -128,7 +128,9 @@ def test_traced_session_matches_what_was_published(tmp_path: Path) -> None:
                 for i in range(3)
             ]  # fmt: skip
             sub = z.declare_subscriber("ik/v1/panda/sess/*/ref", on_ref)
-            with open_session(z, "panda", rate_hz=500, tau=0.05) as s:
+            with open_session(
+                z, "panda", rate_hz=500, tau=0.05, initial=mid_limit_initial(z, "panda")
+            ) as s:
                 sid = s.sid
                 assert s.pose is not None
                 c, quat = s.pose["position"], s.pose["orientation"]

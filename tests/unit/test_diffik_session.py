@@ -44,7 +44,9 @@ class Clock:
 
 
 class Harness:
-    def __init__(self, robot, require_liveliness=False, on_tick=None, **params) -> None:
+    def __init__(
+        self, robot, require_liveliness=False, on_tick=None, waiting=False, **params
+    ) -> None:
         self.clock = Clock()
         self.refs: list[dict] = []
         self.statuses: list[dict] = []
@@ -55,7 +57,7 @@ class Harness:
         self.q0 = q0
         self.robot = robot
         self.s = Session(
-            "s1", "panda", robot, self.params, q0,
+            "s1", "panda", robot, self.params, None if waiting else q0,
             **wire_forms(self.refs, self.statuses),
             on_tick=on_tick, on_closed=self.closed.append, clock=self.clock,
             require_liveliness=require_liveliness,
@@ -104,6 +106,55 @@ def test_idle_until_a_target_then_tracking(panda):
     assert ref["target_seq"] == 1 and ref["target_age_s"] == pytest.approx(h.s.dt)
     assert ref["seq"] == 6 and ref["name"] == panda.joint_names
     assert ref["pos_err"] == pytest.approx(0.01, rel=1e-6)
+
+
+def test_without_initial_nothing_is_published_until_measured_joints_then_exactly_there(panda):
+    h = Harness(panda, waiting=True, rate_hz=100)
+    assert h.s.state is State.WAITING_FOR_STATE
+    for _ in range(20):  # targets arrive (accepted, counted) but nothing moves or is published
+        assert h.target((0.05, 0, 0))
+        h.tick()
+    assert h.refs == [] and h.s.state is State.WAITING_FOR_STATE
+    assert set(h.states()) == {"waiting_for_state"} and h.s.status().targets == 20
+    measured = h.q0 + np.array([0.1, -0.05, 0.05, 0.1, 0.0, 0.05, -0.1])
+    names = panda.joint_names
+    assert offer_state(h.s, {"seq": 1, "joints": {"name": names, "position": measured.tolist()}})
+    h.target((0.05, 0, 0))
+    h.tick()
+    first = h.refs[0]
+    assert first["position"] == measured.tolist() and first["velocity"] == [0.0] * 7
+    assert first["state"] == "idle" and h.statuses[-1]["reason"] == "state_received"
+    h.target((0.05, 0, 0))
+    h.tick()
+    assert h.s.state is State.TRACKING  # tracking starts from the measured joints, smoothly
+    step = np.abs(np.array(h.refs[-1]["position"]) - measured)
+    assert np.all(step <= panda.velocity * h.s.dt)
+
+
+def test_waiting_for_state_times_out_or_closes_without_publishing(panda):
+    h = Harness(panda, waiting=True, rate_hz=100, idle_timeout=0.5)
+    for _ in range(45):  # streaming targets does not extend the wait for measured joints
+        h.target()
+        h.tick()
+    assert h.s.state is State.WAITING_FOR_STATE
+    h.tick(10)
+    assert h.s.state is State.CLOSED and h.statuses[-1]["reason"] == "no_state"
+    assert h.refs == [] and h.closed == [h.s]
+    for close in ("request_close", "client_lost"):
+        g = Harness(panda, waiting=True, require_liveliness=True)
+        g.s.client_alive(True)
+        g.tick(3)
+        if close == "request_close":
+            g.s.request_close("closed_by_client")
+        else:
+            g.s.client_alive(False)
+        g.tick()
+        assert g.s.state is State.CLOSED and g.refs == []
+        assert g.statuses[-1]["reason"] in ("closed_by_client", "client_lost")
+    g = Harness(panda, waiting=True, require_liveliness=True, rate_hz=100, liveliness_grace=0.3)
+    g.tick(32)
+    assert g.s.state is State.CLOSED and g.statuses[-1]["reason"] == "no_liveliness"
+    assert g.refs == []
 
 
 def test_stale_target_halts_within_timeout_plus_halt_time(panda):
@@ -321,10 +372,15 @@ EVENTS = st.lists(
 @settings(
     max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )
-@given(events=EVENTS, rate=st.sampled_from([100.0, 500.0]), close=st.booleans())
-def test_any_event_sequence_keeps_the_reference_legal(panda, events, rate, close):
-    """Random targets, bad messages, gaps, pauses, measured joints: the reference stays legal."""
-    h = Harness(panda, rate_hz=rate, tau_position=0.02, halt_time=0.05, velocity_scale=0.5)
+@given(events=EVENTS, rate=st.sampled_from([100.0, 500.0]), close=st.booleans(), wait=st.booleans())
+def test_any_event_sequence_keeps_the_reference_legal(panda, events, rate, close, wait):
+    """Random targets, bad messages, gaps, pauses, measured joints: the reference stays legal.
+
+    Opened without initial joints (``wait``), nothing is published before the first measured
+    joints, and the first reference is exactly those.
+    """
+    h = Harness(panda, rate_hz=rate, tau_position=0.02, halt_time=0.05, velocity_scale=0.5,
+                waiting=wait, idle_timeout=60.0)  # fmt: skip
     vmax = panda.velocity * 0.5
     lo, hi = h.s.core.lo, h.s.core.hi
     for kind, a, b in events:
@@ -346,7 +402,15 @@ def test_any_event_sequence_keeps_the_reference_legal(panda, events, rate, close
             joints = {"name": panda.joint_names, "position": h.q0.tolist()}
             offer_state(h.s, {"seq": h.s.count.states + 1, "joints": joints})
             h.tick()
-    if close:
+    if wait and h.s.count.states == 0:
+        assert h.refs == []
+    elif wait:
+        assert h.refs[0]["position"] == h.q0.tolist()
+    if close and h.s.state is State.WAITING_FOR_STATE:
+        h.s.request_close("closed_by_client")
+        h.tick()
+        assert h.s.state is State.CLOSED and h.refs == []
+    elif close:
         h.s.request_close("closed_by_client")
         h.tick(round(0.1 / h.s.dt) + 2)
         assert h.s.state is State.CLOSED
@@ -364,4 +428,5 @@ def test_any_event_sequence_keeps_the_reference_legal(panda, events, rate, close
         prev = ref
     assert h.s.count.rejected == sum(1 for e in events if e[0] == "bad")
     seqs = [r["seq"] for r in h.refs]
-    assert seqs == list(range(1, len(seqs) + 1))  # one reference per tick, none skipped
+    first = seqs[0] if seqs else 1  # ticks while waiting for measured joints publish nothing
+    assert seqs == list(range(first, first + len(seqs)))  # one reference per tick, none skipped

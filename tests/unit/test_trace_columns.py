@@ -204,7 +204,7 @@ def _traced_session_run() -> tuple[list[dict[str, Any]], list[tuple[Any, ...]], 
     lateness: list[int] = []
     params = SessionParams(rate_hz=500, stale_timeout=0.05, halt_time=0.02, idle_timeout=60)
     s = Session(
-        "s1", "panda", robot, params, None,
+        "s1", "panda", robot, params, robot.mid_values(),
         publish_ref=lambda r: refs.append(codec.ref_message(r)), publish_status=lambda m: None,
         on_tick=ticks.append, clock=clock, wall_clock=lambda: next(wall),
     )  # fmt: skip

@@ -324,6 +324,7 @@ def test_session_tick_records_round_trip_through_an_rrd(registry: Registry, tmp_
 
         s = Session(
             "f1", "panda", panda, SessionParams(rate_hz=500, stale_timeout=0.04, halt_time=0.02),
+            panda.mid_values(),
             publish_ref=lambda r: refs.append(codec.ref_message(r)),
             publish_status=lambda m: None, on_tick=on_tick,
             clock=lambda: clock[0],

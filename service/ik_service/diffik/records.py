@@ -20,6 +20,7 @@ import numpy as np
 class State(enum.Enum):
     """Session states (see :mod:`ik_service.diffik.session`)."""
 
+    WAITING_FOR_STATE = "waiting_for_state"
     IDLE = "idle"
     TRACKING = "tracking"
     HALTING = "halting"

@@ -1,6 +1,9 @@
 """The session state machine of streaming differential IK (pure: typed inputs, typed outputs).
 
-States: ``idle`` (no fresh target, holding; measured joints re-synchronise the reference) ->
+States: ``waiting_for_state`` (opened without initial joints: nothing is published until the
+first measured joints arrive, which become the reference exactly; no measured joints within
+``idle_timeout`` close the session with reason ``no_state``) -> ``idle`` (no fresh target,
+holding; measured joints re-synchronise the reference) ->
 ``tracking`` (a fresh target: one :class:`~ik_service.diffik.tick.DiffIK` step per tick) ->
 ``halting`` (stale target, pause, close or a withheld step: a ramp to zero velocity within the
 acceleration limits) -> ``halted`` (holding) -> ``closed``. A fresh target moves ``idle`` or
@@ -77,14 +80,15 @@ class Session:
         clock: Callable[[], int] = time.monotonic_ns,
         wall_clock: Callable[[], int] = time.time_ns,
     ) -> None:
-        """Create a session (state ``idle``).
+        """Create a session (``idle`` at ``initial``; without it ``waiting_for_state``).
 
         Args:
             sid: session id.
             model_id: model id.
             robot: the model.
             params: parameters (``tip`` None: the model's default tip).
-            initial: initial joint values; default the mid-limit configuration.
+            initial: initial joint values; None: publish nothing until measured joints arrive
+                (:meth:`offer_state`), then start exactly there.
             publish_ref: called with each tick's reference.
             publish_status: called with each status report.
             on_tick: optional tracer hook, called with one tick record per tick.
@@ -100,11 +104,12 @@ class Session:
         """
         tip = robot.check_tip(params.tip)
         self.params = params if params.tip == tip else dataclasses.replace(params, tip=tip)
-        values = robot.mid_values() if initial is None else robot.check_values(initial, "initial")
+        waiting = initial is None  # the core's mid-limit values are then never published
+        values = robot.mid_values() if waiting else robot.check_values(initial, "initial")
         self.sid, self.model_id, self.robot = sid, model_id, robot
         self.core = DiffIK(robot, self.params, values)
         self.joint_names = robot.joint_names
-        self.state = State.IDLE
+        self.state = State.WAITING_FOR_STATE if waiting else State.IDLE
         self.reason = "opened"
         self._publish_ref, self._publish_status = publish_ref, publish_status
         self.on_tick = on_tick
@@ -271,7 +276,7 @@ class Session:
             self._last_activity_ns = max(self._last_activity_ns, target.arrival_ns)
         fresh = age_ns is not None and age_ns <= self._stale_ns
         if not self._transition(now, target, fresh):
-            return  # closed
+            return  # closed, or still waiting for measured joints (nothing to publish)
         info = self._step(now, target, age_ns)
         if self.state is State.CLOSED:
             return
@@ -280,8 +285,10 @@ class Session:
             self._send_status(now)
 
     def _transition(self, now: int, target: Target | None, fresh: bool) -> bool:
-        """The state changes a tick starts with; False when the session closed."""
+        """The state changes a tick starts with; False when there is nothing to publish."""
         state = self.state
+        if state is State.WAITING_FOR_STATE:
+            return self._wait_for_state(now)
         if state is State.TRACKING and (self._closing or self._paused or not fresh):
             reason = self._closing or ("paused" if self._paused else "stale_target")
             self._change(State.HALTING, reason, now)
@@ -297,13 +304,36 @@ class Session:
                 self._change(State.TRACKING, "target", now)
         return True
 
-    def _why_close(self, now: int) -> str | None:
+    def _wait_for_state(self, now: int) -> bool:
+        """Waiting: the first measured joints become the reference (``idle``; True: publish it).
+
+        That tick holds there (the first reference equals the measured joints); tracking starts
+        on the next tick. Without measured joints nothing is published: False, after closing
+        when the session must close (``no_state`` after ``idle_timeout`` from open).
+        """
+        measured = self._measured
+        if measured is None:
+            why = self._why_close(now, activity_ns=self.opened_ns)
+            if why is not None:
+                self._closing = "no_state" if why == "idle_timeout" else why
+                self._close(now)
+            elif now - self._last_status_ns >= STATUS_PERIOD_NS:
+                self._send_status(now)
+            return False
+        self._last_state_seq = measured[0]
+        self.core.resync(measured[1])
+        self._last_activity_ns = now
+        self._change(State.IDLE, "state_received", now)
+        return True
+
+    def _why_close(self, now: int, activity_ns: int | None = None) -> str | None:
         """Why an idle or halted session closes now, or None."""
         if self._closing:
             return self._closing
         if self._require_alive and not self._alive_seen and now > self._alive_deadline_ns:
             return "no_liveliness"
-        if now - self._last_activity_ns > self._idle_ns:
+        last = self._last_activity_ns if activity_ns is None else activity_ns
+        if now - last > self._idle_ns:
             return "idle_timeout"
         return None
 

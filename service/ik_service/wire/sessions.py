@@ -232,15 +232,12 @@ class SessionManager:
                 _undeclare_quietly(e)
             raise
         sess = live.session
-        position, orientation = pose_to_lists(sess.core.pose())
         reply = {  # read before the first tick: the tick thread owns the reference from then on
             "session": sid,
             "token": token,
             "model": model,
             "keys": skeys,
             "params": sess.params.to_dict(),
-            "joints": {"name": robot.joint_names, "position": sess.core.q.tolist()},
-            "pose": {"position": position, "orientation": orientation},
             "limits": {
                 "lower": codec.finite_or_none(sess.core.lo),
                 "upper": codec.finite_or_none(sess.core.hi),
@@ -249,6 +246,10 @@ class SessionManager:
             },
             "state": sess.state.value,
         }
+        if initial is not None:  # else no reference exists until the robot's measured joints
+            position, orientation = pose_to_lists(sess.core.pose())
+            reply["joints"] = {"name": robot.joint_names, "position": sess.core.q.tolist()}
+            reply["pose"] = {"position": position, "orientation": orientation}
         with self._lock:
             self._live[sid] = live
         self._schedulers[next(self._rr)].add(sess)
