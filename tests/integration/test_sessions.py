@@ -620,3 +620,22 @@ def test_figure_eight_velocity_is_its_derivative():
             np.testing.assert_allclose(v, (np.array(p1) - np.array(p0)) / (2 * h), atol=1e-6)
     _, v0 = figure_eight([0.5, 0.0, 0.4], 0.1, 4.0, 0.0, 1.0)
     assert v0 == [0.0, 0.0, 0.0]  # an eased-in eight starts from rest
+
+
+def readme_session_snippet() -> str:
+    """The first Python block of the README's "Streaming sessions" section, as written."""
+    section = (ROOT / "README.md").read_text().split("## Streaming sessions", 1)[1]
+    return section.split("```python\n", 1)[1].split("```", 1)[0]
+
+
+def test_readme_session_snippet_runs_as_written(endpoint):
+    code = readme_session_snippet()
+    assert "send_state" in code and "open_session" in code and "initial" not in code
+    assert "tcp/127.0.0.1:7447" in code
+    run = subprocess.run(
+        [PY, "-c", code.replace("tcp/127.0.0.1:7447", endpoint)],
+        capture_output=True, text=True, timeout=60, cwd=ROOT,
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    state, err_mm, _, targets = run.stdout.split()
+    assert state == "tracking" and float(err_mm) < 5.0 and int(targets) > 500
