@@ -250,11 +250,30 @@ def connect_problem(conf: zenoh.Config, exc: Exception | str) -> str:
     return f"could not open a zenoh session with {where}: {detail}"
 
 
+def viewer_problem(url: str, timeout: float = 1.0) -> str | None:
+    """Why no Rerun viewer can take a trace at ``url`` (nothing accepts TCP there), or None.
+
+    A probe bounded by ``timeout`` [s], for the service's ``--rerun-connect`` and ``ik trace
+    --viewer``: the Rerun SDK itself retries an unreachable viewer for many seconds, and waits
+    for it once more when it shuts down.
+    """
+    rest = url.split("://", 1)[-1].split("/", 1)[0]
+    host, sep, port = rest.rpartition(":")
+    host, port = (host, port) if sep and port.isdigit() else (rest, "9876")
+    if _tcp_reachable(f"tcp/{host or '127.0.0.1'}:{port}", timeout):
+        return None
+    return (
+        f"no Rerun viewer at {url}: nothing accepts connections on {host}:{port}; start one "
+        "first (`rerun` listens on 9876)"
+    )
+
+
 __all__ = [
     "DEFAULT_ENDPOINT",
     "ZenohOptions",
     "add_zenoh_arguments",
     "connect_problem",
     "options_from_args",
+    "viewer_problem",
     "zenoh_config",
 ]

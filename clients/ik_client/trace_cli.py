@@ -37,7 +37,12 @@ import msgpack
 import numpy as np
 import zenoh
 from ik_contract import keys
-from ik_contract.zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, options_from_args
+from ik_contract.zconfig import (
+    DEFAULT_ENDPOINT,
+    add_zenoh_arguments,
+    options_from_args,
+    viewer_problem,
+)
 
 DEFAULT_VIEWER = "rerun+http://127.0.0.1:9876/proxy"
 FLUSH_S = 0.1
@@ -283,12 +288,18 @@ def run_trace(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    viewer = args.viewer or DEFAULT_VIEWER
+    if args.save is None:
+        problem = viewer_problem(viewer)
+        if problem is not None:  # the SDK would retry for many seconds, then fail at exit
+            print(f"ik trace: {problem}, or write a file with --save FILE", file=sys.stderr)
+            return 3
     rec = rr.RecordingStream("ik-trace", recording_id=f"ik-trace-{args.model}-{time.time_ns()}")
     if args.save is not None:
         args.save.parent.mkdir(parents=True, exist_ok=True)
         rec.set_sinks(rr.FileSink(args.save))
     else:
-        rec.set_sinks(rr.GrpcSink(args.viewer or DEFAULT_VIEWER))
+        rec.set_sinks(rr.GrpcSink(viewer))
     if args.urdf is not None:
         extra = package_path_for(args.urdf)
         current = [p for p in os.environ.get("ROS_PACKAGE_PATH", "").split(os.pathsep) if p]
@@ -333,8 +344,13 @@ def run_trace(args: argparse.Namespace) -> int:
                 if closed >= set(sessions) or silent:
                     break
         sub.undeclare()
-    rec.flush()
-    rec.disconnect()
+    try:
+        rec.flush(timeout_sec=2.0)
+    except RuntimeError as exc:  # a viewer that went away while tracing
+        print(f"ik trace: not every reference reached the sink: {exc}", file=sys.stderr)
+        rr.unregister_shutdown()  # and do not wait for it again at exit
+    else:
+        rec.disconnect()
     summary = {
         "refs": sum(s.count for s in sessions.values()),
         "sessions": sorted(sessions),

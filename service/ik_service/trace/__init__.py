@@ -31,7 +31,11 @@ and building the parser do not load the SDK.
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import logging
 from typing import TYPE_CHECKING
+
+from ik_contract.zconfig import viewer_problem
 
 from ik_service.trace.columns import TICK_FIELDS, RowBuffer, SessionColumns, columns_from_ticks
 from ik_service.trace.config import (
@@ -48,6 +52,10 @@ if TYPE_CHECKING:
 def tracer_from_args(args: argparse.Namespace, models: ModelLookup | None = None) -> Tracer | None:
     """Return a started :class:`~ik_service.trace.tracer.Tracer` for the ``--rerun-*`` flags.
 
+    A ``--rerun-connect`` viewer that does not accept connections is logged as a warning that
+    says what to do, and left out (tracing is off when it was the only sink): the SDK would
+    otherwise retry it for the whole run and hold up the shutdown.
+
     Args:
         args: parsed arguments of a parser that :func:`add_trace_arguments` extended.
         models: model lookup (``registry.get``) to draw robots.
@@ -57,6 +65,15 @@ def tracer_from_args(args: argparse.Namespace, models: ModelLookup | None = None
 
     """
     config = config_from_args(args)
+    if config.connect_url is not None:
+        problem = viewer_problem(config.connect_url)
+        if problem is not None:
+            config = dataclasses.replace(config, connect_url=None)
+            off = "" if config.enabled else "; tracing is off"
+            logging.getLogger(__name__).warning(
+                "tracing: %s, or write files with --rerun-save DIR; not streaming to it%s",
+                problem, off,
+            )  # fmt: skip
     if not config.enabled:
         return None
     from ik_service.trace.tracer import Tracer

@@ -6,6 +6,7 @@ tracer's logger thread only: a recording is not shared between threads.
 
 from __future__ import annotations
 
+import logging
 import os
 from pathlib import Path
 from typing import Any
@@ -14,6 +15,17 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from ik_service.trace.viewer import ViewerProcess
+
+log = logging.getLogger(__name__)
+
+
+def skip_exit_flush() -> None:
+    """Do not let the SDK wait for its sinks again when the process exits.
+
+    For a shutdown that gave up waiting on a sink (:meth:`Tracer.close` with a deadline): the
+    SDK's own exit handler would wait for the same unreachable viewer.
+    """
+    rr.unregister_shutdown()
 
 
 def ensure_package_path(share_dir: Path) -> None:
@@ -80,10 +92,13 @@ class Recording:
     def close(self, timeout_s: float = 10.0) -> None:
         """Flush everything to the sinks (waiting at most ``timeout_s`` [s]) and disconnect.
 
-        The file gets its footer; a served viewer is stopped.
+        The file gets its footer; a served viewer is stopped. A sink that cannot take the data
+        (a viewer that went away) is reported as a warning, not raised.
         """
         try:
             self.rec.flush(timeout_sec=timeout_s)
+        except RuntimeError as exc:  # the SDK's way of saying a sink did not take everything
+            log.warning("tracing: %s: not everything reached its sinks: %s", self.file, exc)
         finally:
             self.rec.disconnect()
             if self.viewer is not None:

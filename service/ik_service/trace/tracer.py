@@ -36,7 +36,7 @@ from ik_service.trace.columns import (
     group_ticks_by_session,
 )
 from ik_service.trace.config import TraceConfig
-from ik_service.trace.recording import Recording, ensure_package_path
+from ik_service.trace.recording import Recording, ensure_package_path, skip_exit_flush
 from ik_service.trace.robot import urdf_file_of
 from ik_service.trace.views import SessionView, SolveView
 
@@ -162,18 +162,37 @@ class Tracer:
         self._thread.start()
         return self
 
-    def close(self) -> None:
-        """Send what is pending, stop the logger thread and close every recording (idempotent)."""
+    def close(self, timeout_s: float = 30.0) -> bool:
+        """Send what is pending, stop the logger thread and close every recording (idempotent).
+
+        Waits at most about ``timeout_s`` [s]: a sink that cannot take the data in time (a
+        viewer that went away mid-run) is given up with a warning, and what it did not take is
+        dropped. Returns True when everything closed in time.
+        """
         if self._thread is None:
-            return
+            return True
+        deadline = time.monotonic() + timeout_s
         self._stop.set()
         self._wake.set()
-        self._thread.join(timeout=30.0)
+        self._thread.join(timeout=timeout_s)
         self._thread = None
+        closer = threading.Thread(
+            target=self._close_recordings, args=(timeout_s,), name="ik-trace-close", daemon=True
+        )
+        closer.start()
+        closer.join(max(0.0, deadline - time.monotonic()))
+        if closer.is_alive():
+            log.warning("tracing: the sinks did not finish within %g s; the rest is dropped",
+                        timeout_s)  # fmt: skip
+            skip_exit_flush()
+            return False
+        return True
+
+    def _close_recordings(self, timeout_s: float) -> None:
         for sid in list(self._sessions):
             self._end_session(sid)
         if self._run is not None:
-            self._run.close()
+            self._run.close(timeout_s)
             self._run = None
 
     def __enter__(self) -> Tracer:

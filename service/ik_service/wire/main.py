@@ -191,6 +191,11 @@ def attach_tracer(args: argparse.Namespace, service: Any) -> Any:
     return tracer
 
 
+TRACE_CLOSE_S = 1.0
+"""At shutdown the trace sinks get this long [s] to take what is pending (a viewer that went
+away is not waited for: SIGTERM stops the service within 2 s)."""
+
+
 def start_error(exc: Exception, zconf: Any) -> str:
     """Why the start failed (a zenoh session that could not connect is explained as by ``ik``).
 
@@ -244,7 +249,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         service.close()
         if tracer is not None:
-            tracer.close()
+            tracer.close(timeout_s=TRACE_CLOSE_S)
     return 0
 
 
