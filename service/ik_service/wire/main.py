@@ -25,6 +25,7 @@ from ik_contract.zconfig import (
 )
 
 from ik_service.errors import IKError
+from ik_service.wire import oplog
 from ik_service.wire.config import ServiceConfig, load_toml
 from ik_service.wire.logs import setup_logging
 
@@ -227,6 +228,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     t0 = time.monotonic()
+    oplog.log_endpoints(zconf)
+    oplog.compile_kernels_if_cold()
     try:
         service = IKService(cfg, zconf)
     except IKError as exc:

@@ -252,6 +252,7 @@ class IKService:
         if str(query.key_expr) in self._served:
             query.drop()
             return
+        queries.arrived(query)
         try:
             self._fallback(query)
         except Exception as exc:

@@ -28,6 +28,7 @@ import queue
 import secrets
 import sys
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -44,6 +45,7 @@ from ik_service.models.registry import Registry
 from ik_service.solver.types import pose_to_lists
 from ik_service.wire import codec
 from ik_service.wire.config import Limits, SessionsConfig
+from ik_service.wire.oplog import sessions_log
 
 log = logging.getLogger(__name__)
 
@@ -253,6 +255,11 @@ class SessionManager:
         with self._lock:
             self._live[sid] = live
         self._schedulers[next(self._rr)].add(sess)
+        p = sess.params
+        sessions_log.info(f"session {sid} opened on {model} ({sess.state.value})", extra={
+            "session": sid, "model": model, "tip": p.tip, "rate_hz": p.rate_hz,
+            "solver": p.solver, "state": sess.state.value, "initial": initial is not None,
+        })  # fmt: skip
         return reply
 
     def _declare(
@@ -352,6 +359,14 @@ class SessionManager:
         with self._lock:
             self._live.pop(live.session.sid, None)
         self._reaper_q.put(live)
+        s, c = live.session, live.session.count
+        duration = (time.monotonic_ns() - s.opened_ns) / 1e9
+        sessions_log.info(f"session {s.sid} closed ({s.reason}) after {duration:.1f} s", extra={
+            "session": s.sid, "model": live.model, "reason": s.reason,
+            "duration_s": round(duration, 3), "ticks": c.ticks, "overruns": c.overruns,
+            "targets": c.targets, "states": c.states, "rejected": c.rejected, "halts": c.halts,
+            "faults": c.faults, "max_lateness_ms": round(c.max_lateness_ns / 1e6, 3),
+        })  # fmt: skip
 
     def _reap(self) -> None:
         grace = threading.Event()
