@@ -58,8 +58,13 @@ def test_operator_log_of_a_service(tmp_path):
                 s.send_state(names, [0.0, -0.3, 0.0, -2.0, 0.0, 1.8, 0.8])
                 s.wait_ready(10)
                 sid = s.sid
-        poll(lambda: any(r.get("session") == sid and "reason" in r
-                         for r in lines(svc, "ik_service.sessions")), 10, "session closed line")  # fmt: skip
+
+        def closed_line() -> bool:
+            return any(
+                r.get("session") == sid and "reason" in r for r in lines(svc, "ik_service.sessions")
+            )
+
+        poll(closed_line, 10, "the session's closed line")
 
         requests = lines(svc, "ik_service.requests")
         solve = next(r for r in requests if r["key"] == "ik/v1/panda/svc/solve")

@@ -1,7 +1,8 @@
-"""What an operator reads in the log: where the service listens, the first-start compile, and
-one line per request (debug) and per session open and close (info).
+"""What an operator reads in the log: endpoints, the first-start compile, requests, sessions.
 
-Every line is a JSON object (:mod:`ik_service.wire.logs`); the fields named here are its
+Where the service listens and connects, the first-start compile of the kernels, one line per
+request (debug) and per session open and close (info). Every line is a JSON object
+(:mod:`ik_service.wire.logs`); the fields named here are its
 ``extra`` keys. Durations are in seconds (``*_s``) or milliseconds (``*_ms``) as named.
 """
 
@@ -29,9 +30,7 @@ def _config_value(conf: zenoh.Config, key: str) -> Any:
 
 
 def endpoints(conf: zenoh.Config) -> dict[str, Any]:
-    """``mode``, ``listen`` and ``connect`` endpoints of a zenoh config (lists; per-mode maps
-    flattened).
-    """
+    """``mode``, ``listen`` and ``connect`` endpoints of a zenoh config (maps flattened)."""
 
     def flat(value: Any) -> list[str]:
         if isinstance(value, dict):
@@ -55,22 +54,24 @@ def log_endpoints(conf: zenoh.Config) -> None:
 
 
 def kernels_cold() -> bool:
-    """Whether the solver's compiled kernel has no valid entry in numba's cache (a first start,
-    or the code changed): starting then compiles it, which takes a while.
+    """Whether the solver's compiled kernel has no valid entry in numba's cache.
+
+    That is a first start, or the code changed: starting then compiles it, which takes a while.
     """
     from ik_service.solver import kernel
 
     try:
-        return not kernel.solve_chain._cache._cache_file._load_index()
+        cache: Any = kernel.solve_chain._cache  # type: ignore[attr-defined]
+        return not cache._cache_file._load_index()
     except Exception:  # numba's cache layout is not public: assume the worst
         return True
 
 
 def compile_kernels_if_cold() -> float | None:
-    """Compile the solver and session kernels now when the cache is cold, with a log line before
-    and after (the duration); the seconds it took, or None when the cache was warm.
+    """Compile the solver and session kernels now when the cache is cold; the seconds it took.
 
-    Done before the workers start, they then load the compiled code instead of compiling it too.
+    A log line before and one after (with the duration); None when the cache was warm. Done
+    before the workers start: they then load the compiled code instead of compiling it too.
     """
     if not kernels_cold():
         return None
@@ -90,8 +91,9 @@ def compile_kernels_if_cold() -> float | None:
 
 
 def request_line(key: str, request_id: Any, t0_ns: int, outcome: str, **fields: Any) -> None:
-    """One debug line per answered request: key, ``request_id``, duration, outcome (the reply's
-    ``error_name``) and any extra ``fields``.
+    """One debug line per answered request.
+
+    Fields: key, ``request_id``, duration, outcome (the reply's ``error_name``) and ``fields``.
     """
     if requests_log.isEnabledFor(logging.DEBUG):
         ms = (time.monotonic_ns() - t0_ns) / 1e6
