@@ -195,8 +195,9 @@ class _SessionLog:
                 f"{root}/{entity}", indexes=idx, columns=rr.Scalars.columns(scalars=values)
             )
 
-        scalars("error/position", np.array([_num(m.get("pos_err")) for _, m in batch]))
-        scalars("error/rotation", np.array([_num(m.get("rot_err")) for _, m in batch]))
+        pos_mm = 1e3 * np.array([_num(m.get("pos_err")) for _, m in batch])
+        scalars("error/position", pos_mm)  # [mm], as the service's own trace
+        scalars("error/rotation", np.degrees([_num(m.get("rot_err")) for _, m in batch]))
         scalars("latency", (recv - stamp) / 1e9)
         n = len(self.names)
         q = np.array([(list(m["position"]) + [math.nan] * n)[:n] for _, m in batch], dtype=float)
@@ -254,9 +255,9 @@ def _blueprint(sessions: dict[str, _SessionLog]) -> Any:
         tabs.append(
             rrb.Vertical(
                 rrb.Horizontal(
-                    rrb.TimeSeriesView(name="position error [m]", origin=f"{root}/error/position"),
+                    rrb.TimeSeriesView(name="position error [mm]", origin=f"{root}/error/position"),
                     rrb.TimeSeriesView(
-                        name="rotation error [rad]", origin=f"{root}/error/rotation"
+                        name="rotation error [deg]", origin=f"{root}/error/rotation"
                     ),
                     rrb.TimeSeriesView(name="delivery latency [s]", origin=f"{root}/latency"),
                 ),

@@ -194,11 +194,13 @@ def test_traced_session_matches_what_was_published(tmp_path: Path) -> None:
     assert set(seqs) <= set(ticks) and len(seqs) >= 0.98 * len(ticks)
     assert ticks[-1] - seqs[-1] <= 0.02 * len(ticks)
     np.testing.assert_allclose(
-        [logged_pos[k][0] for k in seqs], [nan_if_none(published[k]["pos_err"]) for k in seqs],
+        [logged_pos[k][0] for k in seqs],
+        [1e3 * nan_if_none(published[k]["pos_err"]) for k in seqs],  # [mm]
         rtol=1e-12, equal_nan=True,
     )  # fmt: skip
     np.testing.assert_allclose(
-        [logged_rot[k][0] for k in seqs], [nan_if_none(published[k]["rot_err"]) for k in seqs],
+        [logged_rot[k][0] for k in seqs],
+        [math.degrees(nan_if_none(published[k]["rot_err"])) for k in seqs],  # [deg]
         rtol=1e-12, equal_nan=True,
     )  # fmt: skip
     np.testing.assert_allclose(

@@ -200,9 +200,17 @@ def test_session_records_and_solves_round_trip_through_an_rrd(
     ticks, pos = column(chunks, "/sessions/s1/error/position", "Scalars:scalars", "tick")
     assert len(ticks) == len(rows)
     assert ticks == [r["tick"] for r in rows]
-    np.testing.assert_allclose([p[0] for p in pos], [r["pos_err"] for r in rows], equal_nan=True)
+    np.testing.assert_allclose(
+        [p[0] for p in pos],
+        [1e3 * r["pos_err"] for r in rows],
+        equal_nan=True,  # [mm]
+    )
     _, rot = column(chunks, "/sessions/s1/error/rotation", "Scalars:scalars", "tick")
-    np.testing.assert_allclose([p[0] for p in rot], [r["rot_err"] for r in rows], equal_nan=True)
+    np.testing.assert_allclose(
+        [p[0] for p in rot],
+        [math.degrees(r["rot_err"]) for r in rows],
+        equal_nan=True,  # [deg]
+    )
     _, q = column(chunks, "/sessions/s1/joints/q", "Scalars:scalars", "tick")
     np.testing.assert_allclose(q, [r["q"] for r in rows])
     age_ticks, age = column(chunks, "/sessions/s1/timing/target_age", "Scalars:scalars", "tick")
@@ -349,9 +357,11 @@ def test_session_tick_records_round_trip_through_an_rrd(registry: Registry, tmp_
     ticks, pos = column(chunks, f"{root}/error/position", "Scalars:scalars", "tick")
     assert ticks == [r["seq"] for r in refs] == list(range(1, 151))
     nan = math.nan
-    np.testing.assert_array_equal(
-        [v[0] for v in pos], [nan if r["pos_err"] is None else r["pos_err"] for r in refs]
-    )
+    np.testing.assert_allclose(
+        [v[0] for v in pos],
+        [nan if r["pos_err"] is None else 1e3 * r["pos_err"] for r in refs],
+        rtol=1e-12,
+    )  # [mm]
     _, cond = column(chunks, f"{root}/cond", "Scalars:scalars", "tick")
     expected_cond = columns_from_ticks(records).cond
     np.testing.assert_array_equal([v[0] for v in cond], expected_cond)

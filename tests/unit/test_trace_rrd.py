@@ -10,6 +10,7 @@ the default blueprint must have data.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 from typing import Any
@@ -195,13 +196,17 @@ def cat(flushes: list[SessionColumns], name: str) -> np.ndarray:
 def test_series_hold_every_tick_on_every_timeline(trace: dict[str, Any]) -> None:
     store, flushes = trace["store"], trace["flushes"]
     ticks = cat(flushes, "tick").tolist()
-    for entity, name in (("error/position", "pos_err"), ("error/rotation", "rot_err"),
-                         ("timing/lateness", "lateness_s"), ("cond", "cond"), ("joints/q", "q"),
-                         ("joints/dq", "dq")):  # fmt: skip
+    for entity, name, scale in (
+        ("error/position", "pos_err", 1e3),  # [mm]
+        ("error/rotation", "rot_err", 180 / math.pi),  # [deg]
+        ("timing/lateness", "lateness_s", 1.0), ("cond", "cond", 1.0), ("joints/q", "q", 1.0),
+        ("joints/dq", "dq", 1.0),
+    ):  # fmt: skip
         logged_ticks, values = store.values(f"/sessions/s1/{entity}", "Scalars:scalars", "tick")
         assert logged_ticks == ticks, entity
-        expected = cat(flushes, name)
-        np.testing.assert_array_equal(values.reshape(expected.shape), expected, err_msg=entity)
+        expected = cat(flushes, name) * scale
+        np.testing.assert_allclose(values.reshape(expected.shape), expected, rtol=1e-12,
+                                   err_msg=entity)  # fmt: skip
     t_ns, _ = store.values("/sessions/s1/error/position", "Scalars:scalars", "session_time")
     assert t_ns == np.round(cat(flushes, "t") * 1e9).astype(np.int64).tolist()
     stamps, _ = store.values("/sessions/s1/error/position", "Scalars:scalars", "time")
@@ -315,3 +320,100 @@ def test_every_plot_of_the_blueprint_has_data(trace: dict[str, Any]) -> None:
     temporal = {e for e, chunks in store.chunks.items() if any(not c.is_static for c in chunks)}
     for origin in origins:
         assert any(e == origin or e.startswith(origin + "/") for e in temporal), origin
+
+
+def view_names(store: Store) -> dict[str, list[str]]:
+    """Blueprint view names -> their space origins."""
+    out: dict[str, list[str]] = {}
+    for chunk in store.blueprint:
+        rb = chunk.to_record_batch()
+        if "ViewBlueprint:display_name" in rb.schema.names:
+            names = rb.column("ViewBlueprint:display_name").to_pylist()
+            origins = rb.column("ViewBlueprint:space_origin").to_pylist()
+            for name, origin in zip(names, origins, strict=True):
+                if name:
+                    out.setdefault(name[0], []).append(origin[0] if origin else "")
+    return out
+
+
+def test_target_and_tip_are_told_apart_and_joints_have_their_own_colours(
+    trace: dict[str, Any], panda: RobotModel
+) -> None:
+    store = trace["store"]
+    labels = {}
+    for name in ("target", "achieved"):
+        entity = f"/sessions/s1/{name}/label"
+        ((_, text),) = store.rows(entity, "Points3D:labels")
+        ((_, color),) = store.rows(entity, "Points3D:colors")
+        labels[text[0]] = color[0]
+    assert set(labels) == {"target", "tip"} and labels["target"] != labels["tip"]
+    ((_, colors),) = store.rows("/sessions/s1/joints/q", "SeriesLines:colors")
+    assert len(colors) == panda.nq == len(set(colors))  # one distinct colour per joint
+    ((_, names),) = store.rows("/sessions/s1/error/position", "SeriesLines:names")
+    assert names == ["position error [mm]"]
+    ((_, names),) = store.rows("/sessions/s1/error/rotation", "SeriesLines:names")
+    assert names == ["rotation error [deg]"]
+    views = view_names(store)
+    three_d = next(n for n in views if n.startswith("s1: robot"))
+    assert "target (orange)" in three_d and "tip (blue)" in three_d
+
+
+def test_errors_have_a_full_and_a_steady_state_view(trace: dict[str, Any]) -> None:
+    views = view_names(trace["store"])
+    for name, unit in (("position", "mm"), ("rotation", "deg")):
+        origin = f"/sessions/s1/error/{name}"
+        assert views[f"{name} error [{unit}]"] == [origin]
+        assert views[f"{name} error [{unit}], steady state"] == [origin]
+
+
+def test_steady_state_scale_and_camera_ignore_transients(panda: RobotModel) -> None:
+    rec = rr.RecordingStream("ik-service-test", recording_id="steady")
+    view = SessionView(rec, "s2", None, None, panda.joint_names)
+    rng = np.random.default_rng(3)
+    cols = session_columns(panda, 1, 400, None, rng)
+    steady = np.full(400, 1.2e-4)  # 0.12 mm ...
+    steady[[10, 11, 390]] = [6.7e-3, 5e-3, 8e-3]  # ... and the start and halt spikes
+    view.send(dataclasses.replace(cols, pos_err=steady))
+    lo, hi = view.steady_range("position")
+    assert lo == 0.0 and 0.12 < hi < 1.0  # [mm]: the spikes (5 to 8 mm) do not set the scale
+    assert view.steady_range("rotation") is not None
+    # framed on the path: a small eight far from the base is not lost in the view
+    path_lo, path_hi = np.array([0.5, -0.1, 0.35]), np.array([0.5, 0.1, 0.45])
+    cam = blueprints.camera_for(0.85, path_lo, path_hi)
+    wide = blueprints.camera_for(0.85)
+    assert np.linalg.norm(cam.eye - cam.look_target) < np.linalg.norm(wide.eye - wide.look_target)
+    assert np.all(cam.look_target >= np.minimum(path_lo, 0) - 1e-9)
+    assert cam.look_target[0] > 0.2 and cam.look_target[2] > 0.2  # between base and path
+
+
+def test_recordings_are_written_compacted(panda: RobotModel, tmp_path: Path) -> None:
+    from ik_service.trace.recording import compact
+
+    rng = np.random.default_rng(5)
+
+    def write(path: Path) -> None:
+        rec = rr.RecordingStream("ik-service-test", recording_id="compact")
+        rec.set_sinks(rr.FileSink(path))
+        view = SessionView(rec, "s3", None, None, panda.joint_names)
+        for k in range(30):  # thirty small flushes: one chunk per entity each
+            view.send(session_columns(panda, 1 + 5 * k, 5, None, rng))
+        layout = blueprints.layout([blueprints.session_tab(view)], "tick")
+        rec.send_blueprint(layout, make_active=True, make_default=True)
+        rec.flush()
+        rec.disconnect()
+
+    def chunks(path: Path) -> int:
+        return len(rr.chunk.RrdReader(path).stream().to_chunks())
+
+    raw = tmp_path / "raw.rrd"
+    write(raw)
+    before = chunks(raw)
+    assert compact(raw)
+    after = chunks(raw)
+    print(f"chunks: {before} written, {after} compacted")
+    assert after < before / 3
+    store = Store(raw)
+    ticks, _ = store.values("/sessions/s3/error/position", "Scalars:scalars", "tick")
+    assert len(ticks) == 150  # nothing lost
+    assert "position error [mm], steady state" in view_names(store)  # the layout is kept
+    assert not list(tmp_path.glob("*.compacting"))

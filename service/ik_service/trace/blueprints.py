@@ -1,9 +1,11 @@
 """The default layout of a trace in the viewer: a tab per session and per solved model.
 
-A session's tab: the 3D view (robot, target and tip axes, their trails), the error, timing and
-condition-number plots, the reference joints, their velocities and the state log. A model's
-solves tab: the robot at the solution, the convergence traces per iteration, the per-request
-results. The 3D camera is placed from the arm's reach (:func:`camera_for`).
+A session's tab: the 3D view (robot, target and tip axes, labelled, their trails), the
+position and rotation error in mm and degrees, each twice (the whole run, and a steady-state view
+whose scale the start and halt transients do not set), timing and condition-number plots, the
+reference joints and their velocities (one colour per joint) and the state log. A model's solves
+tab: the robot at the solution, the convergence traces per iteration, the per-request results.
+The 3D camera frames the arm and the session's path (:func:`camera_for`).
 """
 
 from __future__ import annotations
@@ -24,18 +26,56 @@ class Camera(NamedTuple):
     eye: np.ndarray
 
 
-def camera_for(reach: float) -> Camera:
-    """A camera that frames an arm of this reach [m] standing at the origin, z up."""
+VIEW_DIRECTION = np.array([0.75, -0.55, 0.37]) / np.linalg.norm([0.75, -0.55, 0.37])
+"""From the look target towards the eye: in front of the arm, to its right, from above."""
+
+
+def camera_for(
+    reach: float, path_lo: np.ndarray | None = None, path_hi: np.ndarray | None = None
+) -> Camera:
+    """A camera that frames an arm of this reach [m] standing at the origin, z up.
+
+    With the box ``[path_lo, path_hi]`` [m] of the path (targets and tip), it frames the box and
+    the arm's lower body instead: it looks at the middle between the path and a point at a
+    third of the reach above the base, from ``1.6 x`` the size of what it frames (at least
+    0.25 m), so a path a few centimetres wide is not lost in a view sized for the whole reach.
+    """
     reach = max(reach, 0.2)
-    look = np.array([0.2 * reach, 0.0, 0.3 * reach])
-    return Camera(look, look + 1.3 * reach * np.array([0.75, -0.55, 0.37]))
+    if path_lo is None or path_hi is None:
+        look = np.array([0.2 * reach, 0.0, 0.3 * reach])
+        return Camera(look, look + 1.3 * reach * VIEW_DIRECTION)
+    base = np.array([0.0, 0.0, reach / 3])
+    lo, hi = np.minimum(path_lo, base), np.maximum(path_hi, base)
+    look = 0.5 * (0.5 * (path_lo + path_hi) + base)
+    size = max(float(np.linalg.norm(hi - lo)), 0.25)
+    return Camera(look, look + 1.6 * size * VIEW_DIRECTION)
 
 
-def _eye_controls(reach: float | None) -> rrb.EyeControls3D | None:
+def _eye_controls(
+    reach: float | None, lo: np.ndarray | None = None, hi: np.ndarray | None = None
+) -> rrb.EyeControls3D | None:
     if reach is None:
         return None
-    cam = camera_for(reach)
+    cam = camera_for(reach, lo, hi)
     return rrb.EyeControls3D(position=cam.eye.tolist(), look_target=cam.look_target.tolist())
+
+
+LEGEND = rrb.PlotLegend(corner=rrb.Corner2D.LeftTop)
+"""Legends in the top left corner, where the plots start from rest (errors and joints start at
+their first value, not at an extreme)."""
+
+
+def error_views(view: SessionView, name: str, unit: str) -> rrb.Container:
+    """The whole run and the steady state of ``error/<name>`` side by side."""
+    origin = f"/{view.root}/error/{name}"
+    steady = view.steady_range(name)
+    axis = rrb.ScalarAxis(range=steady, zoom_lock=False) if steady is not None else None
+    return rrb.Horizontal(
+        rrb.TimeSeriesView(name=f"{name} error [{unit}]", origin=origin, plot_legend=LEGEND),
+        rrb.TimeSeriesView(name=f"{name} error [{unit}], steady state", origin=origin,
+                           axis_y=axis, plot_legend=rrb.PlotLegend(visible=False)),
+        name=f"{name} error",
+    )  # fmt: skip
 
 
 def session_tab(view: SessionView) -> rrb.Container:
@@ -44,26 +84,31 @@ def session_tab(view: SessionView) -> rrb.Container:
     contents = [f"+ {root}/**", *[f"- {p}" for p in view.robot.hidden]]
     return rrb.Horizontal(
         rrb.Spatial3DView(
-            name=f"{view.session}: robot, target and tip (trails: last {TRAIL_S:g} s)",
+            name=f"{view.session}: robot, target (orange) and tip (blue), trails: last "
+            f"{TRAIL_S:g} s",
             origin="/",
             contents=contents,
-            eye_controls=_eye_controls(view.reach),
+            eye_controls=_eye_controls(view.reach, view.path_lo, view.path_hi),
         ),
         rrb.Vertical(
-            rrb.TimeSeriesView(name="position error [m]", origin=f"{root}/error/position"),
-            rrb.TimeSeriesView(name="rotation error [rad]", origin=f"{root}/error/rotation"),
-            rrb.TimeSeriesView(name="lateness, target age [s]", origin=f"{root}/timing"),
-            rrb.TimeSeriesView(name="Jacobian condition number", origin=f"{root}/cond"),
+            error_views(view, "position", "mm"),
+            error_views(view, "rotation", "deg"),
+            rrb.TimeSeriesView(name="lateness, target age [s]", origin=f"{root}/timing",
+                               plot_legend=LEGEND),
+            rrb.TimeSeriesView(name="Jacobian condition number", origin=f"{root}/cond",
+                               plot_legend=rrb.PlotLegend(visible=False)),
         ),
         rrb.Vertical(
-            rrb.TimeSeriesView(name="reference joints", origin=f"{root}/joints/q"),
-            rrb.TimeSeriesView(name="joint velocities", origin=f"{root}/joints/dq"),
+            rrb.TimeSeriesView(name="reference joints", origin=f"{root}/joints/q",
+                               plot_legend=LEGEND),
+            rrb.TimeSeriesView(name="joint velocities", origin=f"{root}/joints/dq",
+                               plot_legend=LEGEND),
             rrb.TextLogView(name="state", origin=f"{root}/state"),
             row_shares=[2, 2, 1],
         ),
-        column_shares=[2, 1.2, 1.2],
+        column_shares=[2, 1.6, 1.2],
         name=f"session {view.session}",
-    )
+    )  # fmt: skip
 
 
 def solve_tab(view: SolveView) -> rrb.Container:

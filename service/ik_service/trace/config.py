@@ -18,6 +18,9 @@ from ik_service.errors import InvalidOptions
 DEFAULT_CONNECT_URL = "rerun+http://127.0.0.1:9876/proxy"
 """Where ``--rerun-connect`` sends the trace when no URL is given (the native viewer's default)."""
 
+FILE_FLUSH_S = 0.5
+"""The logger thread's period when traces only go to files [s]."""
+
 _URL = re.compile(r"^rerun(\+https?)?://[^/\s]+/proxy$")
 
 
@@ -87,6 +90,18 @@ class TraceConfig:
             raise InvalidOptions(
                 "per_session needs save_dir (--rerun-per-session needs --rerun-save DIR)"
             )
+
+    @property
+    def logger_period_s(self) -> float:
+        """The logger thread's period [s].
+
+        ``flush_interval_s``, or at least :data:`FILE_FLUSH_S` when only files are written (no
+        viewer to keep live): each flush sends one chunk per entity, so fewer flushes write
+        fewer, larger chunks.
+        """
+        if self.connect_url is None and not self.serve:
+            return max(self.flush_interval_s, FILE_FLUSH_S)
+        return self.flush_interval_s
 
     @property
     def enabled(self) -> bool:

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import logging
 import os
+import subprocess
+import time
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +19,33 @@ import rerun.blueprint as rrb
 from ik_service.trace.viewer import ViewerProcess
 
 log = logging.getLogger(__name__)
+
+
+def rerun_cli() -> Path:
+    """The ``rerun`` command-line binary that rerun-sdk ships (package ``rerun_cli``)."""
+    import rerun_cli
+
+    return Path(rerun_cli.__file__).parent / "rerun"
+
+
+def compact(path: Path, timeout_s: float = 30.0) -> bool:
+    """Rewrite an ``.rrd`` file with its chunks compacted (``rerun rrd optimize``); True if done.
+
+    Each flush of the logger thread sends one chunk per entity; compaction merges a session's
+    small chunks into few large ones (the same data, loaded faster). The optimized file is
+    written next to the original and renamed over it, so a reader sees one or the other. On a
+    failure or after ``timeout_s`` [s] the original stays, with a warning.
+    """
+    tmp = path.with_name(path.name + ".compacting")
+    cmd = [str(rerun_cli()), "rrd", "optimize", str(path), "-o", str(tmp)]
+    try:
+        subprocess.run(cmd, check=True, capture_output=True, timeout=max(timeout_s, 0.1))
+        os.replace(tmp, path)
+        return True
+    except (OSError, subprocess.SubprocessError) as exc:
+        log.warning("tracing: %s left as written (not compacted): %s", path, exc)
+        tmp.unlink(missing_ok=True)
+        return False
 
 
 def skip_exit_flush() -> None:
@@ -92,9 +121,11 @@ class Recording:
     def close(self, timeout_s: float = 10.0) -> None:
         """Flush everything to the sinks (waiting at most ``timeout_s`` [s]) and disconnect.
 
-        The file gets its footer; a served viewer is stopped. A sink that cannot take the data
-        (a viewer that went away) is reported as a warning, not raised.
+        The file gets its footer and is compacted (:func:`compact`, with what is left of
+        ``timeout_s``); a served viewer is stopped. A sink that cannot take the data (a viewer
+        that went away) is reported as a warning, not raised.
         """
+        deadline = time.monotonic() + timeout_s
         try:
             self.rec.flush(timeout_sec=timeout_s)
         except RuntimeError as exc:  # the SDK's way of saying a sink did not take everything
@@ -104,3 +135,5 @@ class Recording:
             if self.viewer is not None:
                 self.viewer.stop()
                 self.viewer = None
+        if self.file is not None and self.file.exists():
+            compact(self.file, deadline - time.monotonic())

@@ -133,6 +133,7 @@ class Tracer:
         self._flush_generation = 0
         self._in_pass = False
         self._stats = TraceStats()
+        self._closers: list[threading.Thread] = []
         self.run_name = config.resolved_run_name()
 
     # -- lifecycle ------------------------------------------------------------------------------
@@ -189,11 +190,14 @@ class Tracer:
         return True
 
     def _close_recordings(self, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
         for sid in list(self._sessions):
             self._end_session(sid)
         if self._run is not None:
             self._run.close(timeout_s)
             self._run = None
+        for closer in self._closers:
+            closer.join(max(0.0, deadline - time.monotonic()))
 
     def __enter__(self) -> Tracer:
         return self.start()
@@ -292,7 +296,7 @@ class Tracer:
     # -- logger thread --------------------------------------------------------------------------
 
     def _loop(self) -> None:
-        interval = self.config.flush_interval_s
+        interval = self.config.logger_period_s
         while True:
             self._wake.wait(timeout=interval)
             with self._flushed:
@@ -413,9 +417,21 @@ class Tracer:
         return state
 
     def _end_session(self, sid: str) -> None:
-        state = self._sessions.pop(sid, None)
-        if state is not None and state.own_recording:
-            state.recording.close()
+        """Send the session's final layout, then close its own file (if it has one).
+
+        The layout is framed on its path with steady-state scales; the file closes and is
+        compacted on a thread of its own (off the logger thread).
+        """
+        state = self._sessions.get(sid)
+        if state is None:
+            return
+        self._send_blueprint(state.recording)
+        del self._sessions[sid]
+        if state.own_recording:
+            closer = threading.Thread(target=state.recording.close, daemon=True,
+                                      name=f"ik-trace-close-{sid}")  # fmt: skip
+            closer.start()
+            self._closers.append(closer)
 
     def _log_solve(self, ev: _SolveEvent, new_tabs: set[Recording]) -> None:
         assert self._run is not None

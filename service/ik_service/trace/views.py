@@ -5,8 +5,9 @@ entities are listed in :mod:`ik_service.trace.robot`)::
 
     /sessions/<sid>/robot/..., tf_static, joint_tf, locked_tf/...   the robot
     /sessions/<sid>/target, achieved   axes of the target pose and of the tip pose
+    /sessions/<sid>/target/label, achieved/label   a labelled dot ("target", "tip") at each
     /sessions/<sid>/trail/target, trail/achieved   their paths over the last TRAIL_S seconds
-    /sessions/<sid>/error/position     [m]    /error/rotation [rad]
+    /sessions/<sid>/error/position     [mm]   /error/rotation [deg]
     /sessions/<sid>/timing/lateness    [s]    /timing/target_age [s]
     /sessions/<sid>/cond               condition number of the Jacobian
     /sessions/<sid>/joints/q, /dq      reference joints [rad|m], velocities [rad/s|m/s]
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import collections
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pinocchio as pin
@@ -54,6 +56,34 @@ STATUS_CODE = {"solved": 0, "no_solution": 1, "timed_out": 2}
 """Scalar code of a solve status in ``/solves/<model>/result/status``."""
 
 TRAIL_COLORS = {"target": (255, 90, 60), "achieved": (60, 160, 255)}
+"""Target orange-red, tip blue: the trails, the labelled dots and the 3D view's title agree."""
+
+LABELS = {"target": "target", "achieved": "tip"}
+
+JOINT_COLORS = (
+    (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
+    (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207),
+)  # fmt: skip
+"""One colour per joint (Tableau 10, cycled): neighbours in the list are far apart in hue."""
+
+STEADY_SAMPLES = 20_000
+"""Error samples kept per session for the steady-state scale (the most recent ones)."""
+
+
+def joint_colors(n: int) -> list[tuple[int, int, int]]:
+    """``n`` joint colours (:data:`JOINT_COLORS`, cycled)."""
+    return [JOINT_COLORS[i % len(JOINT_COLORS)] for i in range(n)]
+
+
+def _log_label(rec: rr.RecordingStream, entity: str, frame: str, name: str) -> None:
+    """Static: a dot labelled with ``LABELS[name]`` in its colour at the frame ``frame``."""
+    rec.log(
+        entity,
+        rr.CoordinateFrame(frame),
+        rr.Points3D([[0.0, 0.0, 0.0]], labels=[LABELS[name]], colors=[TRAIL_COLORS[name]],
+                    radii=[0.012], show_labels=True),
+        static=True,
+    )  # fmt: skip
 
 
 def _log_axes(rec: rr.RecordingStream, entity: str, frame: str) -> None:
@@ -61,8 +91,10 @@ def _log_axes(rec: rr.RecordingStream, entity: str, frame: str) -> None:
     rec.log(entity, rr.CoordinateFrame(frame), rr.TransformAxes3D(AXIS_LENGTH), static=True)
 
 
-def _log_series(rec: rr.RecordingStream, entity: str, names: str | list[str]) -> None:
-    rec.log(entity, rr.SeriesLines(names=names), static=True)
+def _log_series(
+    rec: rr.RecordingStream, entity: str, names: str | list[str], colors: Any = None
+) -> None:
+    rec.log(entity, rr.SeriesLines(names=names, colors=colors), static=True)
 
 
 def _pose_arrays(pose: pin.SE3) -> tuple[np.ndarray, np.ndarray]:
@@ -84,6 +116,8 @@ class SessionView:
 
     Attributes:
         reach: the arm's reach [m] for framing the 3D view (None until known).
+        path_lo, path_hi: corners (3,) [m] of the box holding every target and tip position so
+            far (None before the first), for framing the 3D view on the path.
 
     """
 
@@ -108,10 +142,16 @@ class SessionView:
             else NoRobot(f"{session}/world")
         )
         self._frames = {"target": f"{session}/ik_target", "achieved": f"{session}/ik_achieved"}
+        self.path_lo: np.ndarray | None = None
+        self.path_hi: np.ndarray | None = None
+        self._steady: dict[str, collections.deque[float]] = {
+            k: collections.deque(maxlen=STEADY_SAMPLES) for k in ("position", "rotation")
+        }
         trail_len = max(2, int(TRAIL_S * robot_rate_hz))
         self._trails: dict[str, collections.deque[np.ndarray]] = {}
         for name, frame in self._frames.items():
             _log_axes(rec, f"{root}/{name}", frame)
+            _log_label(rec, f"{root}/{name}/label", frame, name)
             self._trails[name] = collections.deque(maxlen=trail_len)
             rec.log(
                 f"{root}/trail/{name}",
@@ -121,10 +161,11 @@ class SessionView:
             )
         kinds = {j.name: j.type for j in robot.joints} if robot is not None else {}
         names = [f"{n} [{'m' if kinds.get(n) == 'prismatic' else 'rad'}]" for n in joint_names]
-        _log_series(rec, f"{root}/joints/q", names)
-        _log_series(rec, f"{root}/joints/dq", [f"{n}/s" for n in names])
-        _log_series(rec, f"{root}/error/position", "position error [m]")
-        _log_series(rec, f"{root}/error/rotation", "rotation error [rad]")
+        colors = joint_colors(len(names))
+        _log_series(rec, f"{root}/joints/q", names, colors)
+        _log_series(rec, f"{root}/joints/dq", [f"{n}/s" for n in names], colors)
+        _log_series(rec, f"{root}/error/position", "position error [mm]", [TRAIL_COLORS["target"]])
+        _log_series(rec, f"{root}/error/rotation", "rotation error [deg]", [(148, 103, 189)])
         _log_series(rec, f"{root}/timing/lateness", "tick lateness [s]")
         _log_series(rec, f"{root}/timing/target_age", "target age [s]")
         _log_series(rec, f"{root}/cond", "Jacobian condition number")
@@ -150,8 +191,11 @@ class SessionView:
             durations_ns={"session_time": np.round(cols.t * 1e9)},
             timestamps_ns={"time": cols.stamp_ns},
         )
-        send_scalars(rec, f"{root}/error/position", index, cols.pos_err)
-        send_scalars(rec, f"{root}/error/rotation", index, cols.rot_err)
+        pos_mm, rot_deg = 1e3 * cols.pos_err, np.degrees(cols.rot_err)
+        send_scalars(rec, f"{root}/error/position", index, pos_mm)
+        send_scalars(rec, f"{root}/error/rotation", index, rot_deg)
+        for name, values in (("position", pos_mm), ("rotation", rot_deg)):
+            self._steady[name].extend(values[np.isfinite(values)].tolist())
         send_scalars(rec, f"{root}/timing/lateness", index, cols.lateness_s)
         send_scalars(rec, f"{root}/cond", index, cols.cond)
         send_scalars(rec, f"{root}/joints/q", index, cols.q)
@@ -162,6 +206,7 @@ class SessionView:
             )
         if self.reach is None and len(cols):
             self.reach = float(np.linalg.norm(cols.achieved_pos[0]))
+        self._grow_path(cols.achieved_pos, cols.target_pos)
         rows = self.rows_3d(cols.t)
         if rows.size:
             self._send_3d(cols, index, rows)
@@ -169,6 +214,27 @@ class SessionView:
             at = np.asarray(cols.state_rows, dtype=np.int64)
             texts = [f"tick {int(cols.tick[i])}: {s}" for i, s in zip(at, cols.states, strict=True)]
             send_texts(rec, f"{root}/state", index.at(at), texts, ["INFO"] * len(texts))
+
+    def _grow_path(self, *points: np.ndarray) -> None:
+        pts = np.concatenate([p.reshape(-1, 3) for p in points])
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        if not pts.size:
+            return
+        lo, hi = pts.min(axis=0), pts.max(axis=0)
+        self.path_lo = lo if self.path_lo is None else np.minimum(self.path_lo, lo)
+        self.path_hi = hi if self.path_hi is None else np.maximum(self.path_hi, hi)
+
+    def steady_range(self, name: str) -> tuple[float, float] | None:
+        """The y range of the steady-state view of ``error/<name>`` (mm or deg), or None.
+
+        ``[0, 4 * median]`` of the errors so far: the start and halt transients (a few hundred
+        ticks out of thousands) do not move the median, so the steady error fills the view.
+        """
+        values = self._steady[name]
+        if len(values) < 10:
+            return None
+        median = float(np.median(np.fromiter(values, dtype=np.float64)))
+        return (0.0, max(4.0 * median, 1e-6))
 
     def _send_3d(self, cols: SessionColumns, index: Index, rows: np.ndarray) -> None:
         """Tip and target axes, their trails and the robot at the given rows."""
