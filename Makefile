@@ -56,7 +56,9 @@ demo: $(STAMP)
 	kill -TERM $$pid; \
 	for i in $$(seq 300); do kill -0 $$pid 2>/dev/null || break; sleep 0.1; done; \
 	trap - EXIT; \
-	mv $(DEMO_DIR)/ik-service-*.rrd $(DEMO_DIR)/figure_eight.rrd; \
+	$(BIN)/rerun rrd optimize $(DEMO_DIR)/ik-service-*.rrd -o $(DEMO_DIR)/figure_eight.rrd \
+	  2> $(DEMO_DIR)/optimize.log; \
+	rm $(DEMO_DIR)/ik-service-*.rrd; \
 	$(BIN)/rerun rrd verify $(DEMO_DIR)/figure_eight.rrd; \
 	echo "trace: $(DEMO_DIR)/figure_eight.rrd  (open it with: $(BIN)/rerun $(DEMO_DIR)/figure_eight.rrd)"
 

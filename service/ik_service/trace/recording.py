@@ -21,6 +21,11 @@ from ik_service.trace.viewer import ViewerProcess
 log = logging.getLogger(__name__)
 
 
+MIN_COMPACT_S = 5.0
+"""A file is compacted at close only with at least this much of the close's time left [s]
+(per-session files at their session's end; not the run file at a SIGTERM)."""
+
+
 def rerun_cli() -> Path:
     """The ``rerun`` command-line binary that rerun-sdk ships (package ``rerun_cli``)."""
     import rerun_cli
@@ -135,5 +140,10 @@ class Recording:
             if self.viewer is not None:
                 self.viewer.stop()
                 self.viewer = None
+        left = deadline - time.monotonic()
         if self.file is not None and self.file.exists():
-            compact(self.file, deadline - time.monotonic())
+            if left >= MIN_COMPACT_S:
+                compact(self.file, left)
+            else:  # a shutdown with a deadline: no time to compact, and no half-written copy
+                log.info("tracing: %s left as written (compact it with `rerun rrd optimize "
+                         "FILE -o OUT`)", self.file)  # fmt: skip

@@ -134,6 +134,7 @@ class Tracer:
         self._in_pass = False
         self._stats = TraceStats()
         self._closers: list[threading.Thread] = []
+        self._close_s = 30.0  # what a session's file gets to close (and compact) [s]
         self.run_name = config.resolved_run_name()
 
     # -- lifecycle ------------------------------------------------------------------------------
@@ -173,6 +174,7 @@ class Tracer:
         if self._thread is None:
             return True
         deadline = time.monotonic() + timeout_s
+        self._close_s = timeout_s
         self._stop.set()
         self._wake.set()
         self._thread.join(timeout=timeout_s)
@@ -428,8 +430,8 @@ class Tracer:
         self._send_blueprint(state.recording)
         del self._sessions[sid]
         if state.own_recording:
-            closer = threading.Thread(target=state.recording.close, daemon=True,
-                                      name=f"ik-trace-close-{sid}")  # fmt: skip
+            closer = threading.Thread(target=state.recording.close, args=(self._close_s,),
+                                      daemon=True, name=f"ik-trace-close-{sid}")  # fmt: skip
             closer.start()
             self._closers.append(closer)
 
