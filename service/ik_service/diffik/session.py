@@ -37,6 +37,7 @@ import numpy as np
 
 from ik_service.diffik.limits import acceleration_limits
 from ik_service.diffik.params import SessionParams
+from ik_service.diffik.recorder import TickRecorder
 from ik_service.diffik.records import (
     Counters,
     Reference,
@@ -51,9 +52,6 @@ from ik_service.diffik.tick import FAULTS, DiffIK, StepInfo
 from ik_service.errors import IKError, InvalidOptions, InvalidTarget
 from ik_service.models.robot import RobotModel
 from ik_service.numerics.lie import quaternion
-
-COND_EVERY = 10
-"""The condition number in traces is refreshed every 10 ticks (an eigenvalue solve)."""
 
 STATUS_PERIOD_NS = 50_000_000
 """Status reports go out on every state change and at least every 50 ms (20 Hz)."""
@@ -112,7 +110,6 @@ class Session:
         self.state = State.WAITING_FOR_STATE if waiting else State.IDLE
         self.reason = "opened"
         self._publish_ref, self._publish_status = publish_ref, publish_status
-        self.on_tick = on_tick
         self._on_closed = on_closed
         self._clock, self._wall = clock, wall_clock
         now = clock()
@@ -131,10 +128,11 @@ class Session:
         self._paused = False
         self._closing: str | None = None
         self.count = Counters()
-        self._cond_due = True  # the next tick record with a Jacobian carries it
-        self._idle_pose: Any = None  # tip pose while no target was ever received (for traces)
         self.trace_header = TraceHeader(
             sid, model_id, self.core.tip, self.joint_names, now, DiffIK.condition, quaternion
+        )
+        self._recorder = (
+            TickRecorder(self.trace_header, on_tick, self.core) if on_tick is not None else None
         )
         self._pos_err: float | None = None
         self._rot_err: float | None = None
@@ -322,6 +320,8 @@ class Session:
             return False
         self._last_state_seq = measured[0]
         self.core.resync(measured[1])
+        if self._recorder is not None:
+            self._recorder.moved()
         self._last_activity_ns = now
         self._change(State.IDLE, "state_received", now)
         return True
@@ -375,7 +375,8 @@ class Session:
         ):
             self._last_state_seq = measured[0]
             self.core.resync(measured[1])
-            self._idle_pose = None
+            if self._recorder is not None:
+                self._recorder.moved()
 
     def _errors(self, e: np.ndarray) -> None:  # norms of [e_p; e_R] (hypot: no overflow)
         self._pos_err = math.hypot(e[0], e[1], e[2])
@@ -393,32 +394,10 @@ class Session:
             Reference(self.sid, self.count.ticks, stamp, self.joint_names, q, dq, self._pos_err,
                       self._rot_err, state, target_seq, age_s)
         )  # fmt: skip
-        if self.on_tick is not None:
-            cond, achieved = self._trace_values(target, info)
-            self.on_tick(
-                TickRecord(self.trace_header, self.count.ticks, now, stamp, state, self._pos_err,
-                           self._rot_err, q, dq, self.count.last_lateness_ns, age_s, cond,
-                           target, achieved)
-            )  # fmt: skip
-
-    def _trace_values(self, target: Target | None, info: Any) -> tuple[Any, Any]:
-        """``(cond, achieved)`` of a tick record (see :class:`TickRecord`).
-
-        The core's ``R``, ``p``, ``J`` are buffers reused by the next tick: their bytes are
-        copied; ``J`` only when the condition number is due.
-        """
-        if info is not None:
-            achieved: Any = (info.R.tobytes(), info.p.tobytes())
-            if self._cond_due or self.count.ticks % COND_EVERY == 1:
-                self._cond_due = False
-                return info.J.tobytes(), achieved
-            return None, achieved  # the condition number is unchanged since the last record
-        self._cond_due = True
-        if target is not None:  # the final record of a halted session that closes
-            return math.nan, self.core.pose()
-        if self._idle_pose is None:  # no target yet: q changes only on resync
-            self._idle_pose = self.core.pose()
-        return math.nan, self._idle_pose
+        if self._recorder is not None:
+            self._recorder.record(self.count.ticks, now, stamp, state,
+                                  (self._pos_err, self._rot_err), q, dq,
+                                  self.count.last_lateness_ns, age_s, target, info)  # fmt: skip
 
     def _fault(self, code: int, target: Target, now: int) -> None:
         """A step that would have published a bad reference (undone by the core): halt.
