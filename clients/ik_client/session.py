@@ -34,6 +34,7 @@ from ik_contract import keys
 
 from ik_client.errors import (
     ModelNotFoundError,
+    NoServiceError,
     ServiceError,
     ServiceTimeoutError,
     UnknownSessionError,
@@ -117,9 +118,22 @@ def mid_limit_initial(client: Any, model: str, timeout: float = 5.0) -> dict[str
     """The mid-limit configuration from the model's info reply, as ``initial`` joints.
 
     For demos without a robot only: a real arm's session starts from its measured joints (open
-    without ``initial`` and publish them). Joints without limits take 0.
+    without ``initial`` and publish them). Joints without limits take 0. A zenoh session opened
+    just now may not see the service yet: ``NoServiceError`` is retried until ``timeout`` [s].
     """
-    info = request(_zenoh_session(client), keys.svc(model, "info"), {"v": 1}, timeout)
+    z = _zenoh_session(client)
+    deadline = time.monotonic() + timeout
+    pause = threading.Event()
+    for _ in range(max(1, int(timeout / 0.05))):
+        try:
+            info = request(z, keys.svc(model, "info"), {"v": 1}, timeout)
+            break
+        except NoServiceError:
+            if time.monotonic() > deadline:
+                raise
+            pause.wait(0.05)
+    else:
+        info = request(z, keys.svc(model, "info"), {"v": 1}, timeout)
     names, values = [], []
     for j in info["joints"]:
         lo, hi = j["lower"], j["upper"]

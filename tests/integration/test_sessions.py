@@ -505,6 +505,7 @@ def test_sample_clients_figure_eight_and_standin(endpoint):
     if summary["halts"] == 0:  # a loaded machine may stall the target stream past stale_timeout
         assert summary["pos_err_max_m"] < 0.005
     assert summary["rejected"] == 0
+    assert standin.returncode == 0 and standin.stdout.strip(), standin.stderr
     stand = json.loads(standin.stdout.strip().splitlines()[-1])
     assert stand["refs"] > 500 and stand["states_sent"] > 50
     assert stand["session_closed"] is True
