@@ -1,4 +1,4 @@
-"""Python client of the IK service over zenoh + msgpack (depends on zenoh and the schemas only).
+"""Python client of the IK service over zenoh + msgpack (the ``ik-client`` distribution).
 
 ::
 
@@ -42,6 +42,9 @@ from ik_client.errors import (
 )
 from ik_client.types import FKResult, JointSpec, ModelInfo, Pose, SolveResult, Unregistered
 
+__version__ = "0.1.0"
+"""Release of the ik-client distribution (the same as the ik-service release it ships with)."""
+
 __all__ = [
     "CODES",
     "DEFAULT_ENDPOINT",
@@ -79,4 +82,5 @@ __all__ = [
     "Unregistered",
     "UnsupportedVersionError",
     "ZenohOptions",
+    "__version__",
 ]
