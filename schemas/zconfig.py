@@ -152,13 +152,19 @@ def zenoh_config(opts: ZenohOptions) -> zenoh.Config:
     except Exception as exc:  # zenoh raises ZError
         detail = str(exc).split(" at /", 1)[0]  # without zenoh's source location
         raise ValueError(f"zenoh config file {opts.config}: {detail}") from exc
-    if opts.mode:
-        conf.insert_json5("mode", json.dumps(opts.mode))
-    if opts.connect:
-        conf.insert_json5("connect/endpoints", json.dumps(opts.connect))
-    if opts.listen or not opts.config:
-        # Without a file, an empty list stops zenoh's default of listening on every interface.
-        conf.insert_json5("listen/endpoints", json.dumps(opts.listen))
+    for flag, endpoints in (("connect endpoint", opts.connect), ("listen endpoint", opts.listen)):
+        for endpoint in endpoints:
+            check_endpoint(endpoint, flag)
+    try:
+        if opts.mode:
+            conf.insert_json5("mode", json.dumps(opts.mode))
+        if opts.connect:
+            conf.insert_json5("connect/endpoints", json.dumps(opts.connect))
+        if opts.listen or not opts.config:
+            # Without a file, an empty list stops zenoh's default of listening on every interface.
+            conf.insert_json5("listen/endpoints", json.dumps(opts.listen))
+    except Exception as exc:  # zenoh raises ZError
+        raise ValueError(f"zenoh refused the configuration: {zenoh_detail(exc)}") from exc
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bool(opts.multicast_scouting)))
     for pair in opts.cfg:
         key, sep, value = pair.partition(":")
@@ -167,8 +173,34 @@ def zenoh_config(opts: ZenohOptions) -> zenoh.Config:
         try:
             conf.insert_json5(key, value)
         except Exception as exc:  # zenoh raises ZError
-            raise ValueError(f"--cfg {pair!r}: {exc}") from exc
+            raise ValueError(f"--cfg {pair!r}: {zenoh_detail(exc)}") from exc
     return conf
+
+
+_ENDPOINT = re.compile(r"[a-z][a-z0-9+.-]*/\S+")
+
+
+def check_endpoint(endpoint: str, flag: str = "endpoint") -> str:
+    """``endpoint`` when it has zenoh's form ``<protocol>/<address>``, else a clear ValueError.
+
+    Raises:
+        ValueError: naming the endpoint, the expected form and, for ``HOST:PORT``, the ``tcp/``
+            endpoint meant.
+    """
+    if _ENDPOINT.fullmatch(endpoint):
+        return endpoint
+    hint = f" (did you mean tcp/{endpoint}?)" if re.fullmatch(r"[^/\s]+:\d+", endpoint) else ""
+    raise ValueError(
+        f"{flag} {endpoint!r}: a zenoh endpoint is <protocol>/<address>, e.g. {DEFAULT_ENDPOINT}"
+        f"{hint}"
+    )
+
+
+def zenoh_detail(exc: Exception | str) -> str:
+    """A zenoh error's message on one line, without zenoh's source locations."""
+    text = re.sub(r"\s+at \S+\.rs:\d+\.?", "", str(exc).strip())
+    match = re.search(r'msg: "(.*?)"', text)  # a Json5Err wraps the message
+    return " ".join((match.group(1) if match else text).split())
 
 
 def _endpoints(conf: zenoh.Config) -> list[str]:
@@ -227,7 +259,7 @@ def connect_problem(conf: zenoh.Config, exc: Exception | str) -> str:
     listening, or something listening that refused the zenoh link (credentials, or ``tcp/``
     against a ``tls/`` listener).
     """
-    detail = re.sub(r"\s+at \S+\.rs:\d+\.?$", "", str(exc).strip())  # drop zenoh's source line
+    detail = zenoh_detail(exc)
     missing = _unreadable_tls_files(conf)
     if missing:
         return f"could not open a zenoh session: cannot read {'; '.join(missing)} (zenoh: {detail})"
@@ -254,7 +286,9 @@ __all__ = [
     "DEFAULT_ENDPOINT",
     "ZenohOptions",
     "add_zenoh_arguments",
+    "check_endpoint",
     "connect_problem",
     "options_from_args",
     "zenoh_config",
+    "zenoh_detail",
 ]

@@ -44,6 +44,7 @@ from ik_client.diagnose import alive_services, connect_error, no_reply_error
 from ik_client.errors import (
     CODES,
     AccessDeniedError,
+    ConfigError,
     NoServiceError,
     ProtocolError,
     error_for,
@@ -122,18 +123,26 @@ class IKClient:
         """Open the zenoh session and wait (up to ``wait_s``) until a service is visible.
 
         Raises:
-            ConnectError: zenoh could not open the session (nothing listens, or the link was
-                refused, e.g. a client certificate the router does not accept).
+            ConfigError: the zenoh configuration is not usable (an endpoint without its
+                protocol, such as ``127.0.0.1:7447`` for ``tcp/127.0.0.1:7447``; an unreadable
+                config file; a bad ``cfg`` value).
+            ConnectError: zenoh could not open the session (nothing listens, e.g. no router in
+                ``mode="client"``, or the link was refused, e.g. a client certificate the router
+                does not accept).
         """
         if self.session is None:
-            conf = self.options.to_config()
+            try:
+                conf = self.options.to_config()
+            except ValueError as exc:
+                raise ConfigError(str(exc)) from exc
             try:
                 self.session = zenoh.open(conf)
             except zenoh.ZError as exc:
                 raise connect_error(conf, exc) from exc
-            self._token = self.session.liveliness().declare_token(
-                keys.client_alive(str(self.session.zid()))
-            )
+            with transport.zenoh_errors("declare the client's liveliness token"):
+                self._token = self.session.liveliness().declare_token(
+                    keys.client_alive(str(self.session.zid()))
+                )
             where = ", ".join(self.options.connect) or "the configured endpoints"
             self._queriers = transport.Queriers(self.session, where)
             deadline = time.monotonic() + wait_s
@@ -167,7 +176,8 @@ class IKClient:
 
     def services(self, timeout: float = 1.0) -> list[str]:
         """Zenoh ids of the service instances alive (their liveliness tokens)."""
-        return alive_services(self._z(), timeout)
+        with transport.zenoh_errors("list the service instances"):
+            return alive_services(self._z(), timeout)
 
     def request(
         self, key: str, body: dict[str, Any], timeout: float | None = None
@@ -211,23 +221,25 @@ class IKClient:
         """
         key = keys.svc("*", "info")
         t0 = time.monotonic()
-        replies = self._z().get(
-            key,
-            payload=transport.envelope({}),
-            encoding=transport.ENCODING,
-            consolidation=zenoh.ConsolidationMode.NONE,
-            timeout=timeout,
-        )
         found: dict[str, ModelInfo] = {}
-        for reply in replies:
-            try:  # a zenoh timeout, a rejected request, or a bad reply: not a model
-                r = transport.decode_reply(key, reply)
-            except ProtocolError:
-                continue
-            if r.get("error_code") == CODES["SUCCESS"] and r.get("model") not in found:
-                found[r["model"]] = ModelInfo.from_wire(r)
+        with transport.zenoh_errors(f"query {key}"):
+            replies = self._z().get(
+                key,
+                payload=transport.envelope({}),
+                encoding=transport.ENCODING,
+                consolidation=zenoh.ConsolidationMode.NONE,
+                timeout=timeout,
+            )
+            for reply in replies:
+                try:  # a zenoh timeout, a rejected request, or a bad reply: not a model
+                    r = transport.decode_reply(key, reply)
+                except ProtocolError:
+                    continue
+                if r.get("error_code") == CODES["SUCCESS"] and r.get("model") not in found:
+                    found[r["model"]] = ModelInfo.from_wire(r)
         if not found:
-            err = no_reply_error(self._z(), key, time.monotonic() - t0, timeout)
+            with transport.zenoh_errors(f"query {key}"):
+                err = no_reply_error(self._z(), key, time.monotonic() - t0, timeout)
             if isinstance(err, AccessDeniedError):
                 raise err
             if isinstance(err, NoServiceError) and not self.services(min(1.0, timeout)):

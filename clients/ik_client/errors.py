@@ -4,7 +4,22 @@ The codes are the wire contract's (:mod:`ik_contract.codes`); the client does no
 service. ``NO_IK_SOLUTION`` and ``TIMED_OUT`` are not raised by ``solve``: they are results
 (``SolveResult.success`` is False and the best approximation is returned); call
 ``result.raise_for_status()`` to turn them into :class:`NoSolutionError` or
-:class:`SolveTimedOutError`.
+:class:`SolveTimedOutError`, both :class:`NotSolvedError`.
+
+Nothing zenoh raises leaves the client as such: a configuration zenoh refuses is
+:class:`ConfigError`, a session that cannot be opened :class:`ConnectError`, any other zenoh
+failure :class:`TransportError`, each with a one-line message.
+
+::
+
+    IKClientError
+    |-- ConfigError (also a ValueError)       bad endpoint, config file or --cfg value
+    |-- TransportError                        no usable answer over zenoh
+    |   |-- NoServiceError, ServiceTimeoutError, AccessDeniedError, ConnectError, ProtocolError
+    `-- ServiceError                          the service answered with an error code
+        |-- NotSolvedError                    NO_IK_SOLUTION, TIMED_OUT (a best approximation)
+        |   |-- NoSolutionError, SolveTimedOutError
+        `-- one class per request error code  ModelNotFoundError, InvalidTargetError, ...
 """
 
 from __future__ import annotations
@@ -21,8 +36,12 @@ class IKClientError(Exception):
     """Base of every error the client raises."""
 
 
+class ConfigError(IKClientError, ValueError):
+    """The zenoh configuration is not usable: an endpoint, a config file or a ``--cfg`` value."""
+
+
 class TransportError(IKClientError):
-    """No usable answer came back over zenoh."""
+    """No usable answer came back over zenoh (or zenoh itself failed)."""
 
 
 class NoServiceError(TransportError):
@@ -93,8 +112,19 @@ class FailureError(ServiceError):
     code = CODES["FAILURE"]
 
 
-class SolveTimedOutError(ServiceError):
-    """TIMED_OUT: the solve's time budget ran out."""
+class NotSolvedError(ServiceError):
+    """The search ended without a configuration within tolerance (a best approximation exists).
+
+    ``NO_IK_SOLUTION`` when the search finished within its budget (every start allowed by
+    ``max_restarts`` was tried), ``TIMED_OUT`` when the time budget ran out first.
+    """
+
+
+class SolveTimedOutError(NotSolvedError):
+    """TIMED_OUT: the solve's time budget ran out before the search finished.
+
+    Also the answer to work whose request deadline passed before it started (no solution then).
+    """
 
     code = CODES["TIMED_OUT"]
 
@@ -123,8 +153,8 @@ class InvalidLinkError(ServiceError):
     code = CODES["INVALID_LINK_NAME"]
 
 
-class NoSolutionError(ServiceError):
-    """NO_IK_SOLUTION: no configuration within tolerance was found."""
+class NoSolutionError(NotSolvedError):
+    """NO_IK_SOLUTION: the search finished (every start tried) without a solution in tolerance."""
 
     code = CODES["NO_IK_SOLUTION"]
 
@@ -238,6 +268,7 @@ __all__ = [
     "CODES",
     "AccessDeniedError",
     "BusyError",
+    "ConfigError",
     "ConnectError",
     "FailureError",
     "IKClientError",
@@ -253,6 +284,7 @@ __all__ = [
     "ModelReadOnlyError",
     "NoServiceError",
     "NoSolutionError",
+    "NotSolvedError",
     "ProtocolError",
     "ServiceError",
     "ServiceTimeoutError",

@@ -7,24 +7,39 @@ service could not decode the request bytes; zenoh's own ``Timeout`` error reply 
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from typing import Any
 
 import ik_contract
 import msgpack
 import zenoh
 from ik_contract.codes import Code
+from ik_contract.zconfig import zenoh_detail
 
 from ik_client.diagnose import no_reply_error
-from ik_client.errors import ProtocolError, error_for
+from ik_client.errors import ProtocolError, TransportError, error_for
 
 ENCODING = zenoh.Encoding("application/msgpack")
 """The encoding of every request and reply."""
 
 TIMEOUT = b"Timeout"
 """Payload of the error reply zenoh itself delivers when a query times out."""
+
+
+@contextlib.contextmanager
+def zenoh_errors(what: str) -> Iterator[None]:
+    """Turn a ``zenoh.ZError`` raised inside the block into a one-line :class:`TransportError`.
+
+    Args:
+        what: what was being done, for the message (e.g. ``"query ik/v1/panda/svc/solve"``).
+    """
+    try:
+        yield
+    except zenoh.ZError as exc:
+        raise TransportError(f"{what}: zenoh failed: {zenoh_detail(exc)}") from exc
 
 
 def envelope(body: Mapping[str, Any], request_id: Any = None) -> bytes:
@@ -85,11 +100,11 @@ def request(
         ProtocolError: undecodable reply, or the service rejected the bytes.
     """
     t0 = time.monotonic()
-    replies = z.get(key, payload=envelope(body), encoding=ENCODING, timeout=timeout)
-    for reply in replies:
-        if not is_timeout(reply):
-            return succeeded(decode_reply(key, reply))
-    raise no_reply_error(z, key, time.monotonic() - t0, timeout)
+    with zenoh_errors(f"query {key}"):
+        for reply in z.get(key, payload=envelope(body), encoding=ENCODING, timeout=timeout):
+            if not is_timeout(reply):
+                return succeeded(decode_reply(key, reply))
+        raise no_reply_error(z, key, time.monotonic() - t0, timeout)
 
 
 class Queriers:
@@ -120,14 +135,15 @@ class Queriers:
                 :func:`ik_client.diagnose.no_reply_error`).
             ProtocolError: see :func:`decode_reply`.
         """
-        querier = self._querier(key, round(timeout, 3))
-        t0 = time.monotonic()
-        info = zenoh.SourceInfo(querier.id, next(self._sn))
-        for reply in querier.get(payload=payload, encoding=ENCODING, source_info=info):
-            if not is_timeout(reply):
-                return decode_reply(key, reply)
-        elapsed = time.monotonic() - t0
-        raise no_reply_error(self.z, key, elapsed, timeout, querier, self.where)
+        with zenoh_errors(f"query {key}"):
+            querier = self._querier(key, round(timeout, 3))
+            t0 = time.monotonic()
+            info = zenoh.SourceInfo(querier.id, next(self._sn))
+            for reply in querier.get(payload=payload, encoding=ENCODING, source_info=info):
+                if not is_timeout(reply):
+                    return decode_reply(key, reply)
+            elapsed = time.monotonic() - t0
+            raise no_reply_error(self.z, key, elapsed, timeout, querier, self.where)
 
     def _querier(self, key: str, timeout: float) -> Any:
         querier = self._queriers.get((key, timeout))
@@ -160,4 +176,5 @@ __all__ = [
     "is_timeout",
     "request",
     "succeeded",
+    "zenoh_errors",
 ]

@@ -12,6 +12,7 @@ import numpy as np
 import pinocchio as pin
 
 from ik_service.errors import InvalidOptions, TooLarge
+from ik_service import __version__
 from ik_service.models import Registry, RobotModel
 from ik_service.solver.types import SolveOptions, SolveResult, make_pose, pose_to_lists
 from ik_service.wire.codec import body
@@ -26,8 +27,8 @@ _STATUS_MESSAGES = {
 
 
 def info(robot: RobotModel, request_id: Any, service_id: str) -> dict[str, Any]:
-    """The info reply of a model."""
-    return body(request_id, **robot.describe(), service=service_id)
+    """The info reply of a model (with the answering instance's zenoh id and release)."""
+    return body(request_id, **robot.describe(), service=service_id, service_version=__version__)
 
 
 def joints_of(robot: RobotModel, joints: dict[str, Any], what: str) -> np.ndarray:

@@ -29,12 +29,22 @@ from ik_service.wire.config import ServiceConfig, load_toml
 from ik_service.wire.logs import setup_logging
 
 
+def version_line() -> str:
+    """What ``ik-service --version`` prints: the release and the wire protocol version."""
+    import ik_contract
+
+    from ik_service import __version__
+
+    return f"ik-service {__version__} (wire protocol v{ik_contract.VERSION})"
+
+
 def parser() -> argparse.ArgumentParser:
     """The ``ik-service`` argument parser."""
     p = argparse.ArgumentParser(
         prog="ik-service",
         description="Inverse-kinematics service over zenoh (wire contract v1: schemas/README.md).",
     )
+    p.add_argument("--version", action="version", version=version_line())
     p.add_argument("--service-config", metavar="FILE", help="service configuration (TOML)")
     p.add_argument(
         "--models",
