@@ -50,34 +50,59 @@ class ZenohOptions:
         return zenoh_config(self)
 
 
-def add_zenoh_arguments(parser: argparse.ArgumentParser, *, repeat: bool = False) -> None:
+def add_zenoh_arguments(
+    parser: argparse.ArgumentParser,
+    *,
+    repeat: bool = False,
+    mode_default: str | None = None,
+    connect_default: Sequence[str] = (),
+    listen_default: Sequence[str] = (),
+) -> None:
     """Add the zenoh flags to a parser (defaults are applied by :func:`options_from_args`).
 
     Args:
         parser: the parser (or subparser) to extend.
         repeat: the flags are already on a parent parser; add them here without defaults, so
             they may also be given after a subcommand (``ik solve ... --connect EP``).
+        mode_default, connect_default, listen_default: the defaults the command gives
+            :func:`options_from_args`, named in the help (without a config file).
     """
     if repeat:
         d: dict[str, Any] = {"default": argparse.SUPPRESS}
         lists: dict[str, Any] = d
     else:
         d, lists = {}, {"default": []}
+
+    def shown(text: str, default: Sequence[str] | str | None) -> str:
+        if not default or repeat:
+            return text
+        value = default if isinstance(default, str) else " ".join(default)
+        return f"{text} (default without --config: {value})"
+
     g = parser.add_argument_group("zenoh")
     g.add_argument("--config", "-c", metavar="FILE", help="zenoh configuration file (json5)", **d)
     g.add_argument(
-        "--mode", "-m", choices=("peer", "client", "router"), help="zenoh session mode", **d
+        "--mode",
+        "-m",
+        choices=("peer", "client", "router"),
+        help=shown("zenoh session mode", mode_default),
+        **d,
     )
     g.add_argument(
         "--connect",
         "-e",
         action="append",
         metavar="ENDPOINT",
-        help="endpoint to connect to",
+        help=shown("endpoint to connect to, <protocol>/<address> (repeatable)", connect_default),
         **lists,
     )
     g.add_argument(
-        "--listen", "-l", action="append", metavar="ENDPOINT", help="endpoint to listen on", **lists
+        "--listen",
+        "-l",
+        action="append",
+        metavar="ENDPOINT",
+        help=shown("endpoint to listen on (repeatable)", listen_default),
+        **lists,
     )
     g.add_argument(
         "--no-multicast-scouting",

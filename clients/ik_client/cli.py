@@ -4,69 +4,48 @@
 
     ik models
     ik describe panda
-    ik fk panda --q 0 0 0 -1.5 0 1.5 0
-    ik solve panda --pos 0.4 0.1 0.5 --quat 1 0 0 0 [--seed ...] [--json]
+    ik fk panda --q 0 -0.3 0 -2 0 1.8 0.8
+    ik solve panda --pos 0.4 0.1 0.5 --quat 1 0 0 0     (quaternion x y z w)
+    ik solve panda --pos 0.4 0.1 0.5 --rpy 3.14159 0 0  (roll pitch yaw [rad], the same target)
     ik bench panda --n 1000
     ik register my_arm arm.urdf --tip tool0 [--lock J ...] [--replace]
     ik unregister my_arm
     ik stream panda [--rate 500 --duration 10]   (a figure-eight session, prints the error)
-    ik trace ...            (Rerun trace viewer helper, see ``ik trace --help``)
+    ik trace panda SESSION --save refs.rrd       (Rerun; the ik-client[trace] extra)
 
-Readable tables by default, ``--json`` for scripts. Exit status: 0 success, 1 no solution or a
-service error, 2 bad usage, 3 no service / timeout / cannot connect, 4 access denied (a query the
-router's access control list most likely refused; see SECURITY.md).
+Readable tables by default, ``--json`` for scripts (JSON on stdout for every command, errors
+included). The zenoh flags go before or after the subcommand. Exit codes:
+:mod:`ik_client.cliutil` (0 success, 1 not solved, 2 usage or bad request, 3 no service or
+transport, 4 access denied, 130 interrupted).
+
+Each subcommand is added by a function taking the subparsers object (``bench_cli``,
+``figure_eight``, ``trace_cli``; the small ones are here) and runs as ``args.func(ik, args)``
+with an open :class:`~ik_client.client.IKClient` (``args.func_no_client(args)`` for a command
+that opens its own zenoh session, like ``trace``).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import sys
-import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from ik_contract.zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, options_from_args
 
+from ik_client import __version__, bench_cli, cliutil
 from ik_client.client import IKClient
-from ik_client.errors import AccessDeniedError, IKClientError, ServiceError, TransportError
+from ik_client.cliutil import QUAT_HELP, Parser, UsageError, print_json, table
+from ik_client.errors import IKClientError
 from ik_client.figure_eight import add_stream_parser, cmd_stream
-from ik_client.types import ModelInfo, SolveResult
-
-
-def _table(rows: list[list[str]], header: list[str]) -> str:
-    widths = [max(len(str(r[i])) for r in [header, *rows]) for i in range(len(header))]
-    line = "  ".join(h.ljust(w) for h, w in zip(header, widths, strict=True))
-    out = [line, "  ".join("-" * w for w in widths)]
-    out += ["  ".join(str(c).ljust(w) for c, w in zip(r, widths, strict=True)) for r in rows]
-    return "\n".join(out)
+from ik_client.types import SolveResult, quat_from_rpy, quat_xyzw, rpy_from_quat
 
 
 def _num(x: float | None, fmt: str = ".4f") -> str:
     return "-" if x is None or not math.isfinite(x) else format(x, fmt)
-
-
-def _info_json(m: ModelInfo) -> dict[str, Any]:
-    return {
-        "model": m.model,
-        "description": m.description,
-        "joints": [
-            {
-                "name": j.name,
-                "type": j.type,
-                "lower": j.lower if math.isfinite(j.lower) else None,
-                "upper": j.upper if math.isfinite(j.upper) else None,
-                "velocity": j.velocity,
-            }
-            for j in m.joints
-        ],
-        "tips": list(m.tips),
-        "default_tip": m.default_tip,
-        "frames": list(m.frames),
-    }
 
 
 def _result_json(r: SolveResult) -> dict[str, Any]:
@@ -88,12 +67,12 @@ def cmd_models(ik: IKClient, args: argparse.Namespace) -> int:
     """``ik models``."""
     models = ik.models(timeout=args.timeout)
     if args.json:
-        print(json.dumps([_info_json(m) for m in models], indent=2))
+        print_json([m.to_json() for m in models])
         return 0
     rows = [
         [m.model, str(m.dof), m.default_tip, ", ".join(m.tips[1:]), m.description] for m in models
     ]
-    print(_table(rows, ["model", "dof", "default tip", "other tips", "description"]))
+    print(table(rows, ["model", "dof", "default tip", "other tips", "description"]))
     return 0
 
 
@@ -101,135 +80,103 @@ def cmd_describe(ik: IKClient, args: argparse.Namespace) -> int:
     """``ik describe MODEL``."""
     m = ik.describe(args.model, timeout=args.timeout)
     if args.json:
-        print(json.dumps(_info_json(m), indent=2))
+        print_json(m.to_json())
         return 0
     print(f"{m.model}: {m.description} ({m.source})")
     print(f"tips: {', '.join(m.tips)} (default {m.default_tip})")
     rows = [
         [j.name, j.type, _num(j.lower), _num(j.upper), _num(j.velocity, ".3f")] for j in m.joints
     ]
-    print(_table(rows, ["joint", "type", "lower", "upper", "velocity"]))
+    print(table(rows, ["joint", "type", "lower", "upper", "velocity"]))
     print(f"frames: {len(m.frames)} (see --json)")
+    if m.service_version:
+        print(f"served by {m.service} (ik-service {m.service_version})")
     return 0
 
 
 def cmd_fk(ik: IKClient, args: argparse.Namespace) -> int:
     """``ik fk MODEL --q ...``."""
     r = ik.fk(args.model, list(args.q), tip=args.tip, timeout=args.timeout)
+    p, q = r.pose.position, r.pose.orientation
     if args.json:
-        print(
-            json.dumps(
-                {
-                    "tip": r.tip,
-                    "pose": {"position": r.pose.position, "orientation": r.pose.orientation},
-                }
-            )
+        print_json(
+            {
+                "tip": r.tip,
+                "pose": {"position": p, "orientation": q},
+                "rpy": list(rpy_from_quat(q)),
+            }
         )
         return 0
-    p, q = r.pose.position, r.pose.orientation
     print(f"tip {r.tip}")
-    print(f"position     [m]  {p[0]: .6f} {p[1]: .6f} {p[2]: .6f}")
-    print(f"orientation xyzw  {q[0]: .6f} {q[1]: .6f} {q[2]: .6f} {q[3]: .6f}")
+    print(f"position [m]        {p[0]: .6f} {p[1]: .6f} {p[2]: .6f}")
+    print(f"orientation x y z w {q[0]: .6f} {q[1]: .6f} {q[2]: .6f} {q[3]: .6f}")
+    print("rpy [rad]           {: .6f} {: .6f} {: .6f}".format(*rpy_from_quat(q)))
     return 0
 
 
-def _solve_kwargs(args: argparse.Namespace) -> dict[str, Any]:
-    kw: dict[str, Any] = {
+def _orientation(args: argparse.Namespace) -> tuple[float, float, float, float]:
+    """The target quaternion (x, y, z, w) from ``--quat`` (in ``--quat-order``) or ``--rpy``."""
+    if args.rpy is not None:
+        return quat_from_rpy(*args.rpy)
+    return quat_xyzw(args.quat, args.quat_order)
+
+
+def _seed(ik: IKClient, args: argparse.Namespace) -> Any:
+    """``--seed`` (model order) or ``--seed-joint NAME=VALUE ...`` (others at mid-range)."""
+    if args.seed is not None:
+        return list(args.seed)
+    if not args.seed_joint:
+        return None
+    info = ik.describe(args.model, timeout=args.timeout)
+    given = dict(args.seed_joint)
+    unknown = sorted(set(given) - set(info.joint_names))
+    if unknown:
+        raise UsageError(
+            f"--seed-joint: {args.model} has no joint {', '.join(unknown)}; "
+            f"its joints are {', '.join(info.joint_names)}"
+        )
+
+    def mid(lower: float, upper: float) -> float:
+        return 0.5 * (lower + upper) if math.isfinite(lower) and math.isfinite(upper) else 0.0
+
+    return {j.name: given.get(j.name, mid(j.lower, j.upper)) for j in info.joints}
+
+
+def _solve_kwargs(ik: IKClient, args: argparse.Namespace) -> dict[str, Any]:
+    return {
         "tip": args.tip,
         "timeout_ms": args.timeout_ms,
         "mode": args.solve_mode,
         "rng_seed": args.rng_seed,
+        "max_restarts": args.max_restarts,
+        "max_iterations": args.max_iterations,
+        "tolerance": None if args.tol is None else tuple(args.tol),
+        "weights": None if args.weights is None else tuple(args.weights),
+        "seed": _seed(ik, args),
     }
-    if args.tol is not None:
-        kw["tolerance"] = tuple(args.tol)
-    if args.seed is not None:
-        kw["seed"] = list(args.seed)
-    return kw
 
 
 def cmd_solve(ik: IKClient, args: argparse.Namespace) -> int:
-    """``ik solve MODEL --pos X Y Z --quat X Y Z W``."""
-    r = ik.solve(args.model, args.pos, args.quat, **_solve_kwargs(args))
+    """``ik solve MODEL --pos X Y Z --quat X Y Z W`` (or ``--rpy R P Y``)."""
+    orientation = _orientation(args)
+    r = ik.solve(args.model, args.pos, orientation, **_solve_kwargs(ik, args))
+    code = cliutil.OK if r.success else cliutil.NOT_SOLVED
     if args.json:
-        print(json.dumps(_result_json(r), indent=2))
-        return 0 if r.success else 1
+        print_json(_result_json(r))
+        return code
     print(f"{r.name} ({r.code}){': ' + r.message if r.message else ''}")
+    q = orientation
+    print(
+        f"target: position {args.pos[0]:g} {args.pos[1]:g} {args.pos[2]:g} m, "
+        f"orientation x y z w {q[0]:.4g} {q[1]:.4g} {q[2]:.4g} {q[3]:.4g}"
+    )
     rows = [[n, f"{v: .6f}"] for n, v in zip(r.joint_names, r.positions, strict=True)]
-    print(_table(rows, ["joint", "position"]))
+    print(table(rows, ["joint", "position"]))
     print(
         f"residual: position {r.position_residual:.3g} m, rotation {r.rotation_residual:.3g} rad; "
         f"{r.iterations} iterations, {r.restarts} restarts, {r.solve_us:.0f} us solve"
     )
-    return 0 if r.success else 1
-
-
-def _progress(i: int, n: int, width: int = 30) -> None:
-    done = int(width * i / n)
-    sys.stderr.write(f"\r[{'#' * done}{'.' * (width - done)}] {i}/{n}")
-    sys.stderr.flush()
-
-
-def cmd_bench(ik: IKClient, args: argparse.Namespace) -> int:
-    """``ik bench MODEL --n N``: end-to-end latency of single solves to random reachable targets."""
-    import random
-
-    info = ik.describe(args.model, timeout=args.timeout)
-    rng = random.Random(args.rng_seed if args.rng_seed is not None else 0)
-    targets = []
-    for _ in range(args.n):
-        q = [
-            rng.uniform(
-                j.lower if math.isfinite(j.lower) else -math.pi,
-                j.upper if math.isfinite(j.upper) else math.pi,
-            )
-            for j in info.joints
-        ]
-        targets.append(ik.fk(args.model, q, tip=args.tip).pose)
-    lat: list[float] = []
-    solve_us: list[float] = []
-    ok = 0
-    for i, pose in enumerate(targets):
-        t0 = time.perf_counter()
-        r = ik.solve(args.model, pose, tip=args.tip, timeout_ms=args.timeout_ms)
-        lat.append((time.perf_counter() - t0) * 1e3)
-        solve_us.append(r.solve_us)
-        ok += r.success
-        if not args.json and (i % max(1, args.n // 50) == 0 or i == args.n - 1):
-            _progress(i + 1, args.n)
-    if not args.json:
-        sys.stderr.write("\n")
-    lat.sort()
-    solve_us.sort()
-
-    def pct(values: list[float], p: float) -> float:
-        return values[min(len(values) - 1, int(p / 100 * len(values)))]
-
-    out = {
-        "model": args.model,
-        "n": args.n,
-        "success_rate": ok / args.n,
-        "latency_ms": {
-            "p50": pct(lat, 50),
-            "p95": pct(lat, 95),
-            "p99": pct(lat, 99),
-            "max": lat[-1],
-        },
-        "solve_ms": {
-            "p50": pct(solve_us, 50) / 1e3,
-            "p95": pct(solve_us, 95) / 1e3,
-            "p99": pct(solve_us, 99) / 1e3,
-        },
-    }
-    if args.json:
-        print(json.dumps(out, indent=2))
-        return 0
-    rows = [
-        ["end-to-end [ms]", *(f"{out['latency_ms'][k]:.3f}" for k in ("p50", "p95", "p99"))],
-        ["solver [ms]", *(f"{out['solve_ms'][k]:.3f}" for k in ("p50", "p95", "p99"))],
-    ]
-    print(f"{args.model}: {args.n} solves, success {100 * out['success_rate']:.1f}%")
-    print(_table(rows, ["", "p50", "p95", "p99"]))
-    return 0
+    return code
 
 
 def cmd_register(ik: IKClient, args: argparse.Namespace) -> int:
@@ -237,7 +184,7 @@ def cmd_register(ik: IKClient, args: argparse.Namespace) -> int:
     try:
         urdf = Path(args.urdf).read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"cannot read {args.urdf}: {exc}") from exc
+        raise UsageError(f"cannot read {args.urdf}: {exc}") from exc
     m = ik.register(
         args.model,
         urdf,
@@ -248,7 +195,7 @@ def cmd_register(ik: IKClient, args: argparse.Namespace) -> int:
         replace=args.replace,
     )
     if args.json:
-        print(json.dumps(_info_json(m), indent=2))
+        print_json(m.to_json())
     else:
         print(f"registered {m.model}: {m.dof} joints, tips {', '.join(m.tips)}")
     return 0
@@ -258,52 +205,145 @@ def cmd_unregister(ik: IKClient, args: argparse.Namespace) -> int:
     """``ik unregister MODEL``."""
     r = ik.unregister(args.model, timeout=args.timeout)
     if args.json:
-        print(json.dumps({"model": r.model, "sessions_closed": r.sessions_closed}))
+        print_json({"model": r.model, "sessions_closed": r.sessions_closed}, indent=None)
     else:
         print(f"unregistered {r.model} ({r.sessions_closed} open sessions closed)")
     return 0
 
 
+def common(sp: argparse.ArgumentParser) -> None:
+    """``--json`` and the zenoh flags (after the subcommand too) on a subcommand's parser."""
+    sp.add_argument("--json", action="store_true", help="print JSON instead of tables")
+    add_zenoh_arguments(sp, repeat=True)
+
+
+def add_solve_parser(sub: Any) -> argparse.ArgumentParser:
+    """``ik solve``."""
+    s = sub.add_parser(
+        "solve",
+        help="solve IK for one target",
+        description="Solve IK for one target pose.\nThe orientation is a quaternion in the "
+        "order x y z w (--quat; the identity is 0 0 0 1) or roll pitch yaw (--rpy).",
+    )
+    s.add_argument("model", help="model id (ik models lists them)")
+    s.add_argument(
+        "--pos", type=cliutil.finite_float, nargs=3, required=True, metavar=("X", "Y", "Z"),
+        help="target position in the world frame [m]",
+    )  # fmt: skip
+    rot = s.add_mutually_exclusive_group(required=True)
+    rot.add_argument(
+        "--quat", type=cliutil.finite_float, nargs=4, metavar=("X", "Y", "Z", "W"),
+        help=f"target orientation: {QUAT_HELP}; e.g. 1 0 0 0 is a half turn about x",
+    )  # fmt: skip
+    rot.add_argument(
+        "--rpy", type=cliutil.finite_float, nargs=3, metavar=("ROLL", "PITCH", "YAW"),
+        help="target orientation as roll, pitch, yaw [rad] about the fixed x, y, z axes (URDF)",
+    )  # fmt: skip
+    s.add_argument(
+        "--quat-order", choices=("xyzw", "wxyz"), default="xyzw",
+        help="order of the four --quat values (wxyz as in Eigen's constructor, MuJoCo, "
+        "roboticstoolbox)",
+    )  # fmt: skip
+    seed = s.add_mutually_exclusive_group()
+    seed.add_argument(
+        "--seed", type=cliutil.finite_float, nargs="+", metavar="V",
+        help="seed joint values in model order [rad] or [m] (default: mid-range)",
+    )  # fmt: skip
+    seed.add_argument(
+        "--seed-joint", type=cliutil.joint_value, nargs="+", action="extend", metavar="NAME=VALUE",
+        help="seed joints by name; joints not named start at mid-range",
+    )  # fmt: skip
+    s.add_argument(
+        "--tol", type=cliutil.positive_float, nargs=2, metavar=("POS", "ROT"),
+        help="tolerances: position [m], rotation [rad] (service default 1e-5 each)",
+    )  # fmt: skip
+    s.add_argument(
+        "--weights", type=cliutil.non_negative_float, nargs=2, metavar=("POS", "ORI"),
+        help="error weights: position, orientation (0 orientation: position only, e.g. for "
+        "a 5-DoF arm; service default 1 1)",
+    )  # fmt: skip
+    s.add_argument(
+        "--max-restarts", type=cliutil.non_negative_int, metavar="N",
+        help="starts after the seed; when all are tried the answer is NO_IK_SOLUTION, when "
+        "the time budget ends first TIMED_OUT (service default 10000)",
+    )  # fmt: skip
+    s.add_argument(
+        "--max-iterations", type=cliutil.positive_int, metavar="N",
+        help="iterations per start (service default)",
+    )  # fmt: skip
+    s.add_argument(
+        "--solve-mode", choices=("speed", "distance"), dest="solve_mode",
+        help="speed: the first solution; distance: the nearest the seed within the budget "
+        "(service default speed)",
+    )  # fmt: skip
+    s.add_argument("--tip", help="tip frame (default: the model's default tip)")
+    s.add_argument(
+        "--timeout-ms", type=cliutil.positive_float,
+        help="solver time budget [ms] (service default 5)",
+    )  # fmt: skip
+    s.add_argument("--rng-seed", type=int, help="seed of the random restarts")
+    common(s)
+    s.set_defaults(func=cmd_solve)
+    return s
+
+
+def add_trace_parser(sub: Any) -> None:
+    """``ik trace`` (from :mod:`ik_client.trace_cli`, which needs the ``trace`` extra)."""
+    try:
+        from ik_client import trace_cli
+    except ImportError as exc:  # numpy or rerun-sdk missing: the light install
+        missing = exc.name or "rerun-sdk"
+        s = sub.add_parser(
+            "trace",
+            help="log a session's references to Rerun (needs: pip install 'ik-client[trace]')",
+        )
+        s.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+
+        def unavailable(_args: argparse.Namespace) -> int:
+            raise UsageError(
+                f"ik trace needs {missing} (not installed): pip install 'ik-client[trace]'"
+            )
+
+        s.set_defaults(func_no_client=unavailable)
+        return
+    s = trace_cli.add_trace_parser(sub, zenoh_options=False)
+    add_zenoh_arguments(s, repeat=True)
+    s.set_defaults(func_no_client=trace_cli.run_trace)
+
+
 def parser() -> argparse.ArgumentParser:
     """The ``ik`` argument parser."""
-    p = argparse.ArgumentParser(prog="ik", description="Client of the zenoh IK service.")
-    p.add_argument("--timeout", type=float, default=5.0, help="query timeout [s]")
-    add_zenoh_arguments(p)
-    sub = p.add_subparsers(dest="command", required=True)
-
-    def common(sp: argparse.ArgumentParser) -> None:
-        sp.add_argument("--json", action="store_true", help="print JSON instead of tables")
-        add_zenoh_arguments(sp, repeat=True)
+    p = Parser(
+        prog="ik",
+        description="Client of the zenoh IK service.\n"
+        "Quaternions are in the order x y z w everywhere (the identity is 0 0 0 1).",
+        epilog=cliutil.EXIT_CODES_HELP,
+    )
+    p.add_argument(
+        "--version", action="version", version=f"ik {__version__} (ik-client, wire protocol v1)"
+    )
+    p.add_argument("--timeout", type=cliutil.positive_float, default=5.0, help="query timeout [s]")
+    add_zenoh_arguments(p, mode_default="peer", connect_default=[DEFAULT_ENDPOINT])
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=Parser)
 
     s = sub.add_parser("models", help="list the models served")
     common(s)
+    s.set_defaults(func=cmd_models)
     s = sub.add_parser("describe", help="joints, limits and tips of a model")
-    s.add_argument("model")
+    s.add_argument("model", help="model id")
     common(s)
-    s = sub.add_parser("fk", help="forward kinematics")
-    s.add_argument("model")
-    s.add_argument("--q", type=float, nargs="+", required=True, help="joint values in model order")
-    s.add_argument("--tip")
+    s.set_defaults(func=cmd_describe)
+    s = sub.add_parser("fk", help="forward kinematics (pose with quaternion x y z w)")
+    s.add_argument("model", help="model id")
+    s.add_argument(
+        "--q", type=cliutil.finite_float, nargs="+", required=True, metavar="V",
+        help="joint values in model order [rad] or [m]",
+    )  # fmt: skip
+    s.add_argument("--tip", help="tip frame (default: the model's default tip)")
     common(s)
-    for name in ("solve", "bench"):
-        s = sub.add_parser(
-            name, help="solve IK for one target" if name == "solve" else "latency benchmark"
-        )
-        s.add_argument("model")
-        if name == "solve":
-            s.add_argument("--pos", type=float, nargs=3, required=True, metavar=("X", "Y", "Z"))
-            s.add_argument(
-                "--quat", type=float, nargs=4, required=True, metavar=("X", "Y", "Z", "W")
-            )
-            s.add_argument("--seed", type=float, nargs="+", help="seed joint values in model order")
-            s.add_argument("--tol", type=float, nargs=2, metavar=("POS", "ROT"), help="[m] [rad]")
-            s.add_argument("--solve-mode", choices=("speed", "distance"), dest="solve_mode")
-        else:
-            s.add_argument("--n", type=int, default=200, help="number of solves")
-        s.add_argument("--tip")
-        s.add_argument("--timeout-ms", type=float, help="solver time budget [ms]")
-        s.add_argument("--rng-seed", type=int)
-        common(s)
+    s.set_defaults(func=cmd_fk)
+    add_solve_parser(sub)
+    common(bench_cli.add_bench_parser(sub))
     s = sub.add_parser("register", help="register a model from a URDF file (every instance)")
     s.add_argument("model", help="the new model's id ([a-z0-9_-]{1,64})")
     s.add_argument("urdf", help="URDF file (meshes are never read)")
@@ -315,54 +355,51 @@ def parser() -> argparse.ArgumentParser:
         "--replace", action="store_true", help="replace the model registered under this id"
     )
     common(s)
+    s.set_defaults(func=cmd_register)
     s = sub.add_parser("unregister", help="remove a registered model (every instance)")
-    s.add_argument("model")
+    s.add_argument("model", help="model id")
     common(s)
+    s.set_defaults(func=cmd_unregister)
     s = add_stream_parser(sub)
     add_zenoh_arguments(s, repeat=True)
+    s.set_defaults(func=cmd_stream)
+    add_trace_parser(sub)
     return p
 
 
-COMMANDS = {
-    "models": cmd_models,
-    "describe": cmd_describe,
-    "fk": cmd_fk,
-    "solve": cmd_solve,
-    "bench": cmd_bench,
-    "register": cmd_register,
-    "unregister": cmd_unregister,
-    "stream": cmd_stream,
-}
+def _run(args: argparse.Namespace) -> int:
+    if getattr(args, "func_no_client", None) is not None:
+        return int(args.func_no_client(args))
+    try:
+        zopts = options_from_args(args, default_mode="peer", default_connect=[DEFAULT_ENDPOINT])
+    except ValueError as exc:
+        raise UsageError(str(exc)) from exc
+    with IKClient(options=zopts, timeout=args.timeout) as ik:
+        return int(args.func(ik, args))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run one ``ik`` command (``ik trace ...`` is handed to :mod:`ik_client.trace_cli`)."""
+    """Run one ``ik`` command; returns the exit code (see :mod:`ik_client.cliutil`)."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    if argv[:1] == ["trace"]:
-        from ik_client import trace_cli
-
-        return int(trace_cli.main(argv[1:]))
-    args = parser().parse_args(argv)
+    as_json = "--json" in argv
+    Parser.json_errors = as_json
     try:
-        zopts = options_from_args(args, default_mode="peer", default_connect=[DEFAULT_ENDPOINT])
-        with IKClient(options=zopts, timeout=args.timeout) as ik:
-            return COMMANDS[args.command](ik, args)
+        args = parser().parse_args(argv)
+        return _run(args)
     except BrokenPipeError:  # e.g. `ik solve ... | head -1`: the reader left, not an error
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 0
-    except AccessDeniedError as exc:
+        return cliutil.OK
+    except KeyboardInterrupt:  # Ctrl-C: quietly
+        return cliutil.INTERRUPTED
+    except (IKClientError, ValueError) as exc:  # UsageError and ConfigError are ValueErrors
+        if as_json:
+            print_json(cliutil.error_json(exc))
         print(f"ik: {exc}", file=sys.stderr)
-        return 4
-    except TransportError as exc:
-        print(f"ik: {exc}", file=sys.stderr)
-        return 3
-    except ServiceError as exc:
-        print(f"ik: {exc}", file=sys.stderr)
-        return 1
-    except (IKClientError, ValueError) as exc:
-        print(f"ik: {exc}", file=sys.stderr)
-        return 2
+        return cliutil.exit_code(exc)
 
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+__all__ = ["add_solve_parser", "common", "main", "parser"]

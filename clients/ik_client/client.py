@@ -297,6 +297,7 @@ class IKClient:
         mode: str | None = None,
         rng_seed: int | None = None,
         max_iterations: int | None = None,
+        max_restarts: int | None = None,
         timeout: float | None = None,
     ) -> SolveResult:
         """Solve IK for one target.
@@ -304,7 +305,8 @@ class IKClient:
         Args:
             model: model id.
             position: ``[x, y, z]`` [m] (or a :class:`Pose`, then leave ``orientation`` out).
-            orientation: unit quaternion ``[qx, qy, qz, qw]``.
+            orientation: unit quaternion ``[qx, qy, qz, qw]`` (x y z w: the identity is
+                ``[0, 0, 0, 1]``).
             seed: start configuration (``{name: value}`` or values in model order).
             tip: tip frame.
             timeout_ms: solver time budget [ms].
@@ -313,6 +315,9 @@ class IKClient:
             mode: ``speed`` or ``distance``.
             rng_seed: seed of the random restarts.
             max_iterations: iterations per attempt.
+            max_restarts: starts after the first (the seed); the search ends when they are
+                tried (``NO_IK_SOLUTION`` if none converged) or the budget runs out first
+                (``TIMED_OUT``).
             timeout: transport timeout [s] (default: client timeout + the time budget); the
                 service is told to give up at most of it (``deadline_ms``).
 
@@ -323,7 +328,7 @@ class IKClient:
         target = as_pose(position if orientation is None else (position, orientation))
         body = self._seed(model, seed) | solve_options(
             tolerance, weights, tip=tip, timeout_ms=timeout_ms, mode=mode, rng_seed=rng_seed,
-            max_iterations=max_iterations,
+            max_iterations=max_iterations, max_restarts=max_restarts,
         )  # fmt: skip
         body["target"] = target
         if timeout is None:
@@ -347,6 +352,7 @@ class IKClient:
         mode: str | None = None,
         rng_seed: int | None = None,
         max_iterations: int | None = None,
+        max_restarts: int | None = None,
         timeout: float | None = None,
     ) -> list[SolveResult]:
         """Solve many targets in one request; results in the order of ``targets``.
@@ -354,8 +360,8 @@ class IKClient:
         Args:
             model: model id.
             targets: each a :class:`Pose`, ``(position, orientation)`` or a wire pose map.
-            seed, tip, timeout_ms, tolerance, weights, mode, rng_seed, max_iterations: as
-                :meth:`solve`, applied to every target.
+            seed, tip, timeout_ms, tolerance, weights, mode, rng_seed, max_iterations,
+                max_restarts: as :meth:`solve`, applied to every target.
             timeout: transport timeout [s] (default scales with the batch and the time budget);
                 the service is told to give up at most of it (``deadline_ms``): targets it could
                 not start by then come back TIMED_OUT without a solution.
@@ -366,7 +372,7 @@ class IKClient:
         wire = [as_pose(t) for t in targets]
         body = self._seed(model, seed) | solve_options(
             tolerance, weights, tip=tip, timeout_ms=timeout_ms, mode=mode, rng_seed=rng_seed,
-            max_iterations=max_iterations,
+            max_iterations=max_iterations, max_restarts=max_restarts,
         )  # fmt: skip
         body["targets"] = wire
         if timeout is None:

@@ -129,19 +129,21 @@ def stream_figure_eight(
 
 def add_stream_parser(subparsers: Any) -> Any:
     """Add the ``stream`` sub-command to the ``ik`` parser's subparsers."""
+    from ik_client.cliutil import positive_float
+
     s = subparsers.add_parser(
         "stream", help="stream a figure-eight target to a session and print the tracking error"
     )
-    s.add_argument("model")
-    s.add_argument("--rate", type=float, default=500.0, help="session tick rate [Hz]")
-    s.add_argument("--tau", type=float, default=0.05, help="error time constant [s]")
-    s.add_argument("--duration", type=float, default=10.0, help="[s]")
-    s.add_argument("--size", type=float, default=0.1, help="half-width of the eight [m]")
-    s.add_argument("--period", type=float, default=4.0, help="one eight [s]")
-    s.add_argument("--target-rate", type=float, default=100.0, help="targets per second")
-    s.add_argument("--tip")
-    s.add_argument("--no-feed-forward", action="store_true")
-    s.add_argument("--json", action="store_true", help="print the summary as JSON")
+    s.add_argument("model", help="model id")
+    s.add_argument("--rate", type=positive_float, default=500.0, help="session tick rate [Hz]")
+    s.add_argument("--tau", type=positive_float, default=0.05, help="error time constant [s]")
+    s.add_argument("--duration", type=positive_float, default=10.0, help="[s]")
+    s.add_argument("--size", type=positive_float, default=0.1, help="half-width of the eight [m]")
+    s.add_argument("--period", type=positive_float, default=4.0, help="one eight [s]")
+    s.add_argument("--target-rate", type=positive_float, default=100.0, help="targets per second")
+    s.add_argument("--tip", help="tip frame (default: the model's default tip)")
+    s.add_argument("--no-feed-forward", action="store_true", help="send targets without twist")
+    s.add_argument("--json", action="store_true", help="print only the summary, as one JSON line")
     return s
 
 
@@ -153,7 +155,8 @@ def cmd_stream(client: Any, args: Any) -> int:
     if args.tip:
         params["tip"] = args.tip
     with open_session(client, args.model, queue_size=1, **params) as s:
-        print(f"session {s.sid} on {args.model} at {args.rate:g} Hz", flush=True)
+        if not args.json:  # with --json, stdout carries the JSON summary only
+            print(f"session {s.sid} on {args.model} at {args.rate:g} Hz", flush=True)
         summary = stream_figure_eight(
             s,
             duration=args.duration,
@@ -161,10 +164,10 @@ def cmd_stream(client: Any, args: Any) -> int:
             period=args.period,
             target_rate=args.target_rate,
             feed_forward=not args.no_feed_forward,
-            report=lambda line: print(line, flush=True),
+            report=None if args.json else (lambda line: print(line, flush=True)),
         )
     if args.json:
-        print(json.dumps(summary))
+        print(json.dumps(summary), flush=True)
     else:
         mean, peak = summary["pos_err_mean_m"], summary["pos_err_max_m"]
         if mean is not None:

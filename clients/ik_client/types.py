@@ -47,7 +47,11 @@ class JointSpec:
 
 @dataclass(frozen=True)
 class ModelInfo:
-    """A model's description (the info reply)."""
+    """A model's description (the info reply).
+
+    ``service`` is the answering instance's zenoh id, ``service_version`` its release; ``raw``
+    the whole reply map.
+    """
 
     model: str
     joints: tuple[JointSpec, ...]
@@ -57,6 +61,8 @@ class ModelInfo:
     description: str = ""
     source: str = ""
     service: str = ""
+    service_version: str = ""
+    raw: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def joint_names(self) -> list[str]:
@@ -93,7 +99,17 @@ class ModelInfo:
             description=r.get("description", ""),
             source=r.get("source", ""),
             service=r.get("service", ""),
+            service_version=str(r.get("service_version", "")),
+            raw=r,
         )
+
+    def to_json(self) -> dict[str, Any]:
+        """Every field of the reply it was built from (without the envelope), for JSON output.
+
+        Unbounded limits are ``null``; fields this client does not know are kept too.
+        """
+        envelope = ("v", "request_id", "error_code", "error_name", "message")
+        return {k: v for k, v in self.raw.items() if k not in envelope}
 
 
 @dataclass(frozen=True)
@@ -226,6 +242,47 @@ def as_joints(values: Any, names: Sequence[str] | None = None) -> dict[str, list
     return {"name": list(names), "position": [float(x) for x in values]}
 
 
+def quat_from_rpy(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """The unit quaternion ``(x, y, z, w)`` of roll, pitch, yaw [rad] as URDF's ``rpy``.
+
+    Fixed axes: ``R = Rz(yaw) Ry(pitch) Rx(roll)`` (roll about x first).
+    """
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return (
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+        cr * cp * cy + sr * sp * sy,
+    )
+
+
+def rpy_from_quat(q: Sequence[float]) -> tuple[float, float, float]:
+    """Roll, pitch, yaw [rad] (as :func:`quat_from_rpy`) of a unit quaternion ``(x, y, z, w)``."""
+    x, y, z, w = (float(v) for v in q)
+    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return roll, pitch, yaw
+
+
+def quat_xyzw(q: Sequence[float], order: str = "xyzw") -> tuple[float, float, float, float]:
+    """A quaternion given in ``order`` (``xyzw`` or ``wxyz``) as ``(x, y, z, w)``.
+
+    Raises:
+        ValueError: on another order or not four values.
+    """
+    if len(q) != 4:
+        raise ValueError(f"a quaternion has 4 values, got {len(q)}")
+    a, b, c, d = (float(v) for v in q)
+    if order == "xyzw":
+        return a, b, c, d
+    if order == "wxyz":
+        return b, c, d, a
+    raise ValueError(f"quaternion order must be 'xyzw' or 'wxyz', got {order!r}")
+
+
 def solve_options(tolerance: Any = None, weights: Any = None, **options: Any) -> dict[str, Any]:
     """The option fields of a solve request; options that are None are left out.
 
@@ -259,5 +316,8 @@ __all__ = [
     "Unregistered",
     "as_joints",
     "as_pose",
+    "quat_from_rpy",
+    "quat_xyzw",
+    "rpy_from_quat",
     "solve_options",
 ]
