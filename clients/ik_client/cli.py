@@ -333,7 +333,12 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("model", help="model id")
     common(s)
     s.set_defaults(func=cmd_describe)
-    s = sub.add_parser("fk", help="forward kinematics (pose with quaternion x y z w)")
+    s = sub.add_parser(
+        "fk",
+        help="forward kinematics (pose with quaternion x y z w)",
+        description="Forward kinematics: the tip's world pose. The orientation is printed as a "
+        "quaternion\nin the order x y z w (the identity is 0 0 0 1) and as roll pitch yaw [rad].",
+    )
     s.add_argument("model", help="model id")
     s.add_argument(
         "--q", type=cliutil.finite_float, nargs="+", required=True, metavar="V",

@@ -197,7 +197,7 @@ def test_unregister_removes_the_model_and_closes_its_sessions(tmp_path: Path) ->
         out = ik_cli(again, "unregister", "cli_arm")
         assert out.returncode == 0 and "unregistered cli_arm" in out.stdout, out.stderr
         preset = ik_cli(again, "unregister", "panda")
-        assert preset.returncode == 1 and "MODEL_READ_ONLY" in preset.stderr
+        assert preset.returncode == 2 and "MODEL_READ_ONLY" in preset.stderr  # a refused request
     finally:
         assert again.stop() == 0
 

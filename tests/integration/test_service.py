@@ -396,7 +396,7 @@ def test_cli_solve_prints_a_solution_within_limits(service: Service) -> None:
     fk = json.loads(run_cli(service, "fk", "panda", "--q", *map(str, HOME), "--json").stdout)
     assert len(fk["pose"]["position"]) == 3
     bad = run_cli(service, "solve", "nope", "--pos", "0", "0", "0", "--quat", "0", "0", "0", "1")
-    assert bad.returncode == 1 and "INVALID_GROUP_NAME" in bad.stderr
+    assert bad.returncode == 2 and "INVALID_GROUP_NAME" in bad.stderr  # a refused request
     bench = run_cli(service, "bench", "panda", "--n", "20", "--json")
     assert bench.returncode == 0, bench.stderr
     b = json.loads(bench.stdout)

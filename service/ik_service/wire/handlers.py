@@ -11,8 +11,8 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from ik_service.errors import InvalidOptions, TooLarge
 from ik_service import __version__
+from ik_service.errors import InvalidOptions, TooLarge
 from ik_service.models import Registry, RobotModel
 from ik_service.solver.types import SolveOptions, SolveResult, make_pose, pose_to_lists
 from ik_service.wire.codec import body
