@@ -78,7 +78,23 @@ def test_help_texts_show_defaults_and_the_quaternion_order() -> None:
         ["bench", "panda", "--n", "-3"],
         ["solve", "panda", "--pos", "0", "0", "nan", "--quat", "0", "0", "0", "1"],
         ["solve", "panda", "--pos", "0", "0", "0"],  # no orientation
-        ["solve", "panda", "--pos", "0", "0", "0", "--quat", "0", "0", "0", "1", "--rpy", "0", "0", "0"],  # noqa: E501
+        [
+            "solve",
+            "panda",
+            "--pos",
+            "0",
+            "0",
+            "0",
+            "--quat",
+            "0",
+            "0",
+            "0",
+            "1",
+            "--rpy",
+            "0",
+            "0",
+            "0",
+        ],  # noqa: E501
         ["solve", "panda", "--pos", "0", "0", "0", "--rpy", "0", "0", "0", "--max-restarts", "-1"],
         ["solve", "panda", "--pos", "0", "0", "0", "--rpy", "0", "0", "0", "--seed-joint", "j1"],
         ["solve", "panda", "--pos", "0", "0", "0", "--rpy", "0", "0", "0", "--timeout-ms", "0"],

@@ -28,7 +28,12 @@ _STATUS_MESSAGES = {
 
 def info(robot: RobotModel, request_id: Any, service_id: str) -> dict[str, Any]:
     """The info reply of a model (with the answering instance's zenoh id and release)."""
-    return body(request_id, **robot.describe(), service=service_id, service_version=__version__)
+    return info_body(robot.describe(), request_id, service_id)
+
+
+def info_body(described: dict[str, Any], request_id: Any, service_id: str) -> dict[str, Any]:
+    """The info reply of a model's ``RobotModel.describe()`` (``service``, ``service_version``)."""
+    return body(request_id, **described, service=service_id, service_version=__version__)
 
 
 def joints_of(robot: RobotModel, joints: dict[str, Any], what: str) -> np.ndarray:

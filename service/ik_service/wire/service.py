@@ -221,7 +221,7 @@ class IKService:
             if described is None:
                 described = self._described[model] = self.registry.get(model).describe()
             rid = request.get("request_id")
-            queries.reply(query, codec.body(rid, **described, service=self.zid), key)
+            queries.reply(query, handlers.info_body(described, rid, self.zid), key)
 
     def _on_fk(self, query: zenoh.Query, model: str, key: Any) -> None:
         request = queries.request(query, "fk_request", self.limits.max_payload_bytes)
