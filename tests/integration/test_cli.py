@@ -28,6 +28,20 @@ pytestmark = pytest.mark.integration
 FAR = ([3.0, 0.0, 0.5], [1.0, 0.0, 0.0, 0.0])
 """A target out of panda's reach."""
 
+README = (ROOT / "README.md").read_text()
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
+    """One service for the module: the README's models (panda, ur5, so100), 2 workers."""
+    svc = Service(tmp_path_factory.mktemp("cli"), "--models", "panda,ur5,so100", "--workers", "2",
+                  "--max-timeout-ms", "3000")  # fmt: skip
+    try:
+        yield svc.ready()
+    finally:
+        rc = svc.stop()
+    assert rc == 0, f"ik-service did not stop cleanly (rc {rc}):\n{svc.text()[-3000:]}"
+
 
 def run(cmd: list[str], timeout: float = 120) -> subprocess.CompletedProcess[str]:
     return subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
@@ -42,6 +56,52 @@ def solve_json(service: Service, *args: str) -> tuple[int, dict]:
     out = ik(service, "solve", "panda", *args, "--json")
     assert "Traceback" not in out.stderr, out.stderr
     return out.returncode, json.loads(out.stdout)
+
+
+# -- the README's commands, as written -----------------------------------------------------------
+
+
+def readme_ik_commands() -> list[list[str]]:
+    """The README's ``ik`` lines that run against a service as written (no placeholders)."""
+    out = []
+    for line in README.splitlines():
+        words = line.split("#", 1)[0].split()
+        if words[:1] not in (["ik"], [".venv/bin/ik"]) or len(words) < 2:
+            continue
+        if any(c in line for c in "[<") or words[1] in ("trace", "register", "unregister"):
+            continue  # placeholders, files or a running viewer
+        if "--config" in words or "--connect" in words:
+            continue  # the secure and router sections (test_secure.py runs the former)
+        out.append(words[1:])
+    return out
+
+
+def test_readme_states_the_quaternion_order_next_to_the_first_command() -> None:
+    first = README.index(".venv/bin/ik solve panda")
+    assert "x y z w" in README[first : first + 600]
+
+
+def test_readme_ik_commands_run_as_written(service: Service) -> None:
+    commands = readme_ik_commands()
+    assert [
+        "solve",
+        "panda",
+        "--pos",
+        "0.4",
+        "0.1",
+        "0.5",
+        "--quat",
+        "1",
+        "0",
+        "0",
+        "0",
+    ] in commands
+    assert len(commands) >= 6 and any("--weights" in c for c in commands)
+    for words in commands:
+        out = ik(service, *words)
+        assert out.returncode == 0, (words, out.stdout, out.stderr)
+        if words[0] == "solve":
+            assert out.stdout.startswith("SUCCESS"), (words, out.stdout)
 
 
 # -- solve flags ---------------------------------------------------------------------------------
@@ -143,7 +203,8 @@ def test_describe_json_keeps_every_field_of_the_info_reply(service: Service, raw
     table = ik(service, "describe", "panda")
     assert f"ik-service {ik_client.__version__}" in table.stdout
     models = json.loads(ik(service, "models", "--json").stdout)
-    assert {m["model"] for m in models} == {"panda", "ur5"} and "service_version" in models[0]
+    assert {m["model"] for m in models} == {"panda", "ur5", "so100"}
+    assert all(m["service_version"] == ik_client.__version__ for m in models)
 
 
 def test_stream_json_prints_only_the_summary(service: Service) -> None:
@@ -196,11 +257,22 @@ ABSENT = ("pin", "numba", "scipy", "rerun-sdk", "numpy", "example-robot-data", "
 
 @pytest.fixture(scope="module")
 def light(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
-    """A fresh venv with only ``pip install ./clients`` (its bin/ folder)."""
+    """A fresh venv with only the README's ``pip install ./clients`` (its bin/ folder)."""
+    assert "\npip install ./clients\n" in README  # the one command the README gives
     env_dir = tmp_path_factory.mktemp("light") / "venv"
     venv.EnvBuilder(with_pip=True).create(env_dir)
-    out = run([str(env_dir / "bin" / "python"), "-m", "pip", "install", "--verbose",
-               "--disable-pip-version-check", str(ROOT / "clients")], timeout=600)  # fmt: skip
+    out = run(
+        [
+            str(env_dir / "bin" / "python"),
+            "-m",
+            "pip",
+            "install",
+            "--verbose",
+            "--disable-pip-version-check",
+            "./clients",
+        ],
+        timeout=600,
+    )  # fmt: skip (cwd ROOT)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     assert not WARNINGS & set((out.stdout + out.stderr).split()), "setuptools warned"
     yield env_dir / "bin"

@@ -94,7 +94,7 @@ def test_help_texts_show_defaults_and_the_quaternion_order() -> None:
             "0",
             "0",
             "0",
-        ],  # noqa: E501
+        ],
         ["solve", "panda", "--pos", "0", "0", "0", "--rpy", "0", "0", "0", "--max-restarts", "-1"],
         ["solve", "panda", "--pos", "0", "0", "0", "--rpy", "0", "0", "0", "--seed-joint", "j1"],
         ["solve", "panda", "--pos", "0", "0", "0", "--rpy", "0", "0", "0", "--timeout-ms", "0"],
