@@ -446,7 +446,8 @@ class IKClient:
         """Open a streaming differential-IK session (see :mod:`ik_client.session`)."""
         from ik_client.session import open_session
 
-        return open_session(self._z(), model, **params)
+        with transport.zenoh_errors(f"open a session on {model}"):
+            return open_session(self._z(), model, **params)
 
 
 __all__ = ["IKClient"]

@@ -129,6 +129,16 @@ def test_no_router_in_client_mode_is_a_one_line_connect_error() -> None:
     assert len(out.stderr.strip().splitlines()) == 1
 
 
+def test_ik_service_refuses_an_endpoint_without_protocol_in_one_line() -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", "ik_service.wire.main", "--listen", "127.0.0.1:7447"],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert "did you mean tcp/127.0.0.1:7447" in out.stderr
+    assert len(out.stderr.strip().splitlines()) == 1
+
+
 def test_client_api_raises_its_own_errors_never_zerror() -> None:
     with pytest.raises(errors.ConfigError, match="did you mean tcp/") as bad:
         ik_client.IKClient("127.0.0.1:7447").open()
