@@ -130,20 +130,21 @@ def finite_float(text: str) -> float:
     return x
 
 
+def _at_least(value: float, text: str, low: float, strict: bool, what: str) -> Any:
+    """``value`` when it is above ``low`` (or at it, unless ``strict``); else a usage error."""
+    if value < low or (strict and value == low):
+        raise argparse.ArgumentTypeError(f"{text!r} must be {what}")
+    return value
+
+
 def positive_float(text: str) -> float:
     """A finite number > 0."""
-    x = finite_float(text)
-    if x <= 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be > 0")
-    return x
+    return float(_at_least(finite_float(text), text, 0.0, True, "> 0"))
 
 
 def non_negative_float(text: str) -> float:
     """A finite number >= 0."""
-    x = finite_float(text)
-    if x < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
-    return x
+    return float(_at_least(finite_float(text), text, 0.0, False, ">= 0"))
 
 
 def _integer(text: str) -> int:
@@ -155,18 +156,12 @@ def _integer(text: str) -> int:
 
 def positive_int(text: str) -> int:
     """An integer >= 1."""
-    n = _integer(text)
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"{text!r} must be an integer >= 1")
-    return n
+    return int(_at_least(_integer(text), text, 1, False, "an integer >= 1"))
 
 
 def non_negative_int(text: str) -> int:
     """An integer >= 0."""
-    n = _integer(text)
-    if n < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be an integer >= 0")
-    return n
+    return int(_at_least(_integer(text), text, 0, False, "an integer >= 0"))
 
 
 def joint_value(text: str) -> tuple[str, float]:

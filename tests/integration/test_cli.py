@@ -83,19 +83,7 @@ def test_readme_states_the_quaternion_order_next_to_the_first_command() -> None:
 
 def test_readme_ik_commands_run_as_written(service: Service) -> None:
     commands = readme_ik_commands()
-    assert [
-        "solve",
-        "panda",
-        "--pos",
-        "0.4",
-        "0.1",
-        "0.5",
-        "--quat",
-        "1",
-        "0",
-        "0",
-        "0",
-    ] in commands
+    assert "solve panda --pos 0.4 0.1 0.5 --quat 1 0 0 0".split() in commands
     assert len(commands) >= 6 and any("--weights" in c for c in commands)
     for words in commands:
         out = ik(service, *words)
