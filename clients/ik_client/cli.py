@@ -30,7 +30,7 @@ import argparse
 import math
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -372,15 +372,20 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+COMMANDS: dict[str, Callable[[IKClient, argparse.Namespace], int]] = {}
+"""Subcommands whose parser sets no ``func`` default: name -> ``command(ik, args)``."""
+
+
 def _run(args: argparse.Namespace) -> int:
     if getattr(args, "func_no_client", None) is not None:
         return int(args.func_no_client(args))
+    func = getattr(args, "func", None) or COMMANDS[args.command]
     try:
         zopts = options_from_args(args, default_mode="peer", default_connect=[DEFAULT_ENDPOINT])
     except ValueError as exc:
         raise UsageError(str(exc)) from exc
     with IKClient(options=zopts, timeout=args.timeout) as ik:
-        return int(args.func(ik, args))
+        return int(func(ik, args))
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -407,4 +412,4 @@ if __name__ == "__main__":
     sys.exit(main())
 
 
-__all__ = ["add_solve_parser", "common", "main", "parser"]
+__all__ = ["COMMANDS", "add_solve_parser", "common", "main", "parser"]

@@ -238,8 +238,9 @@ class IKClient:
                 if r.get("error_code") == CODES["SUCCESS"] and r.get("model") not in found:
                     found[r["model"]] = ModelInfo.from_wire(r)
         if not found:
+            where = self._queriers.where if self._queriers is not None else "the endpoints"
             with transport.zenoh_errors(f"query {key}"):
-                err = no_reply_error(self._z(), key, time.monotonic() - t0, timeout)
+                err = no_reply_error(self._z(), key, time.monotonic() - t0, timeout, where=where)
             if isinstance(err, AccessDeniedError):
                 raise err
             if isinstance(err, NoServiceError) and not self.services(min(1.0, timeout)):
