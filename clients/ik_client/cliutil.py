@@ -25,6 +25,8 @@ import math
 import sys
 from typing import Any, NoReturn
 
+from ik_contract.zconfig import add_zenoh_arguments
+
 from ik_client.errors import (
     AccessDeniedError,
     BusyError,
@@ -114,6 +116,12 @@ class Parser(argparse.ArgumentParser):
             )
         self.print_usage(sys.stderr)
         self.exit(USAGE, f"{self.prog}: error: {message}\n")
+
+
+def common(sp: argparse.ArgumentParser) -> None:
+    """``--json`` and the zenoh flags (after the subcommand too) on a subcommand's parser."""
+    sp.add_argument("--json", action="store_true", help="print JSON instead of tables")
+    add_zenoh_arguments(sp, repeat=True)
 
 
 # -- argument types ------------------------------------------------------------------------------
@@ -256,6 +264,7 @@ __all__ = [
     "Formatter",
     "Parser",
     "UsageError",
+    "common",
     "error_json",
     "exit_code",
     "finite_float",
