@@ -17,10 +17,20 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from ik_service.ros2 import idl
 
 _DTYPES = {
-    "int8": np.int8, "uint8": np.uint8, "char": np.uint8, "byte": np.uint8, "int16": np.int16,
-    "uint16": np.uint16, "int32": np.int32, "uint32": np.uint32, "int64": np.int64,
-    "uint64": np.uint64, "float32": np.float32, "float64": np.float64, "bool": np.bool_,
-}  # fmt: skip
+    "int8": np.int8,
+    "uint8": np.uint8,
+    "char": np.uint8,
+    "byte": np.uint8,
+    "int16": np.int16,
+    "uint16": np.uint16,
+    "int32": np.int32,
+    "uint32": np.uint32,
+    "int64": np.int64,
+    "uint64": np.uint64,
+    "float32": np.float32,
+    "float64": np.float64,
+    "bool": np.bool_,
+}
 
 
 def rosbags_name(name: str) -> str:

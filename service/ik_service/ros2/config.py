@@ -85,8 +85,15 @@ class Ros2Config:
         """Build and check from the TOML table (InvalidOptions naming the bad key)."""
         t = dict(table or {})
         t.pop("enabled", None)
-        known = {"domain_id", "node_name", "namespace", "joint_states", "services", "groups",
-                 "controllers"}  # fmt: skip
+        known = {
+            "domain_id",
+            "node_name",
+            "namespace",
+            "joint_states",
+            "services",
+            "groups",
+            "controllers",
+        }
         _no_unknown(t, known, "[ros2]")
         env = os.environ.get("ROS_DOMAIN_ID", "")
         cfg = cls(domain_id=int(env) if env.isdigit() else 0)

@@ -32,10 +32,23 @@ INTERFACES = Path(__file__).with_name("interfaces")
 
 # rosidl type_description_interfaces/msg/FieldType ids (after the .msg -> .idl mapping).
 TYPE_IDS = {
-    "nested": 1, "int8": 2, "uint8": 3, "int16": 4, "uint16": 5, "int32": 6, "uint32": 7,
-    "int64": 8, "uint64": 9, "float32": 10, "float64": 11, "char": 3, "bool": 15, "byte": 16,
-    "string": 17, "wstring": 18,
-}  # fmt: skip
+    "nested": 1,
+    "int8": 2,
+    "uint8": 3,
+    "int16": 4,
+    "uint16": 5,
+    "int32": 6,
+    "uint32": 7,
+    "int64": 8,
+    "uint64": 9,
+    "float32": 10,
+    "float64": 11,
+    "char": 3,
+    "bool": 15,
+    "byte": 16,
+    "string": 17,
+    "wstring": 18,
+}
 BOUNDED_STRING = {"string": 21, "wstring": 22}
 ARRAY, BOUNDED_SEQUENCE, SEQUENCE = 48, 96, 144
 """Offsets added to a type id for ``T[N]``, ``T[<=N]`` and ``T[]``."""
@@ -75,8 +88,12 @@ class Field:
     def type_text(self) -> str:
         """The field's type as ``.msg`` text, fully qualified (``pkg/msg/Name[]``)."""
         base = f"{self.base}<={self.string_bound}" if self.string_bound else self.base
-        suffix = {"": "", "fixed": f"[{self.size}]", "bounded": f"[<={self.size}]",
-                  "sequence": "[]"}[self.array]  # fmt: skip
+        suffix = {
+            "": "",
+            "fixed": f"[{self.size}]",
+            "bounded": f"[<={self.size}]",
+            "sequence": "[]",
+        }[self.array]
         return base + suffix
 
     def description(self) -> dict[str, object]:

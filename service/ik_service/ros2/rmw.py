@@ -83,8 +83,9 @@ def resolve(name: str, namespace: str, node: str) -> str:
     return check_name(out.rstrip("/"), "name")
 
 
-def node_token(domain: int, zid: str, node_id: int, namespace: str, node: str,
-               enclave: str = "") -> str:  # fmt: skip
+def node_token(
+    domain: int, zid: str, node_id: int, namespace: str, node: str, enclave: str = ""
+) -> str:
     """The NN token of a node (``namespace`` like ``/`` or ``/arm``)."""
     ns = "" if strip_slashes(namespace) == "" else "/" + strip_slashes(namespace)
     return (
@@ -245,9 +246,11 @@ class Attachment(NamedTuple):
 
 
 def encode_attachment(
-    seq: int, gid: bytes, timestamp_ns: int | None = None,
+    seq: int,
+    gid: bytes,
+    timestamp_ns: int | None = None,
     form: AttachmentForm = AttachmentForm.PLAIN,
-) -> bytes:  # fmt: skip
+) -> bytes:
     """The attachment bytes (``timestamp_ns`` default: now)."""
     if len(gid) != 16:
         raise ValueError(f"a GID has 16 bytes, got {len(gid)}")

@@ -141,6 +141,8 @@ class ServiceConfig:
         sessions: see :class:`SessionsConfig`.
         zenoh: zenoh settings from the TOML ``[zenoh]`` table (``mode``, ``connect``, ``listen``,
             ``config``, ``multicast_scouting``, ``cfg``); flags override them.
+        ros2: the TOML ``[ros2]`` table as read (checked by ``ik_service.ros2.config`` only when
+            the adapter is enabled: ``--ros2`` or ``enabled = true`` in it), or None.
     """
 
     models: list[str] | None = None
@@ -151,6 +153,7 @@ class ServiceConfig:
     limits: Limits = field(default_factory=Limits)
     sessions: SessionsConfig = field(default_factory=SessionsConfig)
     zenoh: dict[str, Any] = field(default_factory=dict)
+    ros2: dict[str, Any] | None = None
 
     def validate(self) -> ServiceConfig:
         """Check the values.
@@ -202,7 +205,7 @@ def load_toml(path: str | Path) -> ServiceConfig:
         data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
     except (OSError, tomllib.TOMLDecodeError) as exc:
         raise InvalidOptions(f"cannot read config file {path}: {exc}") from exc
-    known = {"service", "limits", "sessions", "zenoh"}
+    known = {"service", "limits", "sessions", "zenoh", "ros2"}
     unknown = set(data) - known
     if unknown:
         raise InvalidOptions(f"unknown tables {sorted(unknown)} in {path}; valid: {sorted(known)}")
@@ -227,6 +230,8 @@ def load_toml(path: str | Path) -> ServiceConfig:
     cfg = ServiceConfig(
         limits=Limits(**lim), sessions=SessionsConfig(**sess), zenoh=dict(data.get("zenoh", {}))
     )
+    if "ros2" in data:
+        cfg.ros2 = dict(data["ros2"])
     for key, value in svc.items():
         setattr(cfg, key, value)
     if isinstance(cfg.data_dir, str):

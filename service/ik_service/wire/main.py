@@ -111,6 +111,13 @@ def parser() -> argparse.ArgumentParser:
     g.add_argument(
         "--switch-interval", type=float, metavar="S", help="the process's GIL switch interval [s]"
     )
+    p.add_argument(
+        "--ros2",
+        action="store_true",
+        help="also serve ROS 2 over rmw_zenoh: MoveIt's compute_ik / compute_fk, controller "
+        "streams ([ros2] table; needs the 'ros2' extra). Next to rmw_zenohd (port 7447) use "
+        "--connect tcp/127.0.0.1:7447 --listen tcp/127.0.0.1:<free port>",
+    )
     p.add_argument("--log-level", choices=("debug", "info", "warning", "error"))
     try:
         from ik_service.trace import add_trace_arguments
@@ -191,6 +198,38 @@ def attach_tracer(args: argparse.Namespace, service: Any) -> Any:
     return tracer
 
 
+def ros2_config(args: argparse.Namespace, cfg: ServiceConfig) -> Any:
+    """The ROS 2 adapter's checked settings when it is enabled, else None (nothing imported).
+
+    Raises:
+        InvalidOptions: a bad ``[ros2]`` table, or the ``ros2`` extra is not installed.
+    """
+    if not (getattr(args, "ros2", False) or (cfg.ros2 or {}).get("enabled") is True):
+        return None
+    try:
+        import rosbags  # noqa: F401  (the adapter's codec)
+
+        from ik_service.ros2.config import Ros2Config
+    except ImportError as exc:
+        from ik_service.errors import InvalidOptions
+
+        raise InvalidOptions(
+            f"--ros2 needs the 'ros2' extra: pip install 'ik-service[ros2]' ({exc})"
+        ) from exc
+    return Ros2Config.from_table(cfg.ros2)
+
+
+def start_ros2(config: Any, service: Any) -> Any:
+    """Start the ROS 2 adapter on the started service (None when not enabled)."""
+    if config is None:
+        return None
+    from ik_service.ros2.adapter import Ros2Adapter
+
+    adapter = Ros2Adapter(config, service)
+    adapter.start()
+    return adapter
+
+
 def start_error(exc: Exception, zconf: Any) -> str:
     """Why the start failed (a zenoh session that could not connect is explained as by ``ik``).
 
@@ -206,6 +245,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser().parse_args(argv)
     try:
         cfg, zconf = build(args)
+        ros2 = ros2_config(args, cfg)
     except (IKError, ValueError) as exc:
         print(f"ik-service: {getattr(exc, 'message', exc)}", file=sys.stderr)
         return 2
@@ -227,12 +267,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     except IKError as exc:
         log.error("cannot start: %s", exc.message)
         return 2
-    tracer = None
+    tracer = adapter = None
     try:
         tracer = attach_tracer(args, service)
         service.start()
+        adapter = start_ros2(ros2, service)
     except Exception as exc:
         log.error("cannot start: %s", start_error(exc, zconf))
+        if adapter is not None:
+            adapter.close()
         service.close()
         if tracer is not None:
             tracer.close()
@@ -242,6 +285,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         while not stop.wait(0.5):
             pass
     finally:
+        if adapter is not None:
+            adapter.close()
         service.close()
         if tracer is not None:
             tracer.close()

@@ -117,6 +117,7 @@ class SessionManager:
         self.row_factory: RowFactory | None = None
         self.on_session_closed: Callable[[str], None] | None = None
         self.tick_hook: TickHook | None = None
+        self.ros2: Any = None  # ik_service.ros2.streams.Streams when the ROS 2 adapter runs
         self.zsession: zenoh.Session | None = None
         self._schedulers: list[Scheduler] = []
         self._rr = itertools.cycle(range(config.threads))
@@ -216,6 +217,8 @@ class SessionManager:
         if "initial" in req:
             joints = req["initial"]
             initial = robot.values_from_named(joints["name"], joints["position"], "initial")
+        if "ros2" in req and self.ros2 is None:
+            raise errors.InvalidOptions("'ros2' streams need the service started with --ros2")
         with self._lock:
             if len(self._live) >= self.config.max_sessions:
                 raise errors.SessionLimit(self.config.max_sessions)
@@ -227,6 +230,8 @@ class SessionManager:
         entities: list[Any] = []
         try:
             live = self._declare(z, model, sid, token, skeys, robot, params, initial, entities)
+            if "ros2" in req:  # the adapter's streams ride on this session's state/ref keys
+                entities += self.ros2.attach(token, skeys, robot, params.rate_hz, req["ros2"])
         except BaseException:
             for e in entities:
                 _undeclare_quietly(e)
