@@ -58,7 +58,9 @@ def parse(key: str) -> Token:
     if len(groups) != 6:
         raise ValueError(f"QoS {qos!r}")
     fields = tuple(tuple(g.split(",")) for g in groups)
-    if [len(f) for f in fields] != shape or not all(x == "" or x.isdigit() for f in fields for x in f):
+    if [len(f) for f in fields] != shape or not all(
+        x == "" or x.isdigit() for f in fields for x in f
+    ):
         raise ValueError(f"QoS {qos!r}")
     return Token(*head, name.replace("%", "/"), type_name, type_hash, fields)
 
@@ -112,7 +114,10 @@ class RmwClient:
         return f"{self.domain}/{name.strip('/')}/{type_name}/{type_hash}"
 
     def call(
-        self, key: str, payload: bytes, attach: bytes | None | str = "auto",
+        self,
+        key: str,
+        payload: bytes,
+        attach: bytes | str | None = "auto",
         timeout: float = 10.0,
     ) -> tuple[list[Any], int]:
         """Send one request as rmw_zenoh does; the replies (all of them) and the seq used."""
@@ -120,8 +125,12 @@ class RmwClient:
         att = attachment(seq, self.gid) if attach == "auto" else attach
         kw: dict[str, Any] = {} if att is None else {"attachment": att}
         replies = self.z.get(
-            key, payload=payload, target=zenoh.QueryTarget.ALL_COMPLETE,
-            consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout, **kw,
+            key,
+            payload=payload,
+            target=zenoh.QueryTarget.ALL_COMPLETE,
+            consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=timeout,
+            **kw,
         )
         return list(replies), seq
 

@@ -10,10 +10,10 @@ numbers, re-synchronised from JointState.
 
 from __future__ import annotations
 
+import json
 import struct
 import threading
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -23,14 +23,14 @@ pytest.importorskip("rosbags")
 pytest.importorskip("mcap_ros2")
 
 import zenoh
-from ik_client.session import open_session
 from ik_contract import keys
-from ik_service.ros2 import idl
-from ik_service.ros2.cdr import Codec
-
-from tests.integration.conftest import Raw, Service, poll, zconf
+from tests.integration.conftest import Raw, Service, free_port, poll, zconf
 from tests.integration.ros2_client import RmwClient, attachment
 from tests.unit.ros2_support import mcap_decode, plain
+
+from ik_client.session import open_session
+from ik_service.ros2 import idl
+from ik_service.ros2.cdr import Codec
 
 pytestmark = pytest.mark.integration
 
@@ -39,9 +39,17 @@ IK_DDS, FK_DDS = "moveit_msgs::srv::dds_::GetPositionIK_", "moveit_msgs::srv::dd
 IK_NAME, FK_NAME = "/ik_service/compute_ik", "/ik_service/compute_fk"
 PANDA = [f"panda_joint{i}" for i in range(1, 8)]
 Q0 = [0.1, -0.3, 0.2, -2.0, 0.1, 1.8, 0.7]
-CODEC = Codec([f"{IK}_Request", f"{IK}_Response", f"{FK}_Request", f"{FK}_Response",
-               "std_msgs/msg/Float64MultiArray", "trajectory_msgs/msg/JointTrajectory",
-               "sensor_msgs/msg/JointState"])  # fmt: skip
+CODEC = Codec(
+    [
+        f"{IK}_Request",
+        f"{IK}_Response",
+        f"{FK}_Request",
+        f"{FK}_Response",
+        "std_msgs/msg/Float64MultiArray",
+        "trajectory_msgs/msg/JointTrajectory",
+        "sensor_msgs/msg/JointState",
+    ]
+)
 
 CONFIG = f"""
 [ros2]
@@ -62,8 +70,19 @@ def ros_service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
     tmp = tmp_path_factory.mktemp("ros2")
     cfg = tmp / "service.toml"
     cfg.write_text(CONFIG.replace("'", '"'))
-    svc = Service(tmp, "--ros2", "--service-config", str(cfg), "--models", "panda",
-                  "--workers", "1", "--no-data-dir", "--max-timeout-ms", "10000")  # fmt: skip
+    svc = Service(
+        tmp,
+        "--ros2",
+        "--service-config",
+        str(cfg),
+        "--models",
+        "panda",
+        "--workers",
+        "1",
+        "--no-data-dir",
+        "--max-timeout-ms",
+        "10000",
+    )
     try:
         yield svc.ready()
     finally:
@@ -101,8 +120,9 @@ def fk_request(q: list[float], link: str = "panda_hand_tcp", frame: str = "panda
     return CODEC.encode(f"{FK}_Request", req)
 
 
-def ik_request(pose: Any, group: str = "panda_arm", seed: list[float] | None = None,
-               **fields: Any) -> Any:  # fmt: skip
+def ik_request(
+    pose: Any, group: str = "panda_arm", seed: list[float] | None = None, **fields: Any
+) -> Any:
     req = CODEC.new(f"{IK}_Request")
     r = req.ik_request
     r.group_name = group
@@ -149,8 +169,10 @@ def test_compute_fk_matches_the_service_fk(ros: RmwClient, z: zenoh.Session) -> 
     assert resp.error_code.val == 1 and resp.fk_link_names == ["panda_hand_tcp"]
     ps = resp.pose_stamped[0]
     assert ps.header.frame_id == "panda_link0"
-    own = Raw(z).ask(keys.svc("panda", "fk"),
-                     {"v": 1, "joints": {"name": PANDA, "position": Q0}, "tip": "panda_hand_tcp"})  # fmt: skip
+    own = Raw(z).ask(
+        keys.svc("panda", "fk"),
+        {"v": 1, "joints": {"name": PANDA, "position": Q0}, "tip": "panda_hand_tcp"},
+    )
     p, o = ps.pose.position, ps.pose.orientation
     assert [p.x, p.y, p.z] == pytest.approx(own["pose"]["position"], abs=1e-12)
     assert [o.x, o.y, o.z, o.w] == pytest.approx(own["pose"]["orientation"], abs=1e-12)
@@ -177,8 +199,14 @@ def test_compute_ik_solves_and_echoes_the_attachment(ros: RmwClient) -> None:
 
 def test_labelled_attachment_gets_a_labelled_reply(ros: RmwClient) -> None:
     gid = bytes(range(16))
-    labelled = (b"\x0fsequence_number" + struct.pack("<q", 41) + b"\x10source_timestamp"
-                + struct.pack("<q", 5) + b"\x0asource_gid\x10" + gid)  # fmt: skip
+    labelled = (
+        b"\x0fsequence_number"
+        + struct.pack("<q", 41)
+        + b"\x10source_timestamp"
+        + struct.pack("<q", 5)
+        + b"\x0asource_gid\x10"
+        + gid
+    )
     replies, _ = ros.call(fk_key(ros), fk_request(Q0), attach=labelled)
     resp, sample = one_reply(replies, f"{FK}_Response")
     att = sample.attachment.to_bytes()
@@ -215,11 +243,12 @@ def test_compute_ik_refusals_use_moveit_codes(ros: RmwClient, change: dict, code
         req.ik_request.constraints.joint_constraints = [jc]
     if "far" in change:
         req.ik_request.timeout.sec, req.ik_request.timeout.nanosec = 0, 30_000_000
-    resp, _ = one_reply(ros.call(ik_key(ros), CODEC.encode(f"{IK}_Request", req))[0],
-                        f"{IK}_Response")  # fmt: skip
+    resp, _ = one_reply(
+        ros.call(ik_key(ros), CODEC.encode(f"{IK}_Request", req))[0], f"{IK}_Response"
+    )
     assert resp.error_code.val == code, resp.error_code.message
     assert resp.error_code.message
-    if "group" not in change:  # a known group answers with its joints (best approximation)
+    if "far" in change:  # an unsolved search answers with its best approximation
         assert list(resp.solution.joint_state.name) == PANDA
 
 
@@ -241,23 +270,155 @@ def test_wrong_hash_is_listed_but_never_answered(ros: RmwClient) -> None:
     assert replies == []
 
 
-def test_a_queryable_that_is_not_complete_is_never_reached(
-    ros_service: Service, ros: RmwClient
-) -> None:
+def test_a_queryable_that_is_not_complete_is_never_reached() -> None:
     trigger = "std_srvs/srv/Trigger"
-    key = ros.key("/incomplete/demo", idl.dds_type_name(trigger), idl.type_hash(trigger))
     answered = threading.Event()
 
     def on_query(query: zenoh.Query) -> None:
         answered.set()
-        query.reply(query.key_expr, b"\x00\x01\x00\x00\x01\x00\x00\x00\x00",
-                    attachment=query.attachment)  # fmt: skip
+        query.reply(
+            query.key_expr, b"\x00\x01\x00\x00\x01\x00\x00\x00\x00", attachment=query.attachment
+        )
 
-    with zenoh.open(zconf(ros_service.endpoint)) as other:
-        other.declare_queryable(key, on_query, complete=False)
-        poll(lambda: bool(list(ros.z.get(key, target=zenoh.QueryTarget.ALL, timeout=10.0))),
-             10.0, "the incomplete queryable to answer a query with target ALL")  # fmt: skip
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    server_conf = zconf(endpoint)
+    server_conf.insert_json5("connect/endpoints", "[]")
+    server_conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
+    with zenoh.open(server_conf) as server, zenoh.open(zconf(endpoint)) as client:
+        ros = RmwClient(client)
+        key = ros.key("/incomplete/demo", idl.dds_type_name(trigger), idl.type_hash(trigger))
+        server.declare_queryable(key, on_query, complete=False)
+        poll(
+            lambda: bool(list(client.get(key, target=zenoh.QueryTarget.ALL, timeout=10.0))),
+            10.0,
+            "the incomplete queryable to answer a query with target ALL",
+        )
         answered.clear()
         assert not ros.reaches(key)  # why: ALL_COMPLETE matches complete queryables only
         replies, _ = ros.call(key, b"\x00\x01\x00\x00\x00", timeout=2.0)
         assert replies == [] and not answered.is_set()
+
+
+FWD = "std_msgs/msg/Float64MultiArray"
+JTC = "trajectory_msgs/msg/JointTrajectory"
+Q1 = [-0.2, 0.1, -0.1, -1.7, 0.2, 1.6, 0.4]
+
+
+def topic_key(name: str, ros_type: str) -> str:
+    return f"0/{name.strip('/')}/{idl.dds_type_name(ros_type)}/{idl.type_hash(ros_type)}"
+
+
+class Recorder:
+    """Every sample on one key: (payload, attachment) pairs."""
+
+    def __init__(self, z: zenoh.Session, key: str) -> None:
+        self.items: list[tuple[bytes, bytes]] = []
+        self._lock = threading.Lock()
+        self.sub = z.declare_subscriber(key, self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        att = b"" if sample.attachment is None else sample.attachment.to_bytes()
+        with self._lock:
+            self.items.append((sample.payload.to_bytes(), att))
+
+    def snapshot(self) -> list[tuple[bytes, bytes]]:
+        with self._lock:
+            return list(self.items)
+
+
+def check_attachments(items: list[tuple[bytes, bytes]]) -> None:
+    seqs = []
+    for _, att in items:
+        assert len(att) == 33 and att[16] == 16
+        seqs.append(struct.unpack_from("<q", att)[0])
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs))) and seqs[0] >= 1
+    assert len({att[17:] for _, att in items}) == 1  # one publisher GID
+
+
+def test_session_streams_float64_multi_array_and_resyncs_from_joint_state(
+    ros: RmwClient, z: zenoh.Session
+) -> None:
+    rec = Recorder(z, topic_key("/forward_position_controller/commands", FWD))
+    refs: list[list[float]] = []
+    try:
+        with open_session(
+            z,
+            "panda",
+            rate_hz=100,
+            initial={"name": PANDA, "position": Q0},
+            on_ref=lambda r: refs.append(list(r["position"])),
+            ros2={"controller": "forward_position_controller", "decimation": 2},
+        ):
+            poll(lambda: len(rec.snapshot()) >= 4, 10.0, "forward controller commands")
+            listed = {(t.kind, t.name) for t in ros.graph()}
+            assert ("MP", "/forward_position_controller/commands") in listed
+            assert ("MS", "/joint_states") in listed
+            # A driver's JointState (with a joint the model does not have) re-syncs the session.
+            js = CODEC.new(
+                "sensor_msgs/msg/JointState",
+                name=[*PANDA, "panda_finger_joint1"],
+                position=np.array([*Q1, 0.02]),
+            )
+            with z.declare_publisher(
+                topic_key("/joint_states", "sensor_msgs/msg/JointState")
+            ) as pub:
+                gid = bytes(16)
+
+                def resynced() -> bool:
+                    pub.put(
+                        CODEC.encode("sensor_msgs/msg/JointState", js),
+                        attachment=attachment(1, gid),
+                    )
+                    last = CODEC.decode(FWD, rec.snapshot()[-1][0])
+                    return bool(np.allclose(last.data, Q1[::-1], atol=1e-9))
+
+                poll(resynced, 10.0, "the reference to follow the measured joints", 0.05)
+    finally:
+        rec.sub.undeclare()
+    items = rec.snapshot()
+    check_attachments(items)
+    known = {tuple(r[::-1]) for r in refs}
+    for payload, _ in items:
+        ours, theirs = CODEC.decode(FWD, payload), mcap_decode(FWD, payload)
+        assert plain(ours) == plain(theirs)
+        assert ours.layout.dim == [] and ours.layout.data_offset == 0
+        assert tuple(ours.data.tolist()) in known  # a reference, in the controller's joint order
+    assert len(items) <= len(refs) // 2 + 2  # decimated by 2
+
+
+def test_session_streams_one_point_joint_trajectories(z: zenoh.Session) -> None:
+    rec = Recorder(z, topic_key("/joint_trajectory_controller/joint_trajectory", JTC))
+    refs: list[list[float]] = []
+    try:
+        with open_session(
+            z,
+            "panda",
+            rate_hz=100,
+            initial={"name": PANDA, "position": Q0},
+            on_ref=lambda r: refs.append(list(r["position"])),
+            ros2={"controller": "joint_trajectory_controller", "joint_states": False},
+        ):
+            poll(lambda: len(rec.snapshot()) >= 3, 10.0, "joint trajectory messages")
+    finally:
+        rec.sub.undeclare()
+    items = rec.snapshot()
+    check_attachments(items)
+    known = {tuple(r) for r in refs}
+    for payload, _ in items:
+        ours, theirs = CODEC.decode(JTC, payload), mcap_decode(JTC, payload)
+        assert plain(ours) == plain(theirs)
+        assert ours.header.stamp.sec == ours.header.stamp.nanosec == 0  # start now
+        assert list(ours.joint_names) == PANDA and len(ours.points) == 1
+        point = ours.points[0]
+        assert tuple(point.positions.tolist()) in known
+        assert len(point.velocities) == 0
+        assert (point.time_from_start.sec, point.time_from_start.nanosec) == (0, 10_000_000)
+
+
+def test_ros2_session_option_names_unknown_controllers(z: zenoh.Session) -> None:
+    from ik_client.errors import ServiceError
+
+    with pytest.raises(ServiceError, match="unknown ros2 controller 'nope'"):
+        open_session(
+            z, "panda", initial={"name": PANDA, "position": Q0}, ros2={"controller": "nope"}
+        )

@@ -19,28 +19,23 @@ from ik_service.ros2.cdr import Codec
 # Public values: rmw_zenoh docs/design.md (String, AddTwoInts), the rosidl-built JSON shipped in
 # ros-trajectory-msgs 5.3.6 (JointTrajectory), a public Trigger test script, ``ros2 topic info -v``
 # captures (JointState); GetPositionIK/FK and the rest as computed by rosidl's own generator.
-GOLDEN = {
-    "std_msgs/msg/String": "df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18",
-    "example_interfaces/srv/AddTwoInts":
-        "e118de6bf5eeb66a2491b5bda11202e7b68f198d6f67922cf30364858239c81a",
-    "std_srvs/srv/Trigger": "eeff2cd6fa5ad9d27cdf4dec64818317839b62f212a91e6b5304b634b2062c5f",
-    "trajectory_msgs/msg/JointTrajectory":
-        "179b33eba59d676f6d967ac71fe35e7ca2f64b2f3928f4a018cec115e213796e",
-    "sensor_msgs/msg/JointState":
-        "a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e",
-    "std_msgs/msg/Float64MultiArray":
-        "1025ddc6b9552d191f89ef1a8d2f60f3d373e28b283d8891ddcc974e8c55397f",
-    "geometry_msgs/msg/PoseStamped":
-        "10f3786d7d40fd2b54367835614bff85d4ad3b5dab62bf8bca0cc232d73b4cd8",
-    "moveit_msgs/msg/RobotState":
-        "7c516dc15713e545cb2836c5ca745fbdcfcc10de4855a41c83e6b4bf1afc3f83",
-    "moveit_msgs/msg/MoveItErrorCodes":
-        "dcda8a9950cf6dd6ac221c2c0d2509f52f136afa0403dd19beacdf07e83e4a07",
-    "moveit_msgs/srv/GetPositionIK":
-        "054ed6f6f71a09b01b5246c5d80beb4dacc6f444f58df039849c76292933e9e3",
-    "moveit_msgs/srv/GetPositionFK":
-        "2f16ec361a135d84b85a29385abeb9eeb025e39c09038bd6b2826645edc7edad",
-}  # fmt: skip
+GOLDEN = dict(
+    line.split()
+    for line in """
+std_msgs/msg/String df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18
+example_interfaces/srv/AddTwoInts e118de6bf5eeb66a2491b5bda11202e7b68f198d6f67922cf30364858239c81a
+std_srvs/srv/Trigger eeff2cd6fa5ad9d27cdf4dec64818317839b62f212a91e6b5304b634b2062c5f
+trajectory_msgs/msg/JointTrajectory 179b33eba59d676f6d967ac71fe35e7ca2f64b2f3928f4a018cec115e213796e
+sensor_msgs/msg/JointState a13ee3a330e346c9d87b5aa18d24e11690752bd33a0350f11c5882bc9179260e
+std_msgs/msg/Float64MultiArray 1025ddc6b9552d191f89ef1a8d2f60f3d373e28b283d8891ddcc974e8c55397f
+geometry_msgs/msg/PoseStamped 10f3786d7d40fd2b54367835614bff85d4ad3b5dab62bf8bca0cc232d73b4cd8
+moveit_msgs/msg/RobotState 7c516dc15713e545cb2836c5ca745fbdcfcc10de4855a41c83e6b4bf1afc3f83
+moveit_msgs/msg/MoveItErrorCodes dcda8a9950cf6dd6ac221c2c0d2509f52f136afa0403dd19beacdf07e83e4a07
+moveit_msgs/srv/GetPositionIK 054ed6f6f71a09b01b5246c5d80beb4dacc6f444f58df039849c76292933e9e3
+moveit_msgs/srv/GetPositionFK 2f16ec361a135d84b85a29385abeb9eeb025e39c09038bd6b2826645edc7edad
+""".splitlines()
+    if line
+)
 
 
 @pytest.mark.parametrize("name", sorted(GOLDEN))
@@ -72,8 +67,12 @@ def test_rosbags_own_hash_differs_for_char() -> None:
 
 def test_empty_request_gets_the_placeholder_member() -> None:
     d = idl.definition("std_srvs/srv/Trigger_Request").description()
-    assert d["fields"] == [{"name": "structure_needs_at_least_one_member", "type": {
-        "type_id": 3, "capacity": 0, "string_capacity": 0, "nested_type_name": ""}}]  # fmt: skip
+    assert d["fields"] == [
+        {
+            "name": "structure_needs_at_least_one_member",
+            "type": {"type_id": 3, "capacity": 0, "string_capacity": 0, "nested_type_name": ""},
+        }
+    ]
 
 
 def test_parse_rejects_garbage_and_names_the_line() -> None:
@@ -86,10 +85,15 @@ def test_parse_rejects_garbage_and_names_the_line() -> None:
 # -- CDR ----------------------------------------------------------------------------------------
 
 CODEC = Codec(
-    ["trajectory_msgs/msg/JointTrajectory", "moveit_msgs/msg/MoveItErrorCodes",
-     "std_msgs/msg/Float64MultiArray", "moveit_msgs/srv/GetPositionIK_Request",
-     "moveit_msgs/srv/GetPositionIK_Response", "sensor_msgs/msg/JointState"]
-)  # fmt: skip
+    [
+        "trajectory_msgs/msg/JointTrajectory",
+        "moveit_msgs/msg/MoveItErrorCodes",
+        "std_msgs/msg/Float64MultiArray",
+        "moveit_msgs/srv/GetPositionIK_Request",
+        "moveit_msgs/srv/GetPositionIK_Response",
+        "sensor_msgs/msg/JointState",
+    ]
+)
 
 # Hand-checkable XCDR1 vectors (little endian, 4-byte encapsulation header 00 01 00 00).
 JOINT_TRAJECTORY = bytes.fromhex(
@@ -117,15 +121,23 @@ FLOAT64_MULTI_ARRAY = (
 @pytest.mark.parametrize(
     ("name", "data", "fields"),
     [
-        ("trajectory_msgs/msg/JointTrajectory", JOINT_TRAJECTORY,
-         {"header": {"stamp": {"sec": 708, "nanosec": 256}, "frame_id": "bar"},
-          "joint_names": ["a", "b"], "points": []}),
-        ("moveit_msgs/msg/MoveItErrorCodes", ERROR_CODE,
-         {"val": -31, "message": "", "source": ""}),
-        ("std_msgs/msg/Float64MultiArray", FLOAT64_MULTI_ARRAY,
-         {"layout": {"dim": [], "data_offset": 0}, "data": [0.5, -1.25]}),
+        (
+            "trajectory_msgs/msg/JointTrajectory",
+            JOINT_TRAJECTORY,
+            {
+                "header": {"stamp": {"sec": 708, "nanosec": 256}, "frame_id": "bar"},
+                "joint_names": ["a", "b"],
+                "points": [],
+            },
+        ),
+        ("moveit_msgs/msg/MoveItErrorCodes", ERROR_CODE, {"val": -31, "message": "", "source": ""}),
+        (
+            "std_msgs/msg/Float64MultiArray",
+            FLOAT64_MULTI_ARRAY,
+            {"layout": {"dim": [], "data_offset": 0}, "data": [0.5, -1.25]},
+        ),
     ],
-)  # fmt: skip
+)
 def test_known_bytes_decode_the_same_in_both_codecs(name: str, data: bytes, fields: dict) -> None:
     ours, theirs = CODEC.decode(name, data), mcap_decode(name, data)
     assert plain(ours) == plain(theirs) == fields
@@ -167,8 +179,9 @@ def test_data_key_and_tokens_follow_rmw_zenoh() -> None:
     assert rmw.data_key(0, "/ik_service/compute_ik", dds, h) == f"0/ik_service/compute_ik/{dds}/{h}"
     nn = rmw.node_token(0, "aa11", 0, "/", "ik_service")
     assert nn == "@ros2_lv/0/aa11/0/0/NN/%/%/ik_service"
-    ss = rmw.entity_token(0, "aa11", 0, 1, "SS", "/", "ik_service", "/ik_service/compute_ik",
-                          dds, h, rmw.SERVICE_QOS)  # fmt: skip
+    ss = rmw.entity_token(
+        0, "aa11", 0, 1, "SS", "/", "ik_service", "/ik_service/compute_ik", dds, h, rmw.SERVICE_QOS
+    )
     head = "@ros2_lv/0/aa11/0/1/SS/%/%/ik_service/%ik_service%compute_ik"
     assert ss == f"{head}/{dds}/{h}/::,10:,:,:,,"
     e = rmw.parse_token(ss)
@@ -180,13 +193,15 @@ def test_data_key_and_tokens_follow_rmw_zenoh() -> None:
 
 @pytest.mark.parametrize(
     "bad",
-    ["@ros2_lv/0/z/0/1/SS/%/%/n/%x/t/h",  # 12 components
-     "@ros2_lv/0/z/0/1/SS/%/%/n/%x/t/h/::,10:,:,:",  # 5 QoS groups
-     "@ros2_lv/0/z/0/1/SS/%/%/n/%x/t/h/::10:,:,:,,",  # history without depth field
-     "@ros2_lv/0/z//1/SS/%/%/n/%x/t/h/::,10:,:,:,,",  # empty component
-     "@ros2_lv/0/z/0/1/XX/%/%/n/%x/t/h/::,10:,:,:,,",  # unknown kind
-     "ik/v1/alive/service/z"],
-)  # fmt: skip
+    [
+        "@ros2_lv/0/z/0/1/SS/%/%/n/%x/t/h",  # 12 components
+        "@ros2_lv/0/z/0/1/SS/%/%/n/%x/t/h/::,10:,:,:",  # 5 QoS groups
+        "@ros2_lv/0/z/0/1/SS/%/%/n/%x/t/h/::10:,:,:,,",  # history without depth field
+        "@ros2_lv/0/z//1/SS/%/%/n/%x/t/h/::,10:,:,:,,",  # empty component
+        "@ros2_lv/0/z/0/1/XX/%/%/n/%x/t/h/::,10:,:,:,,",  # unknown kind
+        "ik/v1/alive/service/z",
+    ],
+)
 def test_bad_tokens_do_not_parse(bad: str) -> None:
     with pytest.raises(ValueError):
         rmw.parse_token(bad)
@@ -218,7 +233,11 @@ def test_malformed_attachments_are_refused(bad: bytes | None) -> None:
         rmw.decode_attachment(bad)
 
 
-@given(st.integers(-(2**63), 2**63 - 1), st.integers(0, 2**63 - 1),
-       st.binary(min_size=16, max_size=16), st.sampled_from(list(rmw.AttachmentForm)))  # fmt: skip
+@given(
+    st.integers(-(2**63), 2**63 - 1),
+    st.integers(0, 2**63 - 1),
+    st.binary(min_size=16, max_size=16),
+    st.sampled_from(list(rmw.AttachmentForm)),
+)
 def test_attachment_round_trip(seq: int, ts: int, gid: bytes, form: rmw.AttachmentForm) -> None:
     assert rmw.decode_attachment(rmw.encode_attachment(seq, gid, ts, form)) == (seq, ts, gid, form)

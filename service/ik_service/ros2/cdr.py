@@ -67,10 +67,11 @@ class Codec:
         """The message object in ``data`` (ValueError-like exceptions from rosbags on bad bytes)."""
         return self.store.deserialize_cdr(data, rosbags_name(name))
 
-    def new(self, name: str, **fields: Any) -> Any:
-        """A message of type ``name``: ``fields`` as given, every other field at its zero value."""
-        cls = self.store.types[rosbags_name(name)]
-        values = {f.name: self._zero(f) for f in self.defs[name].fields if f.name not in fields}
+    def new(self, type_name: str, /, **fields: Any) -> Any:
+        """A message of ``type_name``: ``fields`` as given, every other field at its zero value."""
+        cls = self.store.types[rosbags_name(type_name)]
+        defs = self.defs[type_name].fields
+        values = {f.name: self._zero(f) for f in defs if f.name not in fields}
         return cls(**values, **fields)
 
     def _zero(self, f: idl.Field) -> Any:
