@@ -10,6 +10,7 @@ numbers, re-synchronised from JointState.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import struct
 import threading
@@ -335,10 +336,12 @@ def check_attachments(items: list[tuple[bytes, bytes]]) -> None:
     assert len({att[17:] for _, att in items}) == 1  # one publisher GID
 
 
-def test_session_streams_float64_multi_array_and_resyncs_from_joint_state(
-    ros: RmwClient, z: zenoh.Session
-) -> None:
-    rec = Recorder(z, topic_key("/forward_position_controller/commands", FWD))
+@contextlib.contextmanager
+def streamed(
+    z: zenoh.Session, topic: str, ros_type: str, ros2: dict[str, Any]
+) -> Iterator[tuple[Recorder, list[list[float]]]]:
+    """A 100 Hz panda session with ``ros2`` options; what its topic carried, and its refs."""
+    rec = Recorder(z, topic_key(topic, ros_type))
     refs: list[list[float]] = []
     try:
         with open_session(
@@ -347,34 +350,39 @@ def test_session_streams_float64_multi_array_and_resyncs_from_joint_state(
             rate_hz=100,
             initial={"name": PANDA, "position": Q0},
             on_ref=lambda r: refs.append(list(r["position"])),
-            ros2={"controller": "forward_position_controller", "decimation": 2},
+            ros2=ros2,
         ):
-            poll(lambda: len(rec.snapshot()) >= 4, 10.0, "forward controller commands")
-            listed = {(t.kind, t.name) for t in ros.graph()}
-            assert ("MP", "/forward_position_controller/commands") in listed
-            assert ("MS", "/joint_states") in listed
-            # A driver's JointState (with a joint the model does not have) re-syncs the session.
-            js = CODEC.new(
-                "sensor_msgs/msg/JointState",
-                name=[*PANDA, "panda_finger_joint1"],
-                position=np.array([*Q1, 0.02]),
-            )
-            with z.declare_publisher(
-                topic_key("/joint_states", "sensor_msgs/msg/JointState")
-            ) as pub:
-                gid = bytes(16)
-
-                def resynced() -> bool:
-                    pub.put(
-                        CODEC.encode("sensor_msgs/msg/JointState", js),
-                        attachment=attachment(1, gid),
-                    )
-                    last = CODEC.decode(FWD, rec.snapshot()[-1][0])
-                    return bool(np.allclose(last.data, Q1[::-1], atol=1e-9))
-
-                poll(resynced, 10.0, "the reference to follow the measured joints", 0.05)
+            yield rec, refs
     finally:
         rec.sub.undeclare()
+
+
+def test_session_streams_float64_multi_array_and_resyncs_from_joint_state(
+    ros: RmwClient, z: zenoh.Session
+) -> None:
+    ros2 = {"controller": "forward_position_controller", "decimation": 2}
+    with streamed(z, "/forward_position_controller/commands", FWD, ros2) as (rec, refs):
+        poll(lambda: len(rec.snapshot()) >= 4, 10.0, "forward controller commands")
+        listed = {(t.kind, t.name) for t in ros.graph()}
+        assert ("MP", "/forward_position_controller/commands") in listed
+        assert ("MS", "/joint_states") in listed
+        # A driver's JointState (with a joint the model does not have) re-syncs the session.
+        js = CODEC.new(
+            "sensor_msgs/msg/JointState",
+            name=[*PANDA, "panda_finger_joint1"],
+            position=np.array([*Q1, 0.02]),
+        )
+        with z.declare_publisher(topic_key("/joint_states", "sensor_msgs/msg/JointState")) as pub:
+
+            def resynced() -> bool:
+                pub.put(
+                    CODEC.encode("sensor_msgs/msg/JointState", js),
+                    attachment=attachment(1, bytes(16)),
+                )
+                last = CODEC.decode(FWD, rec.snapshot()[-1][0])
+                return bool(np.allclose(last.data, Q1[::-1], atol=1e-9))
+
+            poll(resynced, 10.0, "the reference to follow the measured joints", 0.05)
     items = rec.snapshot()
     check_attachments(items)
     known = {tuple(r[::-1]) for r in refs}
@@ -387,20 +395,9 @@ def test_session_streams_float64_multi_array_and_resyncs_from_joint_state(
 
 
 def test_session_streams_one_point_joint_trajectories(z: zenoh.Session) -> None:
-    rec = Recorder(z, topic_key("/joint_trajectory_controller/joint_trajectory", JTC))
-    refs: list[list[float]] = []
-    try:
-        with open_session(
-            z,
-            "panda",
-            rate_hz=100,
-            initial={"name": PANDA, "position": Q0},
-            on_ref=lambda r: refs.append(list(r["position"])),
-            ros2={"controller": "joint_trajectory_controller", "joint_states": False},
-        ):
-            poll(lambda: len(rec.snapshot()) >= 3, 10.0, "joint trajectory messages")
-    finally:
-        rec.sub.undeclare()
+    ros2 = {"controller": "joint_trajectory_controller", "joint_states": False}
+    with streamed(z, "/joint_trajectory_controller/joint_trajectory", JTC, ros2) as (rec, refs):
+        poll(lambda: len(rec.snapshot()) >= 3, 10.0, "joint trajectory messages")
     items = rec.snapshot()
     check_attachments(items)
     known = {tuple(r) for r in refs}

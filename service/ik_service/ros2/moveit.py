@@ -39,6 +39,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from ik_contract.codes import Code
 
 from ik_service.errors import IKError
 from ik_service.models import Registry, RobotModel
@@ -53,18 +54,22 @@ DEFAULT_TIMEOUT_MS = 50.0
 
 
 class MoveItCode:
-    """The ``moveit_msgs/msg/MoveItErrorCodes`` values this adapter answers with."""
+    """The ``moveit_msgs/msg/MoveItErrorCodes`` values this adapter answers with.
 
-    SUCCESS = 1
-    FAILURE = 99999
-    TIMED_OUT = -6
-    INVALID_GROUP_NAME = -15
-    INVALID_GOAL_CONSTRAINTS = -16
-    INVALID_ROBOT_STATE = -17
-    INVALID_LINK_NAME = -18
+    Those the wire contract shares are :class:`ik_contract.codes.Code`'s; the two frame and
+    collision codes are MoveIt's only (the service itself never answers them).
+    """
+
+    SUCCESS = int(Code.SUCCESS)
+    FAILURE = int(Code.FAILURE)
+    TIMED_OUT = int(Code.TIMED_OUT)
+    INVALID_GROUP_NAME = int(Code.INVALID_GROUP_NAME)
+    INVALID_GOAL_CONSTRAINTS = int(Code.INVALID_GOAL_CONSTRAINTS)
+    INVALID_ROBOT_STATE = int(Code.INVALID_ROBOT_STATE)
+    INVALID_LINK_NAME = int(Code.INVALID_LINK_NAME)
+    NO_IK_SOLUTION = int(Code.NO_IK_SOLUTION)
     FRAME_TRANSFORM_FAILURE = -21
     COLLISION_CHECKING_UNAVAILABLE = -22
-    NO_IK_SOLUTION = -31
 
 
 class Refusal(Exception):
@@ -79,7 +84,9 @@ def moveit_code(service_code: int) -> int:
     """A service error code as MoveIt's: equal in MoveIt's range, else FAILURE / robot state."""
     if service_code > -1000:
         return MoveItCode.NO_IK_SOLUTION if service_code == MoveItCode.TIMED_OUT else service_code
-    return MoveItCode.INVALID_ROBOT_STATE if service_code == -1010 else MoveItCode.FAILURE
+    if service_code == Code.INVALID_JOINT_NAME:
+        return MoveItCode.INVALID_ROBOT_STATE
+    return MoveItCode.FAILURE
 
 
 @dataclass(frozen=True)
