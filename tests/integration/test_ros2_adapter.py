@@ -42,6 +42,7 @@ PANDA = [f"panda_joint{i}" for i in range(1, 8)]
 Q0 = [0.1, -0.3, 0.2, -2.0, 0.1, 1.8, 0.7]
 CODEC = Codec(
     [
+        "geometry_msgs/msg/PoseStamped",
         f"{IK}_Request",
         f"{IK}_Response",
         f"{FK}_Request",
@@ -410,6 +411,31 @@ def test_session_streams_one_point_joint_trajectories(z: zenoh.Session) -> None:
         assert tuple(point.positions.tolist()) in known
         assert len(point.velocities) == 0
         assert (point.time_from_start.sec, point.time_from_start.nanosec) == (0, 10_000_000)
+
+
+def test_session_takes_target_poses_from_a_pose_stamped_topic(
+    ros: RmwClient, z: zenoh.Session
+) -> None:
+    goal = fk_pose(ros, Q1)  # a reachable pose, in panda_link0
+    states: list[tuple[str, float]] = []
+    ros2 = {"joint_states": False, "pose_topic": "/ik_service/target_pose"}
+    with open_session(
+        z,
+        "panda",
+        rate_hz=100,
+        initial={"name": PANDA, "position": Q0},
+        on_ref=lambda r: states.append((r["state"], r["pos_err"])),
+        ros2=ros2,
+    ):
+        key = topic_key("/ik_service/target_pose", "geometry_msgs/msg/PoseStamped")
+        with z.declare_publisher(key) as pub:
+            payload = CODEC.encode("geometry_msgs/msg/PoseStamped", goal)
+
+            def converged() -> bool:
+                pub.put(payload, attachment=attachment(1, bytes(16)))
+                return bool(states) and states[-1][0] == "tracking" and states[-1][1] < 1e-3
+
+            poll(converged, 10.0, "the session to track the PoseStamped target", 0.05)
 
 
 def test_ros2_session_option_names_unknown_controllers(z: zenoh.Session) -> None:
