@@ -77,3 +77,18 @@ def test_service_codes_become_moveit_codes() -> None:
     assert moveit.moveit_code(-6) == -31  # timed out: as MoveIt's kinematics plugins report it
     assert moveit.moveit_code(-1003) == 99999  # BUSY: a project code, FAILURE for MoveIt
     assert moveit.moveit_code(-1010) == -17  # a bad joint name: the robot state is at fault
+
+
+def test_local_query_answers_exactly_once() -> None:
+    from ik_service.ros2.adapter import LocalQuery
+
+    got: list[bytes | None] = []
+    q = LocalQuery(b"\x80", "ab" * 16, got.append)
+    assert q.payload.to_bytes() == b"\x80" and q.source_info.source_id.zid == "ab" * 16
+    q.reply(None, b"one")
+    q.reply(None, b"two")
+    q.drop()
+    assert got == [b"one"]
+    dropped: list[bytes | None] = []
+    LocalQuery(b"", "c", dropped.append).drop()
+    assert dropped == [None]  # unanswered: the adapter still replies (FAILURE)

@@ -97,7 +97,7 @@ class Ros2Adapter:
             [f"{IK}_Request", f"{IK}_Response", f"{FK}_Request", f"{FK}_Response", *STREAM_TYPES]
         )
         self.zid = ""
-        self.tokens: list[str] = []
+        self.tokens: list[str] = []  # the node's and the servers' (sessions' go with them)
         self._entities: list[Any] = []
         self._next_entity = 1
         self._lock = threading.Lock()

@@ -67,7 +67,6 @@ class Publisher:
         self._lock = threading.Lock()
         self.publisher = z.declare_publisher(self.key)
         self.token = z.liveliness().declare_token(token)
-        adapter.tokens.append(token)
         self.codec = adapter.codec
 
     def put(self, msg: Any) -> int:
@@ -175,7 +174,6 @@ class Streams:
             cfg.domain_id, topic, idl.dds_type_name(ros_type), idl.type_hash(ros_type)
         )
         token_key = self.adapter.entity_token("MS", topic, ros_type, rmw.TOPIC_QOS)
-        self.adapter.tokens.append(token_key)
         codec = self.adapter.codec
 
         def on_sample(sample: zenoh.Sample) -> None:
