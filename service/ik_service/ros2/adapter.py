@@ -35,6 +35,7 @@ from ik_contract import keys
 from ik_service.ros2 import idl, moveit, rmw
 from ik_service.ros2.cdr import Codec
 from ik_service.ros2.config import Ros2Config
+from ik_service.ros2.streams import Streams
 from ik_service.wire import codec as wire_codec
 
 log = logging.getLogger("ik_service.ros2")
@@ -125,18 +126,18 @@ class Ros2Adapter:
             )
             self._token(self.entity_token("SS", name, srv, rmw.SERVICE_QOS))
             log.info("ros2 service up", extra={"service": name, "type": srv, "key": key})
-        from ik_service.ros2.streams import Streams
-
         self.streams = Streams(self)
         self.service.sessions.ros2 = self.streams
 
     def close(self) -> None:
-        """Withdraw the tokens and queryables (before the service closes its session)."""
+        """Stop taking sessions; the tokens and queryables go when the service closes zenoh.
+
+        As in ``IKService.close``: closing the session withdraws everything at once, where
+        undeclaring queryables one by one left peers behind a router with a stale route.
+        """
         if self.streams is not None:
+            self.service.sessions.ros2 = None
             self.streams.close()
-        for e in reversed(self._entities):
-            with contextlib.suppress(Exception):
-                e.undeclare()
         self._entities.clear()
 
     def entity_token(self, kind: str, name: str, ros_type: str, qos: str) -> str:
