@@ -180,6 +180,21 @@ def test_compute_fk_matches_the_service_fk(ros: RmwClient, z: zenoh.Session) -> 
     assert [o.x, o.y, o.z, o.w] == pytest.approx(own["pose"]["orientation"], abs=1e-12)
 
 
+@pytest.mark.parametrize(
+    ("payload", "code"),
+    [
+        (lambda: fk_request(Q0, link="no_such_link"), -18),  # INVALID_LINK_NAME
+        (lambda: fk_request(Q0, frame="elsewhere"), -21),  # FRAME_TRANSFORM_FAILURE
+        (lambda: fk_request(Q0[:3]), -17),  # INVALID_ROBOT_STATE: names and positions differ
+        (lambda: fk_request([*Q0[:6], 9.0]), -17),  # outside the joint's limits
+    ],
+)
+def test_compute_fk_errors_use_moveit_codes(ros: RmwClient, payload: Any, code: int) -> None:
+    resp, _ = one_reply(ros.call(fk_key(ros), payload())[0], f"{FK}_Response")
+    assert resp.error_code.val == code, resp.error_code.message
+    assert resp.error_code.message and resp.pose_stamped == []
+
+
 def test_compute_ik_solves_and_echoes_the_attachment(ros: RmwClient) -> None:
     target = fk_pose(ros, Q0)
     req = ik_request(target, seed=[0.0, 0.0, 0.0, -1.5, 0.0, 1.5, 0.0])
