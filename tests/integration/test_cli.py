@@ -274,8 +274,8 @@ def test_the_service_distribution_builds_without_setuptools_warnings(tmp_path: P
     out = run([PY, "-m", "pip", "wheel", "--verbose", "--no-deps", "--disable-pip-version-check",
                "--wheel-dir", str(tmp_path), str(ROOT)], timeout=600)  # fmt: skip
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
-    words = set((out.stdout + out.stderr).split())
-    assert not WARNINGS & words, [line for line in out.stdout.splitlines() if "Warning" in line]
+    text = out.stdout + out.stderr
+    assert not WARNINGS & set(text.split()), [ln for ln in text.splitlines() if "Warning:" in ln]
 
 
 def _size_mb(folder: Path) -> float:
