@@ -5,7 +5,7 @@
     from ik_client import IKClient
 
     with IKClient() as ik:
-        result = ik.solve("panda", [0.4, 0.1, 0.5], [1, 0, 0, 0])
+        result = ik.solve("panda", [0.4, 0.1, 0.5], [1, 0, 0, 0])  # quaternion x y z w
 """
 
 from ik_contract.zconfig import DEFAULT_ENDPOINT, ZenohOptions

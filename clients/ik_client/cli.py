@@ -151,6 +151,9 @@ def add_trace_parser(sub: Any) -> None:
         s.set_defaults(func_no_client=unavailable)
         return
     s = trace_cli.add_trace_parser(sub, zenoh_options=False)
+    bounded = {"duration": cliutil.positive_float, "max_refs": cliutil.positive_int}
+    for action in s._actions:  # the trace module's own flags, validated like every other
+        action.type = bounded.get(action.dest, action.type)
     add_zenoh_arguments(s, repeat=True)
     s.set_defaults(func_no_client=trace_cli.run_trace)
 

@@ -6,7 +6,7 @@
 
     with IKClient() as ik:                      # connects to tcp/127.0.0.1:7447
         print([m.model for m in ik.models()])
-        r = ik.solve("panda", [0.4, 0.1, 0.5], [1, 0, 0, 0])
+        r = ik.solve("panda", [0.4, 0.1, 0.5], [1, 0, 0, 0])  # quaternion x y z w
         print(r.success, r.solution)
 
 Each query goes with zenoh's default target (BEST_MATCHING): when several service instances serve

@@ -99,6 +99,8 @@ def test_help_texts_show_defaults_and_the_quaternion_order() -> None:
         ["solve", "panda", "--pos", "0", "0", "0", "--rpy", "0", "0", "0", "--seed-joint", "j1"],
         ["solve", "panda", "--pos", "0", "0", "0", "--rpy", "0", "0", "0", "--timeout-ms", "0"],
         ["stream", "panda", "--rate", "0"],
+        ["trace", "panda", "*", "--duration", "0"],
+        ["trace", "panda", "*", "--max-refs", "x"],
         ["--timeout", "0", "models"],
     ],
 )
