@@ -31,9 +31,14 @@ def info(robot: RobotModel, request_id: Any, service_id: str) -> dict[str, Any]:
     return info_body(robot.describe(), request_id, service_id)
 
 
-def info_body(described: dict[str, Any], request_id: Any, service_id: str) -> dict[str, Any]:
-    """The info reply of a model's ``RobotModel.describe()`` (``service``, ``service_version``)."""
-    return body(request_id, **described, service=service_id, service_version=__version__)
+def info_body(
+    described: dict[str, Any], request_id: Any, service_id: str, **extra: Any
+) -> dict[str, Any]:
+    """The info reply of a model's ``RobotModel.describe()`` (``service``, ``service_version``).
+
+    ``extra``: further fields about the answering instance.
+    """
+    return body(request_id, **described, service=service_id, service_version=__version__, **extra)
 
 
 def joints_of(robot: RobotModel, joints: dict[str, Any], what: str) -> np.ndarray:
