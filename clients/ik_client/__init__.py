@@ -1,11 +1,11 @@
-"""Python client of the IK service over zenoh + msgpack (depends on zenoh and the schemas only).
+"""Python client of the IK service over zenoh + msgpack (the ``ik-client`` distribution).
 
 ::
 
     from ik_client import IKClient
 
     with IKClient() as ik:
-        result = ik.solve("panda", [0.4, 0.1, 0.5], [1, 0, 0, 0])
+        result = ik.solve("panda", [0.4, 0.1, 0.5], [1, 0, 0, 0])  # quaternion x y z w
 """
 
 from ik_contract.zconfig import DEFAULT_ENDPOINT, ZenohOptions
@@ -15,6 +15,7 @@ from ik_client.errors import (
     CODES,
     AccessDeniedError,
     BusyError,
+    ConfigError,
     ConnectError,
     FailureError,
     IKClientError,
@@ -30,6 +31,7 @@ from ik_client.errors import (
     ModelReadOnlyError,
     NoServiceError,
     NoSolutionError,
+    NotSolvedError,
     ProtocolError,
     ServiceError,
     ServiceTimeoutError,
@@ -42,11 +44,15 @@ from ik_client.errors import (
 )
 from ik_client.types import FKResult, JointSpec, ModelInfo, Pose, SolveResult, Unregistered
 
+__version__ = "0.1.0"
+"""Release of the ik-client distribution (the same as the ik-service release it ships with)."""
+
 __all__ = [
     "CODES",
     "DEFAULT_ENDPOINT",
     "AccessDeniedError",
     "BusyError",
+    "ConfigError",
     "ConnectError",
     "FKResult",
     "FailureError",
@@ -66,6 +72,7 @@ __all__ = [
     "ModelReadOnlyError",
     "NoServiceError",
     "NoSolutionError",
+    "NotSolvedError",
     "Pose",
     "ProtocolError",
     "ServiceError",
@@ -79,4 +86,5 @@ __all__ = [
     "Unregistered",
     "UnsupportedVersionError",
     "ZenohOptions",
+    "__version__",
 ]
