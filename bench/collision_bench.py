@@ -34,15 +34,14 @@ import pinocchio as pin
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from ik_bench import check, rtb_ets  # noqa: E402
-
-from ik_service.collision import CollisionChecker, Scene, for_preset, obstacle_of  # noqa: E402
-from ik_service.collision.geometry import PRESET_SRDF  # noqa: E402
-from ik_service.collision.solve import solve_clear  # noqa: E402
-from ik_service.models import RobotModel, load_preset  # noqa: E402
-from ik_service.models.catalogue import robots_dir, urdf_path  # noqa: E402
-from ik_service.models.presets import PRESETS  # noqa: E402
-from ik_service.solver import IKSolver, SolveOptions  # noqa: E402
+from ik_bench import check, rtb_ets
+from ik_service.collision import CollisionChecker, Scene, for_preset
+from ik_service.collision.geometry import PRESET_SRDF
+from ik_service.collision.solve import solve_clear
+from ik_service.models import RobotModel, load_preset
+from ik_service.models.catalogue import robots_dir, urdf_path
+from ik_service.models.presets import PRESETS
+from ik_service.solver import IKSolver, SolveOptions
 
 ROBOTS = ["panda", "ur5"]
 BUDGET_MS = 20.0
@@ -88,8 +87,9 @@ class MeshCheck:
             from ik_service.collision.checker import obstacle_placement, obstacle_shape
 
             gid = rgeom.addGeometryObject(
-                pin.GeometryObject("scene:" + o.name, 0, 0, obstacle_placement(o),
-                                   obstacle_shape(o))  # fmt: skip
+                pin.GeometryObject(
+                    "scene:" + o.name, 0, 0, obstacle_placement(o), obstacle_shape(o)
+                )
             )
             pairs += [(i, gid) for i in range(n_robot) if objs[i].parentJoint != 0]
         self.model, self.geom, self.pairs = model, rgeom, pairs
@@ -144,7 +144,11 @@ def targets_for(
 
 
 def rtb_clear(
-    ets, robot: RobotModel, checker: CollisionChecker, T: pin.SE3, q_mid: np.ndarray,
+    ets,
+    robot: RobotModel,
+    checker: CollisionChecker,
+    T: pin.SE3,
+    q_mid: np.ndarray,
     rng: np.random.Generator,
 ) -> np.ndarray | None:  # type: ignore[no-untyped-def]
     """ik_LM with random restarts until the budget, rejecting solutions closer than the margin."""
@@ -222,7 +226,9 @@ def main() -> int:
         try:
             import roboticstoolbox  # noqa: F401
         except ImportError:
-            print("roboticstoolbox-python not installed: pip install -e '.[bench]'", file=sys.stderr)
+            print(
+                "roboticstoolbox-python not installed: pip install -e '.[bench]'", file=sys.stderr
+            )
             with_rtb = False
     rows = [bench_robot(r, args.n, args.seed, with_rtb) for r in args.robots]
     print(f"{'robot':<8}{'solver':<8}{'success%':>9}{'median':>8}{'mean':>8}{'p95':>8}{'max':>8}"

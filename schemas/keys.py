@@ -4,7 +4,7 @@
 
 | key | what |
 |---|---|
-| ``ik/v1/<model>/svc/<endpoint>`` | queries: ``info``, ``fk``, ``solve``, ``register``, ``unregister``, ``definition``, ``session/open``, ``session/close``, ``session/update`` |
+| ``ik/v1/<model>/svc/<endpoint>`` | queries: ``info``, ``fk``, ``solve``, ``scene``, ``register``, ``unregister``, ``definition``, ``session/open``, ``session/close``, ``session/update`` |
 | ``ik/v1/<model>/sess/<sid>/<stream>`` | session streams: ``target``, ``state`` (clients publish), ``ref``, ``status`` (the service publishes) |
 | ``ik/v1/<model>/sess/<sid>/alive/<digest>`` | liveliness token of the client that opened a session |
 | ``ik/v1/alive/service/<zid>`` | liveliness token of each service instance |
@@ -18,6 +18,9 @@ PREFIX = "ik/v1"
 
 QUERIES = ("info", "fk", "solve")
 """Per-model queries answered by the model's own (complete) queryables."""
+
+SCENE = "scene"
+"""The per-model scene query (``svc/scene``: add, remove, list, clear obstacles)."""
 
 SESSION_QUERIES = ("open", "close", "update")
 """Session queries: ``svc/session/<kind>``."""
@@ -93,6 +96,7 @@ __all__ = [
     "MODEL_QUERIES",
     "PREFIX",
     "QUERIES",
+    "SCENE",
     "SERVICE_ALIVE",
     "SESSION_QUERIES",
     "STREAMS",

@@ -104,10 +104,6 @@ class InvalidOptions(IKError):
     """Solver or session options outside their valid range."""
 
 
-class InvalidScene(InvalidOptions):
-    """A scene obstacle (or a collision option) that is malformed, not finite or out of bounds."""
-
-
 # --- wire edge ----------------------------------------------------------------------------------
 
 

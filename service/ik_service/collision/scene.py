@@ -25,7 +25,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from ik_service.errors import InvalidScene, InvalidTarget, TooLarge
+from ik_service.errors import InvalidOptions, InvalidTarget, TooLarge
 from ik_service.solver.types import parse_pose
 
 SHAPES: dict[str, int] = {"box": 3, "sphere": 1, "cylinder": 2, "capsule": 2, "plane": 0}
@@ -75,46 +75,46 @@ def obstacle_of(data: Mapping[str, Any], what: str = "obstacle") -> Obstacle:
     """Check an obstacle map (``name``, ``shape``, ``size``, ``pose``) and build the obstacle.
 
     Raises:
-        InvalidScene: naming the field that is wrong and what is valid.
+        InvalidOptions: naming the field that is wrong and what is valid.
     """
     if not isinstance(data, Mapping):
-        raise InvalidScene(f"{what} must be a map with name, shape, size and pose")
+        raise InvalidOptions(f"{what} must be a map with name, shape, size and pose")
     name = data.get("name")
     if not isinstance(name, str) or not NAME.match(name):
-        raise InvalidScene(f"{what}: name {name!r} must match {NAME.pattern}")
+        raise InvalidOptions(f"{what}: name {name!r} must match {NAME.pattern}")
     where = f"{what} '{name}'"
     shape = data.get("shape")
     if shape not in SHAPES:
-        raise InvalidScene(f"{where}: shape {shape!r} must be one of {list(SHAPES)}")
+        raise InvalidOptions(f"{where}: shape {shape!r} must be one of {list(SHAPES)}")
     raw = data.get("size", [])
     if isinstance(raw, str | bytes) or not isinstance(raw, Iterable):
-        raise InvalidScene(f"{where}: size must be a list of {SHAPES[shape]} numbers [m]")
+        raise InvalidOptions(f"{where}: size must be a list of {SHAPES[shape]} numbers [m]")
     try:
         size = tuple(float(v) for v in raw)
     except (TypeError, ValueError):
-        raise InvalidScene(f"{where}: size must be a list of numbers [m]") from None
+        raise InvalidOptions(f"{where}: size must be a list of numbers [m]") from None
     if len(size) != SHAPES[shape]:
-        raise InvalidScene(
+        raise InvalidOptions(
             f"{where}: a {shape} takes {SHAPES[shape]} size values ({_SIZE_HELP[shape]}), "
             f"got {len(size)}"
         )
     for v in size:
         if not (math.isfinite(v) and MIN_SIZE <= v <= MAX_SIZE):
-            raise InvalidScene(
+            raise InvalidOptions(
                 f"{where}: size value {v!r} must be finite and within [{MIN_SIZE:g}, "
                 f"{MAX_SIZE:g}] m"
             )
     pose = data.get("pose") or {}
     if not isinstance(pose, Mapping):
-        raise InvalidScene(f"{where}: pose must be a map with position and orientation")
+        raise InvalidOptions(f"{where}: pose must be a map with position and orientation")
     try:
         _, p = parse_pose(
             pose.get("position", (0.0, 0.0, 0.0)), pose.get("orientation", (0, 0, 0, 1)), where
         )
     except InvalidTarget as exc:
-        raise InvalidScene(exc.message) from None
+        raise InvalidOptions(exc.message) from None
     if not all(abs(float(c)) <= MAX_POSITION for c in p):
-        raise InvalidScene(
+        raise InvalidOptions(
             f"{where}: position {p.tolist()} must be within +-{MAX_POSITION:g} m per axis"
         )
     quat = [float(v) for v in pose.get("orientation", (0, 0, 0, 1))]
@@ -153,14 +153,14 @@ class Scene:
         """This scene with ``obstacles`` added (an obstacle of an existing name replaces it).
 
         Raises:
-            InvalidScene: two of the new obstacles share a name.
+            InvalidOptions: two of the new obstacles share a name.
             TooLarge: the scene would hold more than ``max_obstacles``.
         """
         new = list(obstacles)
         names = [o.name for o in new]
         if len(set(names)) != len(names):
             dup = sorted({n for n in names if names.count(n) > 1})
-            raise InvalidScene(f"obstacle names must be unique; repeated: {dup}")
+            raise InvalidOptions(f"obstacle names must be unique; repeated: {dup}")
         kept = [o for o in self.obstacles if o.name not in set(names)]
         if len(kept) + len(new) > max_obstacles:
             raise TooLarge("scene (obstacles)", len(kept) + len(new), max_obstacles)
@@ -170,12 +170,12 @@ class Scene:
         """This scene without the named obstacles.
 
         Raises:
-            InvalidScene: a name that is not in the scene (the message lists the names).
+            InvalidOptions: a name that is not in the scene (the message lists the names).
         """
         gone = list(names)
         missing = [n for n in gone if n not in self.names()]
         if missing:
-            raise InvalidScene(f"no obstacles named {missing}; the scene holds {self.names()}")
+            raise InvalidOptions(f"no obstacles named {missing}; the scene holds {self.names()}")
         return Scene(tuple(o for o in self.obstacles if o.name not in set(gone)), self.version + 1)
 
     def clear(self) -> Scene:
@@ -191,7 +191,7 @@ class Scene:
         """A scene of checked obstacle maps (see :func:`obstacle_of`).
 
         Raises:
-            InvalidScene, TooLarge: see :func:`obstacle_of` and :meth:`add`.
+            InvalidOptions, TooLarge: see :func:`obstacle_of` and :meth:`add`.
         """
         obstacles = [obstacle_of(item, f"obstacles[{i}]") for i, item in enumerate(items)]
         return cls().add(obstacles).with_version(version)

@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Iterator
 from typing import Literal, NamedTuple
 
 import numpy as np
@@ -125,9 +126,7 @@ def solve_clear(
     restarts = max(attempts - 1, 0)
     if accepted is not None:
         res, prox = accepted
-        out = dataclasses.replace(
-            res, iterations=iterations, restarts=restarts, elapsed_s=elapsed
-        )
+        out = dataclasses.replace(res, iterations=iterations, restarts=restarts, elapsed_s=elapsed)
         return ClearResult(out, prox, candidates)
     if best is not None:
         res, prox = best
@@ -162,7 +161,9 @@ def _nearer(a: np.ndarray, b: np.ndarray, seed: np.ndarray) -> bool:
     return float(np.sum((a - seed) ** 2)) < float(np.sum((b - seed) ** 2))
 
 
-def _starts(solver: IKSolver, seed: np.ndarray, target: pin.SE3, tip: str | None, rng):  # type: ignore[no-untyped-def]
+def _starts(
+    solver: IKSolver, seed: np.ndarray, target: pin.SE3, tip: str | None, rng: np.random.Generator
+) -> Iterator[np.ndarray]:
     """The seed, the seed database's neighbours of the target, then random configurations."""
     yield seed
     robot = solver.robot

@@ -37,6 +37,7 @@ from ik_service.wire import codec, handlers, jobs, queries
 from ik_service.wire.config import ServiceConfig
 from ik_service.wire.pool import WorkerPool
 from ik_service.wire.registrations import Registrations
+from ik_service.wire.scenes import Scenes
 from ik_service.wire.sessions import RowFactory, SessionManager
 from ik_service.wire.solves import Solves, SolveTrace
 from ik_service.wire.store import Store
@@ -85,7 +86,9 @@ class IKService:
             else None
         )
         self.store = Store(config.data_dir, max_bytes=8 * config.limits.max_urdf_bytes + (1 << 20))
+        self.scenes = Scenes(self.registry, config.data_dir)
         self.solves = Solves(self.registry, self.pool, self.local, self.limits)
+        self.solves.scenes = self.scenes
         self.models = Registrations(
             self.registry, self.store, self.pool, self.local, self.limits, self
         )
@@ -123,6 +126,7 @@ class IKService:
             StoreError: the data directory cannot be used (e.g. another instance holds it).
         """
         stored = self.store.open()
+        self.scenes.open()
         self.pool.start(while_waiting=lambda: self._prepare(stored))
         for model, reg in self.models.loaded:
             self.pool.register(jobs.RegisterJob.of(model, reg))
@@ -185,6 +189,7 @@ class IKService:
             (keys.svc(m, "info"), self._on_info, ()),
             (keys.svc(m, "fk"), self._on_fk, ()),
             (keys.svc(m, "solve"), self.solves.on_solve, ()),
+            (keys.svc(m, keys.SCENE), self.scenes.on_scene, ()),
         ]
         routes += [(keys.session_query(m, kind), self._on_session, (kind,))
                    for kind in keys.SESSION_QUERIES]  # fmt: skip
@@ -275,7 +280,7 @@ class IKService:
         if endpoint == "unregister":
             self.models.on_unregister(query, model)
             return
-        valid = [*keys.QUERIES, *keys.MODEL_QUERIES,
+        valid = [*keys.QUERIES, keys.SCENE, *keys.MODEL_QUERIES,
                  *(f"session/{k}" for k in keys.SESSION_QUERIES)]  # fmt: skip
         if model in self.registry and endpoint in valid:
             query.drop()  # served by the model's own queryable

@@ -19,8 +19,9 @@ the whole search ends without a solution the better approximation of the two is 
 first pass that already was the whole search (``max_restarts <= FAST_RESTARTS``, not cut short) is
 answered as it is. Only one query at a time uses the in-process solvers (a non-blocking lock; a
 busy one sends the query to the workers), so concurrent clients still spread over the workers.
-``mode: "distance"``, ``max_iterations`` above :data:`FAST_MAX_ITERATIONS` and batches always go
-to the workers. Replies have the same content either way (``handlers.result_fields``).
+``mode: "distance"``, ``max_iterations`` above :data:`FAST_MAX_ITERATIONS`, ``avoid_collisions``
+(with the model's scene attached, :mod:`ik_service.wire.scenes`) and batches always go to the
+workers. Replies have the same content either way (``handlers.result_fields``).
 
 The first pass is one compiled call that holds the GIL: :data:`FAST_BUDGET_MS` stops new
 attempts and :data:`FAST_MAX_ITERATIONS` bounds one attempt, so the session tick threads of this
@@ -44,6 +45,7 @@ import pinocchio as pin
 import zenoh
 from ik_contract.codes import Code
 
+from ik_service.collision import Scene
 from ik_service.errors import IKError, TooLarge
 from ik_service.models import Registry
 from ik_service.solver.solver import approximation_score
@@ -53,6 +55,7 @@ from ik_service.wire.batch import BatchTask
 from ik_service.wire.config import Limits
 from ik_service.wire.fairq import SingleTask, anonymous_client
 from ik_service.wire.pool import WorkerPool
+from ik_service.wire.scenes import Scenes, attach
 from ik_service.wire.worker import SolverState, trace_of
 
 log = logging.getLogger("ik_service.wire.solves")
@@ -151,6 +154,8 @@ class Solves:
     ) -> None:
         self.registry, self.pool, self.local, self.limits = registry, pool, local, limits
         self.tracer: Callable[[SolveTrace], None] | None = None
+        self.scenes: Scenes | None = None
+        """The models' scenes (collision-free solves carry theirs to the worker)."""
         self._local_lock = threading.Lock()
         self._first_options: dict[SolveOptions, SolveOptions] = {}
 
@@ -178,10 +183,14 @@ class Solves:
             opts = handlers.base_options(request, limits, record=self.tracer is not None)
             handlers.check_work(n, opts.timeout_ms, limits)
             deadline = received + handlers.deadline_ms(request, n, opts.timeout_ms, limits) * 1e-3
+            avoid = bool(request.get("avoid_collisions"))
+            if avoid:  # the worker checks candidates against the scene as it is now
+                request = attach(request, self.scenes.get(model) if self.scenes else Scene())
+                raw = codec.encode(request)
             solve = _Solve(query, key, model, request, raw, opts, client_of(query), deadline, t0)
             if batch:
                 self._batch(solve)
-            elif self.local is None or not self._first_pass(solve):
+            elif self.local is None or avoid or not self._first_pass(solve):
                 self._forward(solve)
         except IKError as exc:
             queries.reply(query, codec.error_body(request.get("request_id"), exc), key)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 import traceback
 from multiprocessing.connection import Connection
@@ -20,12 +21,15 @@ import ik_contract
 import msgpack
 from ik_contract.codes import Code
 
+from ik_service.collision import CollisionChecker, RobotGeometry, Scene, geometry_for
+from ik_service.collision.solve import ClearResult, solve_clear
 from ik_service.errors import IKError, InvalidModel, MalformedRequest
 from ik_service.models import Registry
 from ik_service.solver import IKSolver, SolveResult
 from ik_service.wire import handlers, jobs
 from ik_service.wire.codec import VERSION, encode, error_body, result_item
 from ik_service.wire.config import Limits
+from ik_service.wire.scenes import scene_of_request
 
 log = logging.getLogger("ik_service.wire.worker")
 
@@ -75,6 +79,10 @@ class SolverState:
         self.solvers: dict[str, IKSolver] = {}
         self.failed: dict[str, str] = {}
         """Models whose registration failed in this process, with the reason."""
+        self.urdfs: dict[str, str] = {}
+        """URDF text of the models registered in this process (their collision geometry)."""
+        self._geometries: dict[str, RobotGeometry] = {}
+        self._checkers: dict[str, tuple[tuple[Any, ...], CollisionChecker]] = {}
         if warm:
             for robot in list(self.registry):
                 self.warm(robot.id)
@@ -141,6 +149,9 @@ class SolverState:
         results: list[dict[str, Any]] = []
         traces: list[Any] = []
         check_pose = ik_contract.definition_validator("pose") if offset is not None else None
+        avoid = bool(request.get("avoid_collisions"))
+        margin = float(request.get("collision_margin", DEFAULT_MARGIN))
+        checker = self.checker(model, scene_of_request(request)) if avoid else None
         t0 = time.perf_counter()
         for i, t in enumerate(targets):
             if slice_ms is not None and i > 0 and (time.perf_counter() - t0) * 1e3 >= slice_ms:
@@ -153,14 +164,40 @@ class SolverState:
                     except ik_contract.JsonSchemaValueException as exc:
                         path = ["targets", offset + i, *ik_contract.error_path(exc)]  # type: ignore[operator]
                         raise MalformedRequest(f"{where}: {exc.message}", path) from None
-                res = solver.solve(handlers.target_pose(t, where), seed, opts, tip)
+                pose = handlers.target_pose(t, where)
+                if checker is None:
+                    res = solver.solve(pose, seed, opts, tip)
+                else:
+                    clear = solve_clear(solver, checker, pose, seed, opts, tip, margin)
+                    res = clear.result
             except IKError as exc:
                 results.append(result_item(exc))
                 continue
-            results.append(handlers.result_fields(res))
+            fields = handlers.result_fields(res)
+            if checker is not None:
+                fields.update(clear_fields(clear, margin))
+            results.append(fields)
             if trace:
                 traces.append(trace_of(model, request, (offset or 0) + i, t, seed, res))
         return results, traces
+
+    def checker(self, model: str, scene: Scene) -> CollisionChecker:
+        """The model's collision checker for ``scene`` (built on first use, kept per model).
+
+        Raises:
+            InvalidModel: the model's collision geometry cannot be built.
+        """
+        key = (scene.version, scene.obstacles)
+        held = self._checkers.get(model)
+        if held is not None and held[0] == key:
+            return held[1]
+        geometry = self._geometries.get(model)
+        if geometry is None:
+            geometry = geometry_for(self.registry.get(model), self.urdfs.get(model))
+            self._geometries[model] = geometry
+        checker = CollisionChecker(geometry, scene)
+        self._checkers[model] = (key, checker)
+        return checker
 
     def handle(self, job: jobs.Job) -> jobs.Answer:
         """Answer one job; every failure becomes an answer, never a crash."""
@@ -174,7 +211,14 @@ class SolverState:
             self.registry.remove(job.model)
         self.solvers.pop(job.model, None)
         self.failed.pop(job.model, None)
+        self.forget_collisions(job.model)
         return jobs.Ack()
+
+    def forget_collisions(self, model: str) -> None:
+        """Drop a model's collision geometry and checker (its model changed or went)."""
+        self.urdfs.pop(model, None)
+        self._geometries.pop(model, None)
+        self._checkers.pop(model, None)
 
     def _solve(self, job: jobs.SolveJob) -> jobs.Answer:
         request = msgpack.unpackb(job.request, raw=False)
@@ -208,12 +252,37 @@ class SolverState:
     def _register(self, job: jobs.RegisterJob) -> jobs.Answer:
         try:
             handlers.register(self.registry, job.model, job.registration().request(), self.limits)
+            self.forget_collisions(job.model)
+            self.urdfs[job.model] = job.urdf
             self.warm(job.model)
         except Exception as exc:  # recorded: its solves get a clear error, not a traceback
             reason = exc.message if isinstance(exc, IKError) else f"{type(exc).__name__}: {exc}"
             self.failed[job.model] = reason
             return jobs.Failed(int(Code.INVALID_MODEL), reason)
         return jobs.Ack()
+
+
+DEFAULT_MARGIN = 0.005
+"""``collision_margin`` of a request that gives none [m]."""
+
+
+def clear_fields(clear: ClearResult, margin: float) -> dict[str, Any]:
+    """The ``collision`` field of a collision-free solve's result (and its failure message)."""
+    prox = clear.proximity
+    out: dict[str, Any] = {
+        "collision": {
+            "min_distance": prox.distance if math.isfinite(prox.distance) else None,
+            "pair": [p for p in prox.pair if p],
+            "margin": margin,
+        }
+    }
+    if not clear.result.success and math.isfinite(prox.distance):
+        out["message"] = (
+            f"no collision-free solution keeping {margin:g} m on every pair within the budget "
+            f"({clear.candidates} pose solutions checked); the best one brings "
+            f"{prox.describe()}"
+        )
+    return out
 
 
 def worker_main(
