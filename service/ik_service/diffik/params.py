@@ -41,6 +41,10 @@ class SessionParams:
             ``qp`` (velocity-level QP with both limits as box constraints).
         exact_jacobian: include ``Jlog3`` in the rotation rows (the error then decays exactly at
             ``tau`` under ideal tracking); False uses ``J_omega`` alone.
+        avoid_collisions: keep ``collision_margin`` on every active pair (self and the model's
+            scene as it is when the session opens): QP slides along obstacles, DLS halts before
+            them (``diffik/collisions.py``).
+        collision_margin: the distance every pair keeps [m], in [0, 1].
 
     """
 
@@ -58,6 +62,8 @@ class SessionParams:
     liveliness_grace: float = 2.0
     solver: SolverName = "dls"
     exact_jacobian: bool = True
+    avoid_collisions: bool = False
+    collision_margin: float = 0.005
 
     def __post_init__(self) -> None:
         def number(name: str, lo: float, hi: float, lo_open: bool = False) -> None:
@@ -86,6 +92,11 @@ class SessionParams:
             raise InvalidOptions(
                 f"exact_jacobian must be true or false, got {self.exact_jacobian!r}"
             )
+        if not isinstance(self.avoid_collisions, bool):
+            raise InvalidOptions(
+                f"avoid_collisions must be true or false, got {self.avoid_collisions!r}"
+            )
+        number("collision_margin", 0.0, 1.0)
         if self.tip is not None and not isinstance(self.tip, str):
             raise InvalidOptions(f"tip must be a frame name, got {self.tip!r}")
 

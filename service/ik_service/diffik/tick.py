@@ -35,6 +35,7 @@ import numpy as np
 import pinocchio as pin
 
 from ik_service.diffik import _kernels
+from ik_service.diffik.collisions import CollisionGuard
 from ik_service.diffik.limits import acceleration_limits, input_bounds, velocity_limits
 from ik_service.diffik.params import SessionParams
 from ik_service.errors import InvalidTarget
@@ -73,6 +74,8 @@ FAULTS = {
     1: "non_finite_reference",
     2: "reference_out_of_limits",
     3: "reference_over_velocity_limit",
+    4: "collision_margin",
+    5: "collision_halt",
 }
 """Why a computed reference was withheld (:attr:`StepInfo.fault`)."""
 
@@ -171,6 +174,9 @@ class DiffIK:
             robot, self.tip
         )
         self.params = params
+        self.collisions: CollisionGuard | None = None
+        """Collision constraints of the reference (``diffik/collisions.py``), or None."""
+        self._collision_halt = False
         self.set_params(params)
 
     # -- parameters ------------------------------------------------------------------------------
@@ -279,6 +285,8 @@ class DiffIK:
                 V += twist
             dq, clamped = self._qp(J, V, dt)
             self.dq[:] = dq
+            if self.collisions is not None:  # the DLS fallback of a failed QP has no rows
+                self._collision_scale(self.q)
             _kernels.integrate(self.q, self.dq, dt, self.lo, self.hi, self._wrap)
             return 1.0, clamped, 0
         has_twist = twist is not None
@@ -304,13 +312,31 @@ class DiffIK:
             p,
             self.dq,
         )
+        if self.collisions is not None and self._collision_scale(self._q_prev) < 1.0:
+            np.copyto(self.q, self._q_prev)  # the step again, scaled for the dampers
+            _kernels.integrate(self.q, self.dq, dt, self.lo, self.hi, self._wrap)
         return scale, clamped, accel
+
+    def _collision_scale(self, q: np.ndarray) -> float:
+        """Scale :attr:`dq` (at ``q``) so that every collision damper holds; the scale."""
+        assert self.collisions is not None
+        s, halt = self.collisions.scale(q, self.dq)
+        if s < 1.0:
+            self.dq *= s
+        self._collision_halt = halt and not self.use_qp
+        return s
 
     def _check(self) -> int:
         """Undo the last step if its reference is not publishable; its fault code (0: fine)."""
         fault = int(
             _kernels.reference_fault(self.q, self.dq, self._hard_lo, self._hard_hi, self._vmax_hw)
         )
+        if not fault and self.collisions is not None:
+            if not self.collisions.clear(self.q):
+                fault = 4
+            elif self._collision_halt:
+                fault = 5
+            self._collision_halt = False
         if fault:
             np.copyto(self.q, self._q_prev)
             np.copyto(self.dq, self._dq_prev)
@@ -334,8 +360,21 @@ class DiffIK:
             return True
         dq *= 1.0 - dt / t_stop
         _kernels.clamp_to_position_rates(dq, self.q, self.lo, self.hi, self.amax, dt)
+        if self.collisions is not None:
+            return self._halt_clear(dt)
         _kernels.integrate(self.q, dq, dt, self.lo, self.hi, self._wrap)
         return False
+
+    def _halt_clear(self, dt: float) -> bool:
+        """A halt step that keeps the collision dampers (it may brake harder than ``amax``)."""
+        assert self.collisions is not None
+        np.copyto(self._q_prev, self.q)
+        self._collision_scale(self.q)
+        _kernels.integrate(self.q, self.dq, dt, self.lo, self.hi, self._wrap)
+        if not self.collisions.clear(self.q):
+            np.copyto(self.q, self._q_prev)
+            self.dq[:] = 0.0
+        return not self.dq.any()
 
     def hold(self) -> None:
         """Hold the reference (zero velocity)."""
@@ -379,7 +418,10 @@ class DiffIK:
             J, V, self.rho, self.vmax, self.amax, self.lo, self.hi, self.q, self.dq, dt,
             P, c, lb, ub,
         )  # fmt: skip
-        dq, _, flag, _ = daqp.solve(P, c, self._qp_A, ub, lb)
+        if self.collisions is not None:
+            dq, _, flag, _ = daqp.solve(P, c, *self._collision_rows(lb, ub))
+        else:
+            dq, _, flag, _ = daqp.solve(P, c, self._qp_A, ub, lb)
         active = _kernels.clip_active(dq, lb, ub) if flag >= 1 else -1
         if active < 0:
             self._qp_failures += 1
@@ -390,6 +432,18 @@ class DiffIK:
             _kernels.limit_acceleration(dq, self.dq, self.amax, dt)
             return dq, _kernels.clamp_to_position_rates(dq, self.q, self.lo, self.hi, self.amax, dt)
         return dq, active  # clipped: the solver's tolerance must not leak past the limits
+
+    def _collision_rows(
+        self, lb: np.ndarray, ub: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(A, upper, lower)`` for daqp: the box bounds, then one damper row per close pair."""
+        assert self.collisions is not None
+        dm = self.collisions.rows(self.q)
+        if dm.h.size == 0:
+            return self._qp_A, ub, lb
+        upper = np.concatenate([ub, dm.h])
+        lower = np.concatenate([lb, np.full(dm.h.size, -1e30)])
+        return dm.G, upper, lower
 
 
 def _wrap_angles(q: np.ndarray, wrap: np.ndarray) -> None:

@@ -20,12 +20,19 @@ import os
 import re
 import secrets
 import threading
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from ik_service.collision import Scene, obstacle_of
+from ik_service.collision import (
+    CollisionChecker,
+    RobotGeometry,
+    Scene,
+    geometry_for,
+    obstacle_of,
+)
 from ik_service.errors import IKError, InvalidOptions, ModelNotFound
-from ik_service.models import Registry
+from ik_service.models import Registry, RobotModel
 from ik_service.wire import codec
 from ik_service.wire.store import _fsync_dir
 
@@ -49,11 +56,33 @@ class Scenes:
         directory: the data directory, or None to keep scenes in memory only.
     """
 
-    def __init__(self, registry: Registry, directory: str | Path | None) -> None:
+    def __init__(
+        self,
+        registry: Registry,
+        directory: str | Path | None,
+        urdf_of: Callable[[str], str | None] = lambda model: None,
+    ) -> None:
         self.registry = registry
         self.folder = None if directory is None else Path(directory).expanduser() / "scenes"
+        self.urdf_of = urdf_of
+        """A registered model's URDF text (None for a preset): its collision geometry."""
         self._scenes: dict[str, Scene] = {}
+        self._geometries: dict[str, tuple[RobotModel, RobotGeometry]] = {}
         self._lock = threading.Lock()
+
+    def checker(self, model: str) -> CollisionChecker:
+        """A new collision checker of the model and its scene as it is now (one per caller).
+
+        Raises:
+            ModelNotFound: unknown model.
+            InvalidModel: its collision geometry cannot be built.
+        """
+        robot = self.registry.get(model)
+        held = self._geometries.get(model)
+        if held is None or held[0] is not robot:  # built once per model object
+            held = (robot, geometry_for(robot, self.urdf_of(model)))
+            self._geometries[model] = held
+        return CollisionChecker(held[1], self.get(model))
 
     def open(self) -> None:
         """Read the stored scenes (creates the folder)."""

@@ -86,13 +86,14 @@ class IKService:
             else None
         )
         self.store = Store(config.data_dir, max_bytes=8 * config.limits.max_urdf_bytes + (1 << 20))
-        self.scenes = Scenes(self.registry, config.data_dir)
+        self.scenes = Scenes(self.registry, config.data_dir, self._urdf_of)
         self.solves = Solves(self.registry, self.pool, self.local, self.limits)
         self.solves.scenes = self.scenes
         self.models = Registrations(
             self.registry, self.store, self.pool, self.local, self.limits, self
         )
         self.sessions = SessionManager(self.registry, config.sessions, self.limits)
+        self.sessions.checkers = self.scenes.checker
         self.session: zenoh.Session | None = None
         self.zid = ""
         self.serving = False
@@ -102,6 +103,11 @@ class IKService:
         self._token: Any = None
         self._client_tokens: Any = None
         self._described: dict[str, dict[str, Any]] = {}
+
+    def _urdf_of(self, model: str) -> str | None:
+        """A registered model's URDF text (None for a preset): its collision geometry."""
+        record = self.store.get(model)
+        return None if record is None or record.registration is None else record.registration.urdf
 
     def attach(self, hooks: Hooks) -> None:
         """Connect a tracer (before :meth:`start`)."""

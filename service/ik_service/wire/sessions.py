@@ -37,7 +37,9 @@ from ik_contract import keys
 from ik_contract.codes import Code
 
 from ik_service import errors
+from ik_service.collision import CollisionChecker
 from ik_service.diffik import Scheduler, Session, SessionParams
+from ik_service.diffik.collisions import CollisionGuard
 from ik_service.diffik.records import TickRecord
 from ik_service.diffik.tick import warmup
 from ik_service.models.registry import Registry
@@ -52,7 +54,7 @@ ENCODING = zenoh.Encoding(codec.ENCODING)
 OPEN_PARAM_FIELDS = (
     "tip", "rate_hz", "tau", "damping", "velocity_scale", "limit_margin", "stale_timeout",
     "halt_time", "max_acceleration", "idle_timeout", "liveliness_grace", "solver",
-    "exact_jacobian",
+    "exact_jacobian", "avoid_collisions", "collision_margin",
 )  # fmt: skip
 """Top-level fields of an open request that are session parameters (see ``SessionParams``)."""
 
@@ -117,6 +119,8 @@ class SessionManager:
         self.row_factory: RowFactory | None = None
         self.on_session_closed: Callable[[str], None] | None = None
         self.tick_hook: TickHook | None = None
+        self.checkers: Callable[[str], CollisionChecker] | None = None
+        """``checkers(model)``: a new collision checker of the model and its scene."""
         self.zsession: zenoh.Session | None = None
         self._schedulers: list[Scheduler] = []
         self._rr = itertools.cycle(range(config.threads))
@@ -232,6 +236,13 @@ class SessionManager:
                 _undeclare_quietly(e)
             raise
         sess = live.session
+        if params.avoid_collisions:
+            try:
+                sess.core.collisions = self._collision_guard(model, params, sess.core.q)
+            except BaseException:
+                for e in entities:
+                    _undeclare_quietly(e)
+                raise
         position, orientation = pose_to_lists(sess.core.pose())
         reply = {  # read before the first tick: the tick thread owns the reference from then on
             "session": sid,
@@ -317,7 +328,28 @@ class SessionManager:
         sess.request_close("closed_by_client")
         return {"session": sess.sid, "state": "closing"}
 
+    def _collision_guard(self, model: str, params: SessionParams, q: Any) -> CollisionGuard:
+        """The collision guard of a new session (its scene as it is now).
+
+        Raises:
+            InvalidOptions: the service has no scenes.
+            InvalidSeed: the initial joints do not keep the margin (the pair is named).
+        """
+        if self.checkers is None:
+            raise errors.InvalidOptions("avoid_collisions: this service has no collision models")
+        guard = CollisionGuard(self.checkers(model), params.collision_margin)
+        if not guard.clear(q):
+            assert guard.last is not None
+            raise errors.InvalidSeed(
+                f"the initial joints bring {guard.last.describe()}, within the collision margin "
+                f"{params.collision_margin:g} m: start the session from a collision-free pose"
+            )
+        return guard
+
     def _update(self, model: str, req: dict[str, Any]) -> dict[str, Any]:
+        fixed = sorted({"avoid_collisions", "collision_margin"} & set(req.get("params") or {}))
+        if fixed:
+            raise errors.InvalidOptions(f"{fixed} can only be set when the session opens")
         sess = self._find(model, req["session"], req)
         params = sess.update(req.get("params") or {})
         action = req.get("action")
