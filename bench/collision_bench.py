@@ -5,8 +5,9 @@ pair (self and scene, checked on the full mesh geometry) give N reachable, colli
 poses (FK); the seed is the mid-limit pose. Three solvers, one target after the other in the same
 loop (same machine load):
 
-- ``repair``: ``collision.solve_clear`` (null-space repair of a colliding solution, then restarts);
-- ``reject``: ``collision.solve_clear`` with the rejection baseline (restarts only);
+- ``reject``: ``collision.solve_clear``, the service's default: rejection with restarts;
+- ``repair``: ``collision.solve_clear`` with a null-space repair of a colliding solution first
+  (redundant arms only), then restarts;
 - ``ik_LM``: roboticstoolbox-python's C++ ``ETS.ik_LM`` the MoveIt way: random restarts until the
   budget, each solution passed to the same collision check as a rejection callback (the service's
   :class:`CollisionChecker`, convex hulls).

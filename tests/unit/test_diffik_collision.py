@@ -80,6 +80,9 @@ def test_qp_reference_slides_along_the_box_keeping_the_margin(setup) -> None:  #
     assert d.min() < MARGIN + 0.01, "the path never reached the box: the test proves nothing"
     assert tracking == len(refs)  # it slides, never halts
     assert s.core.qp_failures == 0
+    status = s.status()
+    assert status.min_distance is not None and status.min_distance >= MARGIN
+    assert len(status.min_distance_pair) == 2
     assert s.count.faults == 0
 
 

@@ -11,14 +11,17 @@ configurations (``rng_seed``), until a solution is accepted (``speed``) or the b
 
 Two strategies for a solution that is too close:
 
-- ``reject``: the baseline (what MoveIt does with a validity callback): drop it, next start;
-- ``repair`` (default): first move it away from the obstacle in the null space of the tip's
+- ``reject`` (default): the baseline (what MoveIt does with a validity callback): drop it, next
+  start;
+- ``repair``: first move it away from the obstacle in the null space of the tip's
   Jacobian, ``dq = s N g / |N g|`` with ``N = I - J^+ J`` and ``g`` the sum of the distance
   gradients of the pairs nearer than ``margin + REPAIR_BAND``, ``s`` = :data:`REPAIR_STEP` [rad],
   then re-solve from there (one LM attempt, which starts next to a solution and so converges in a
   few iterations) and check again, up to :data:`REPAIR_TRIES` times; a redundant arm usually
   keeps the pose and clears the obstacle (the elbow swings away); a non-redundant one falls back
-  to the next start. ``bench/collision_bench.py`` compares the two.
+  to the next start (a 6-DoF arm never tries). ``bench/collision_bench.py`` compares the two:
+  on its table-and-shelf scene rejection measures as fast at the median and faster in the tail
+  (``bench/RESULTS.md``), so it is the default.
 """
 
 from __future__ import annotations
@@ -70,7 +73,7 @@ def solve_clear(
     options: SolveOptions,
     tip: str | None = None,
     margin: float = 0.0,
-    strategy: Strategy = "repair",
+    strategy: Strategy = "reject",
 ) -> ClearResult:
     """Solve for ``target`` keeping ``margin`` [m] on every active pair (module docstring).
 
@@ -82,8 +85,7 @@ def solve_clear(
     deadline = t0 + options.timeout_ms * 1e-3
     seed_values = robot.mid_values() if seed is None else robot.check_values(seed, "seed")
     one = _single(options)
-    rng = np.random.default_rng(options.rng_seed)
-    starts = _starts(solver, seed_values, target, tip, rng)
+    starts = _starts(solver, seed_values, target, tip, options.rng_seed)
     best: tuple[SolveResult, Proximity] | None = None
     accepted: tuple[SolveResult, Proximity] | None = None
     last: SolveResult | None = None
@@ -98,7 +100,7 @@ def solve_clear(
         attempts += 1
         iterations += res.iterations
         last = res
-        tries = REPAIR_TRIES if strategy == "repair" else 0
+        tries = REPAIR_TRIES if strategy == "repair" and robot.n > 6 else 0
         prox = NO_PAIR
         while res.success:
             candidates += 1
@@ -162,7 +164,7 @@ def _nearer(a: np.ndarray, b: np.ndarray, seed: np.ndarray) -> bool:
 
 
 def _starts(
-    solver: IKSolver, seed: np.ndarray, target: pin.SE3, tip: str | None, rng: np.random.Generator
+    solver: IKSolver, seed: np.ndarray, target: pin.SE3, tip: str | None, rng_seed: int | None
 ) -> Iterator[np.ndarray]:
     """The seed, the seed database's neighbours of the target, then random configurations."""
     yield seed
@@ -175,6 +177,7 @@ def _starts(
             start = seed.copy()
             start[idx] = row
             yield start
+    rng = np.random.default_rng(rng_seed)  # made only when random starts are reached
     while True:
         start = seed.copy()
         start[idx] = robot.random_values(rng)[idx]

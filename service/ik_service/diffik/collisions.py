@@ -94,9 +94,30 @@ class CollisionGuard:
         self._cached = (key, out)
         return out
 
-    def rows(self, q: np.ndarray) -> Dampers:
-        """The QP rows at ``q`` (:meth:`dampers`)."""
-        return self.dampers(q)
+    def qp_bounds(
+        self, q: np.ndarray, empty: np.ndarray, lb: np.ndarray, ub: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(A, upper, lower)`` for daqp at ``q``: the box bounds ``lb``, ``ub`` on ``dq``, then
+        one damper row per close pair (``empty``, an (0, n) matrix, when there is none)."""
+        dm = self.dampers(q)
+        if dm.h.size == 0:
+            return empty, ub, lb
+        upper = np.concatenate([ub, dm.h])
+        lower = np.concatenate([lb, np.full(dm.h.size, -1e30)])
+        return dm.G, upper, lower
+
+    def scale_in_place(self, q: np.ndarray, dq: np.ndarray) -> tuple[float, bool]:
+        """Scale ``dq`` (at ``q``) by :meth:`scale`; the scale and whether the session halts."""
+        s, halt = self.scale(q, dq)
+        if s < 1.0:
+            dq *= s
+        return s, halt
+
+    def proximity(self) -> tuple[float | None, tuple[str, ...]]:
+        """The closest pair at the last reference checked (``(None, ())`` before any)."""
+        if self.last is None:
+            return None, ()
+        return self.last.distance, self.last.pair
 
     def scale(self, q: np.ndarray, dq: np.ndarray) -> tuple[float, bool]:
         """The largest ``s`` in [0, 1] with ``G (s dq) <= h``; and whether the session halts.

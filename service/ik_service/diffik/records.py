@@ -134,6 +134,10 @@ class StatusReport(NamedTuple):
     lateness_s: float
     max_lateness_s: float
     last_error: str
+    min_distance: float | None = None
+    """With collision avoidance: the closest active pair's distance at the latest reference [m]."""
+    min_distance_pair: tuple[str, ...] = ()
+    """That pair's geometry names."""
 
 
 @dataclass(frozen=True, eq=False)

@@ -438,12 +438,12 @@ class Session:
     def status(self, now: int | None = None) -> StatusReport:
         """The session's current state and counters."""
         now = self._clock() if now is None else now
-        target, c = self._target, self.count
+        target, c, guard = self._target, self.count, self.core.collisions
         return StatusReport(
             self.sid, self.model_id, self.state.value, self.reason, self._paused, self._wall(),
             c.ticks, c.overruns, c.rejected, c.targets, c.states, c.halts, c.faults,
             target.seq if target is not None else None,
             (now - target.arrival_ns) / 1e9 if target is not None else None,
             self._pos_err, self._rot_err, c.last_lateness_ns / 1e9, c.max_lateness_ns / 1e9,
-            c.last_error,
+            c.last_error, *(guard.proximity() if guard is not None else (None, ())),
         )  # fmt: skip

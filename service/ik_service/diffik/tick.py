@@ -320,9 +320,7 @@ class DiffIK:
     def _collision_scale(self, q: np.ndarray) -> float:
         """Scale :attr:`dq` (at ``q``) so that every collision damper holds; the scale."""
         assert self.collisions is not None
-        s, halt = self.collisions.scale(q, self.dq)
-        if s < 1.0:
-            self.dq *= s
+        s, halt = self.collisions.scale_in_place(q, self.dq)
         self._collision_halt = halt and not self.use_qp
         return s
 
@@ -419,7 +417,9 @@ class DiffIK:
             P, c, lb, ub,
         )  # fmt: skip
         if self.collisions is not None:
-            dq, _, flag, _ = daqp.solve(P, c, *self._collision_rows(lb, ub))
+            dq, _, flag, _ = daqp.solve(
+                P, c, *self.collisions.qp_bounds(self.q, self._qp_A, lb, ub)
+            )
         else:
             dq, _, flag, _ = daqp.solve(P, c, self._qp_A, ub, lb)
         active = _kernels.clip_active(dq, lb, ub) if flag >= 1 else -1
@@ -432,18 +432,6 @@ class DiffIK:
             _kernels.limit_acceleration(dq, self.dq, self.amax, dt)
             return dq, _kernels.clamp_to_position_rates(dq, self.q, self.lo, self.hi, self.amax, dt)
         return dq, active  # clipped: the solver's tolerance must not leak past the limits
-
-    def _collision_rows(
-        self, lb: np.ndarray, ub: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(A, upper, lower)`` for daqp: the box bounds, then one damper row per close pair."""
-        assert self.collisions is not None
-        dm = self.collisions.rows(self.q)
-        if dm.h.size == 0:
-            return self._qp_A, ub, lb
-        upper = np.concatenate([ub, dm.h])
-        lower = np.concatenate([lb, np.full(dm.h.size, -1e30)])
-        return dm.G, upper, lower
 
 
 def _wrap_angles(q: np.ndarray, wrap: np.ndarray) -> None:
