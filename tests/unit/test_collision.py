@@ -97,7 +97,7 @@ def test_any_obstacle_is_checked_or_refused(shape, size, pos) -> None:  # type: 
 
 
 def test_preset_pairs_follow_the_srdf_or_adjacent_links(panda) -> None:  # type: ignore[no-untyped-def]
-    robot, geom = panda
+    _, geom = panda
     assert geom.pairs_source == "srdf:panda.srdf"
     names = {tuple(sorted(p)) for p in _pair_names(geom.geometry)}
     assert ("panda_link0_0", "panda_link1_0") not in names  # disabled by the SRDF (adjacent)
@@ -125,14 +125,14 @@ def test_scene_pairs_and_distance_gradient(panda) -> None:  # type: ignore[no-un
     assert c.n_pairs == geom.n_pairs + sum(geom.moving)  # the base is fixed: no pair
     prox = c.proximity(q)
     assert "scene:b" in prox.pair and 0 < prox.distance < 0.15
-    close = [p for p in c.close_pairs(q, 1.0) if p.pair == prox.pair][0]
+    close = next(p for p in c.close_pairs(q, 1.0) if p.pair == prox.pair)
     assert close.distance == pytest.approx(prox.distance)
     rng = np.random.default_rng(0)
     for _ in range(5):  # first order: d(q + h v) - d(q) ~ h g.v
         v = rng.normal(size=robot.n)
         v /= np.linalg.norm(v)
         h = 1e-3
-        moved = [p for p in c.close_pairs(q + h * v, 1.0) if p.pair == prox.pair][0]
+        moved = next(p for p in c.close_pairs(q + h * v, 1.0) if p.pair == prox.pair)
         assert (moved.distance - close.distance) == pytest.approx(h * close.gradient @ v, abs=2e-5)
 
 

@@ -97,8 +97,11 @@ class CollisionGuard:
     def qp_bounds(
         self, q: np.ndarray, empty: np.ndarray, lb: np.ndarray, ub: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(A, upper, lower)`` for daqp at ``q``: the box bounds ``lb``, ``ub`` on ``dq``, then
-        one damper row per close pair (``empty``, an (0, n) matrix, when there is none)."""
+        """``(A, upper, lower)`` for daqp at ``q``: the bounds on ``dq``, then the damper rows.
+
+        ``lb``, ``ub`` are the box bounds; one row per close pair follows (``empty``, an (0, n)
+        matrix, when there is none).
+        """
         dm = self.dampers(q)
         if dm.h.size == 0:
             return empty, ub, lb
