@@ -7,6 +7,7 @@ checker) or are answered NO_IK_SOLUTION naming the closest pair; the scene survi
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -17,6 +18,8 @@ from conftest import Raw, Service, poll, zconf
 from ik_contract import keys
 from ik_contract.codes import Code
 
+from ik_client.errors import ServiceError
+from ik_client.session import open_session
 from ik_service.collision import CollisionChecker, Scene, for_preset
 from ik_service.models import load_preset
 
@@ -53,6 +56,38 @@ def connect(s: Service) -> zenoh.Session:
 
 def scene(raw: Raw, op: str, **fields) -> dict:  # type: ignore[no-untyped-def]
     return raw.ask(keys.svc("panda", keys.SCENE), {"v": 1, "op": op, **fields})
+
+
+def stream_towards_the_block(z: zenoh.Session, checker: CollisionChecker) -> None:
+    """A QP session streamed into the block keeps the margin on every reference it publishes."""
+    q0 = load_preset("panda").mid_values()
+    q0[3] = -1.6
+    names = load_preset("panda").joint_names
+    initial = {"name": names, "position": q0.tolist()}
+    with open_session(z, "panda", rate_hz=100, solver="qp", avoid_collisions=True,
+                      collision_margin=0.02, initial=initial) as sess:  # fmt: skip
+        assert sess.params["avoid_collisions"] is True
+        for k in range(150):  # 1.5 s at 100 Hz: a target at the block's centre
+            sess.send_target({"position": [0.5, 0.0, 0.3], "orientation": [1.0, 0, 0, 0]})
+            if k % 10 == 0:
+                poll(lambda: sess.status is not None, 10, "a status")
+            time.sleep(0.01)
+        refs = list(sess.refs(timeout=2.0, max_count=100_000))
+        assert len(refs) > 50
+        for r in refs:
+            assert checker.proximity(np.array(r["position"])).distance >= 0.02
+        status = poll(lambda: sess.status if sess.status.get("min_distance") else None, 10,
+                      "a status with min_distance")  # fmt: skip
+        assert status["min_distance"] >= 0.02
+    with pytest.raises(ServiceError, match="collision margin"):  # starts inside the block
+        bad = {"name": names, "position": solve_inside(z)}
+        open_session(z, "panda", avoid_collisions=True, initial=bad)
+
+
+def solve_inside(z: zenoh.Session) -> list[float]:
+    inside = {"position": [0.5, 0.0, 0.3], "orientation": [1.0, 0.0, 0.0, 0.0]}
+    out = Raw(z).ask(keys.svc("panda", "solve"), {"v": 1, "target": inside})
+    return list(out["solution"]["position"])
 
 
 def test_scene_ops_solves_and_restart(svc: tuple[Service, Path]) -> None:
@@ -100,6 +135,7 @@ def test_scene_ops_solves_and_restart(svc: tuple[Service, Path]) -> None:
 
         plain = raw.ask(keys.svc("panda", "solve"), {"v": 1, "target": inside})
         assert plain["error_code"] == Code.SUCCESS and "collision" not in plain
+        stream_towards_the_block(z, checker)
     assert s.stop() == 0
     again = start(tmp, tmp / "data")
     try:
