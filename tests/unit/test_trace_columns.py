@@ -46,12 +46,17 @@ def make_record(
         0.1 / (i + 1) if with_target else None, 0.2 / (i + 1) if with_target else None,
         [0.01 * i + j for j in range(n)], [-0.01 * i - j for j in range(n)], 10_000 * i,
         0.001 * i if with_target else None, 10.0 + i, target if with_target else None, achieved,
+        0.05 + 0.001 * i if with_target else None,
     )  # fmt: skip
 
 
 def test_record_layout_is_the_session_contract() -> None:
-    assert len(make_record(header(), 0)) == len(TICK_FIELDS) == 14
-    assert TICK_FIELDS[0] == "header" and TICK_FIELDS[-1] == "achieved"
+    assert len(make_record(header(), 0)) == len(TICK_FIELDS) == 15
+    assert TICK_FIELDS[0] == "header" and TICK_FIELDS[-1] == "min_distance"
+    h = header()
+    cols = columns_from_ticks([make_record(h, 0), make_record(h, 1, with_target=False)])
+    assert cols.min_distance[0] == 0.05 and np.isnan(cols.min_distance[1])
+    assert np.isnan(columns_from_ticks([make_record(h, 0)[:14]]).min_distance).all()  # older form
 
 
 @settings(max_examples=60, deadline=None)
@@ -322,14 +327,14 @@ def test_malformed_tick_records_are_rejected_with_the_field_named() -> None:
     ticks = _RUN[1]
     with pytest.raises(ValueError, match="at least one record"):
         columns_from_ticks([])
-    with pytest.raises(ValueError, match="tuple of 14"):
-        columns_from_ticks([ticks[0][:-1]])
+    with pytest.raises(ValueError, match="tuple of 15"):
+        columns_from_ticks([ticks[0][:-2]])
     with pytest.raises(ValueError, match="'q'"):
         columns_from_ticks([(*ticks[0][:7], [0.0], *ticks[0][8:])])
     with pytest.raises(ValueError, match="'pos_err'"):
         columns_from_ticks([(*ticks[10][:5], "x", *ticks[10][6:])])
     with pytest.raises(ValueError, match="'achieved'"):
-        columns_from_ticks([(*ticks[0][:-1], "nope")])
+        columns_from_ticks([(*ticks[0][:-2], "nope", None)])
     with pytest.raises(ValueError, match="'target'"):
         columns_from_ticks([(*ticks[10][:12], {"position": [0, 0, 0]}, *ticks[10][13:])])
     other = type(ticks[0][0])(**{**vars(ticks[0][0]), "session": "s2"})

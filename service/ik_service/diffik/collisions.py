@@ -116,6 +116,11 @@ class CollisionGuard:
             dq *= s
         return s, halt
 
+    @property
+    def distance(self) -> float | None:
+        """The closest pair's distance at the last reference checked [m] (None before any)."""
+        return None if self.last is None else self.last.distance
+
     def proximity(self) -> tuple[float | None, tuple[str, ...]]:
         """The closest pair at the last reference checked (``(None, ())`` before any)."""
         if self.last is None:

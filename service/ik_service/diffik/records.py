@@ -200,6 +200,8 @@ class TickRecord(NamedTuple):
     cond: Any
     target: Target | None
     achieved: Any
+    min_distance: float | None = None
+    """With collision avoidance: the closest pair's distance at the reference [m]."""
 
 
 @dataclasses.dataclass

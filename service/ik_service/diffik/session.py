@@ -365,10 +365,11 @@ class Session:
         )  # fmt: skip
         if self.on_tick is not None:
             cond, achieved = self._trace_values(target, info)
+            d = None if (g := self.core.collisions) is None else g.distance
             self.on_tick(
                 TickRecord(self.trace_header, self.count.ticks, now, stamp, state, self._pos_err,
                            self._rot_err, q, dq, self.count.last_lateness_ns, age_s, cond,
-                           target, achieved)
+                           target, achieved, d)
             )  # fmt: skip
 
     def _trace_values(self, target: Target | None, info: Any) -> tuple[Any, Any]:

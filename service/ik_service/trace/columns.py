@@ -14,6 +14,7 @@ after handing it over.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -35,6 +36,7 @@ TICK_FIELDS = (
     "cond",
     "target",
     "achieved",
+    "min_distance",
 )
 """Fields of a tick record, in tuple order (the contract with ``ik_service.diffik.Session``).
 
@@ -52,10 +54,13 @@ TICK_FIELDS = (
 - ``target``: None or an object with ``position`` [x, y, z] and ``orientation`` [x, y, z, w]
   (the target as sent);
 - ``achieved``: the tip pose, ``(R bytes (3, 3) float64 C order, p bytes (3,))`` or a
-  ``pin.SE3``.
+  ``pin.SE3``;
+- ``min_distance``: the closest collision pair's distance [m], or None (no collision avoidance;
+  a record without the field counts as None).
 """
 
 _F = {name: i for i, name in enumerate(TICK_FIELDS)}
+_MIN_D = _F["min_distance"]
 
 
 class RowBuffer:
@@ -154,6 +159,8 @@ class SessionColumns:
     target_quat: np.ndarray
     state_rows: list[int]
     states: list[str]
+    min_distance: np.ndarray = dataclasses.field(default_factory=lambda: np.empty(0))
+    """(N,) the closest collision pair's distance [m], NaN without collision avoidance."""
 
     def __len__(self) -> int:
         return int(self.tick.shape[0])
@@ -186,7 +193,7 @@ def columns_from_ticks(
     if not records:
         raise ValueError("columns_from_ticks needs at least one record")
     width = len(TICK_FIELDS)
-    if any(len(r) != width for r in records):
+    if any(len(r) not in (width, _MIN_D) for r in records):  # min_distance may be left off
         raise ValueError(f"a tick record is a tuple of {width} values {list(TICK_FIELDS)}")
     header = records[0][0]
     if any(r[0] is not header for r in records):
@@ -312,6 +319,11 @@ def columns_from_ticks(
         target_quat=target_quat,
         state_rows=state_rows,
         states=states,
+        min_distance=np.fromiter(
+            (math.nan if len(r) <= _MIN_D or r[_MIN_D] is None else r[_MIN_D] for r in records),
+            dtype=np.float64,
+            count=n_rows,
+        ),
     )
 
 

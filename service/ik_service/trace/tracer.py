@@ -38,6 +38,7 @@ from ik_service.trace.columns import (
 from ik_service.trace.config import TraceConfig
 from ik_service.trace.recording import Recording, ensure_package_path
 from ik_service.trace.robot import urdf_file_of
+from ik_service.trace.scene import log_scene
 from ik_service.trace.views import SessionView, SolveView
 
 log = logging.getLogger(__name__)
@@ -115,6 +116,8 @@ class Tracer:
             )
         self.config = config
         self._models = models
+        self.scene_of: Callable[[str], list[dict[str, Any]]] | None = None
+        """``scene_of(model)``: the model's obstacles (wire maps), drawn with each session."""
         self._ticks = RowBuffer(config.buffer_rows)  # tick records (row_factory hooks)
         self._events_lock = threading.Lock()
         self._solves: list[_SolveEvent] = []
@@ -389,6 +392,8 @@ class Tracer:
             cols.joint_names,
             robot_rate_hz=cfg.robot_rate_hz,
         )
+        if self.scene_of is not None:
+            log_scene(rec.rec, view.root, view.robot.root_frame, self.scene_of(cols.model))
         state = _Session(view, rec, own)
         self._sessions[cols.session] = state
         return state

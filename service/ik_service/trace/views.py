@@ -128,6 +128,7 @@ class SessionView:
         _log_series(rec, f"{root}/timing/lateness", "tick lateness [s]")
         _log_series(rec, f"{root}/timing/target_age", "target age [s]")
         _log_series(rec, f"{root}/cond", "Jacobian condition number")
+        _log_series(rec, f"{root}/collision/min_distance", "closest collision pair [m]")
 
     def rows_3d(self, t: np.ndarray) -> np.ndarray:
         """Indices of the rows drawn in 3D: the first row of each ``1 / robot_rate_hz`` slot.
@@ -156,6 +157,8 @@ class SessionView:
         send_scalars(rec, f"{root}/cond", index, cols.cond)
         send_scalars(rec, f"{root}/joints/q", index, cols.q)
         send_scalars(rec, f"{root}/joints/dq", index, cols.dq)
+        if np.isfinite(cols.min_distance).any():
+            send_scalars(rec, f"{root}/collision/min_distance", index, cols.min_distance)
         if cols.age_rows.size:
             send_scalars(
                 rec, f"{root}/timing/target_age", index.at(cols.age_rows), cols.target_age_s

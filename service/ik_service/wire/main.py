@@ -181,6 +181,7 @@ def attach_tracer(args: argparse.Namespace, service: Any) -> Any:
     tracer = tracer_from_args(args, service.registry.get)
     if tracer is None:
         return None
+    tracer.scene_of = lambda model: service.scenes.get(model).to_wire()
     service.attach(
         Hooks(
             solve=lambda ev: tracer.log_solve(ev.model, None, ev.to_result(), ev.target_pose()),
