@@ -29,7 +29,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Iterator
 from typing import Literal, NamedTuple
 
 import numpy as np
@@ -85,7 +84,8 @@ def solve_clear(
     deadline = t0 + options.timeout_ms * 1e-3
     seed_values = robot.mid_values() if seed is None else robot.check_values(seed, "seed")
     one = _single(options)
-    starts = _starts(solver, seed_values, target, tip, options.rng_seed)
+    rng = np.random.default_rng(options.rng_seed)
+    starts = solver._starts(solver._tip(tip), seed_values, rng, target)  # the plain solver's order
     best: tuple[SolveResult, Proximity] | None = None
     accepted: tuple[SolveResult, Proximity] | None = None
     last: SolveResult | None = None
@@ -161,27 +161,6 @@ def _single(options: SolveOptions) -> SolveOptions:
 
 def _nearer(a: np.ndarray, b: np.ndarray, seed: np.ndarray) -> bool:
     return float(np.sum((a - seed) ** 2)) < float(np.sum((b - seed) ** 2))
-
-
-def _starts(
-    solver: IKSolver, seed: np.ndarray, target: pin.SE3, tip: str | None, rng_seed: int | None
-) -> Iterator[np.ndarray]:
-    """The seed, the seed database's neighbours of the target, then random configurations."""
-    yield seed
-    robot = solver.robot
-    ctx = solver._tip(tip)
-    db = solver._database(ctx)
-    idx = ctx.chain.index
-    if db is not None:
-        for row in db.nearest(target, 6):
-            start = seed.copy()
-            start[idx] = row
-            yield start
-    rng = np.random.default_rng(rng_seed)  # made only when random starts are reached
-    while True:
-        start = seed.copy()
-        start[idx] = robot.random_values(rng)[idx]
-        yield start
 
 
 def _push(

@@ -16,9 +16,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-import os
 import re
-import secrets
 import threading
 from collections.abc import Callable
 from pathlib import Path
@@ -34,7 +32,7 @@ from ik_service.collision import (
 from ik_service.errors import IKError, InvalidOptions, ModelNotFound
 from ik_service.models import Registry, RobotModel
 from ik_service.wire import codec
-from ik_service.wire.store import _fsync_dir
+from ik_service.wire.store import write_atomic
 
 if TYPE_CHECKING:  # the worker processes read scenes (scene_of_request) without zenoh
     import zenoh
@@ -164,19 +162,7 @@ class Scenes:
         doc = {"format": FORMAT, "model": model, "version": scene.version,
                "obstacles": scene.to_wire()}  # fmt: skip
         data = json.dumps(doc, ensure_ascii=True, indent=1).encode("ascii")
-        tmp = self.folder / f".{model}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-        try:
-            with os.fdopen(fd, "wb", closefd=True) as f:
-                f.write(data)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, self.folder / f"{model}.json")
-        except BaseException:
-            with contextlib.suppress(OSError):
-                tmp.unlink()
-            raise
-        _fsync_dir(self.folder)
+        write_atomic(self.folder, model, data)
 
 
 def attach(request: dict[str, Any], scene: Scene) -> dict[str, Any]:

@@ -24,6 +24,7 @@ import os
 import re
 import secrets
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
 from ik_service.wire.records import BadRecord, Record, rank
@@ -190,21 +191,7 @@ class Store:
         assert self.directory is not None
         folder = self.directory / "models"
         data = json.dumps(record.to_json(), ensure_ascii=True, indent=1).encode("ascii")
-        tmp = folder / f".{record.model}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-        try:
-            with os.fdopen(fd, "wb", closefd=True) as f:
-                f.write(data)
-                f.flush()
-                os.fsync(f.fileno())
-            if os.environ.get(_FAULT) == "kill-before-rename":
-                os.kill(os.getpid(), 9)  # a crash between the write and the rename (tests)
-            os.replace(tmp, folder / f"{record.model}.json")
-        except BaseException:
-            with contextlib.suppress(OSError):
-                tmp.unlink()
-            raise
-        _fsync_dir(folder)
+        write_atomic(folder, record.model, data, _fault_before_rename)
 
     def _delete(self, model: str) -> None:
         assert self.directory is not None
@@ -212,6 +199,36 @@ class Store:
         with contextlib.suppress(OSError):
             (folder / f"{model}.json").unlink()
             _fsync_dir(folder)
+
+
+def _fault_before_rename() -> None:
+    if os.environ.get(_FAULT) == "kill-before-rename":
+        os.kill(os.getpid(), 9)  # a crash between the write and the rename (tests)
+
+
+def write_atomic(
+    folder: Path, name: str, data: bytes, before_rename: Callable[[], None] | None = None
+) -> None:
+    """Write ``folder/<name>.json`` atomically: a temporary file, fsync, rename, directory fsync.
+
+    A crash leaves the old file or the new one, never a mix; a leftover temporary file is
+    ``.<name>.<pid>.<hex>.tmp``.
+    """
+    tmp = folder / f".{name}.{os.getpid()}.{secrets.token_hex(4)}.tmp"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+    try:
+        with os.fdopen(fd, "wb", closefd=True) as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        if before_rename is not None:
+            before_rename()
+        os.replace(tmp, folder / f"{name}.json")
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+    _fsync_dir(folder)
 
 
 def _fsync_dir(folder: Path) -> None:
@@ -226,4 +243,5 @@ __all__ = [
     "MAX_UNREGISTERED",
     "Store",
     "StoreError",
+    "write_atomic",
 ]
