@@ -47,6 +47,9 @@ from ik_service.solver import IKSolver, SolveOptions
 ROBOTS = ["panda", "ur5"]
 BUDGET_MS = 20.0
 MARGIN = 0.01
+ALLOWED_S = BUDGET_MS * 1e-3 * 1.05
+"""A result counts when it came within the budget plus 5 % (an attempt started before the budget
+ends is finished), the same rule for every solver."""
 
 SCENE = [
     {"name": "table", "shape": "box", "size": [1.6, 1.6, 0.05],
@@ -181,6 +184,7 @@ def bench_robot(name: str, n: int, seed: int, with_rtb: bool) -> dict:
     if ets is not None:
         rows["ik_LM"] = ([], [])
     verified_fail = dict.fromkeys(rows, 0)
+    late = dict.fromkeys(rows, 0)  # verified solutions returned after the budget (machine load)
     opts = [SolveOptions(timeout_ms=BUDGET_MS, rng_seed=i) for i in range(n)]
     for i, T in enumerate(targets):
         for strategy in ("repair", "reject") if i % 2 else ("reject", "repair"):
@@ -192,7 +196,8 @@ def bench_robot(name: str, n: int, seed: int, with_rtb: bool) -> dict:
                 verified_fail[strategy] += 1
                 ok = False
             rows[strategy][0].append(dt)
-            rows[strategy][1].append(ok and dt <= BUDGET_MS * 1e-3)
+            rows[strategy][1].append(ok and dt <= ALLOWED_S)
+            late[strategy] += ok and dt > ALLOWED_S
         if ets is not None:
             t0 = time.perf_counter()
             q = rtb_clear(ets, robot, checker, T, q_mid, rng)
@@ -202,7 +207,8 @@ def bench_robot(name: str, n: int, seed: int, with_rtb: bool) -> dict:
                 verified_fail["ik_LM"] += 1
                 ok = False
             rows["ik_LM"][0].append(dt)
-            rows["ik_LM"][1].append(ok and dt <= BUDGET_MS * 1e-3 * 1.05)
+            rows["ik_LM"][1].append(ok and dt <= ALLOWED_S)
+            late["ik_LM"] += ok and dt > ALLOWED_S
     out: dict = {
         "robot": name,
         "n": n,
@@ -210,7 +216,10 @@ def bench_robot(name: str, n: int, seed: int, with_rtb: bool) -> dict:
         "active_pairs": checker.n_pairs,
     }
     for key, (t, ok) in rows.items():
-        out[key] = stats(t, ok) | {"failed_independent_check": verified_fail[key]}
+        out[key] = stats(t, ok) | {
+            "failed_independent_check": verified_fail[key],
+            "verified_but_late": late[key],
+        }
     return out
 
 
@@ -233,7 +242,7 @@ def main() -> int:
             with_rtb = False
     rows = [bench_robot(r, args.n, args.seed, with_rtb) for r in args.robots]
     print(f"{'robot':<8}{'solver':<8}{'success%':>9}{'median':>8}{'mean':>8}{'p95':>8}{'max':>8}"
-          "  (ms)  unverified")  # fmt: skip
+          "  (ms)  unverified  late")  # fmt: skip
     for r in rows:
         for key in ("repair", "reject", "ik_LM"):
             if key in r:
@@ -241,7 +250,7 @@ def main() -> int:
                 print(
                     f"{r['robot']:<8}{key:<8}{s['success_pct']:>9.2f}{s['median_ms']:>8.3f}"
                     f"{s['mean_ms']:>8.3f}{s['p95_ms']:>8.3f}{s['max_ms']:>8.3f}"
-                    f"  {s['failed_independent_check']:>10}"
+                    f"  {s['failed_independent_check']:>10}  {s['verified_but_late']:>4}"
                 )
     doc = {
         "date": datetime.now(UTC).isoformat(timespec="seconds"),
