@@ -12,10 +12,11 @@ loop (same machine load):
   budget, each solution passed to the same collision check as a rejection callback (the service's
   :class:`CollisionChecker`, convex hulls).
 
-A solve succeeds when it returns within the budget, every position and rotation error component
-is within 1e-5, the values are within limits, and the *independent check* passes: coal distances
-on the full geometry (the URDF's meshes as bounding-volume trees, not the solver's convex hulls),
-every active pair at least the margin apart.
+Every solution is verified after the timed loop (a mesh check between two timed solves would
+leave them with cold caches). A solve succeeds when it returns within the budget, every position
+and rotation error component is within 1e-5, the values are within limits, and the *independent
+check* passes: coal distances on the full geometry (the URDF's meshes as bounding-volume trees,
+not the solver's convex hulls), every active pair at least the margin apart.
 
     python bench/collision_bench.py --n 200 [--robots panda ur5] [--json out.json]
 """
@@ -186,29 +187,25 @@ def bench_robot(name: str, n: int, seed: int, with_rtb: bool) -> dict:
     verified_fail = dict.fromkeys(rows, 0)
     late = dict.fromkeys(rows, 0)  # verified solutions returned after the budget (machine load)
     opts = [SolveOptions(timeout_ms=BUDGET_MS, rng_seed=i) for i in range(n)]
+    found: list[tuple[str, int, float, np.ndarray | None]] = []  # verified after the loop
     for i, T in enumerate(targets):
         for strategy in ("repair", "reject") if i % 2 else ("reject", "repair"):
             t0 = time.perf_counter()
             res = solve_clear(solver, checker, T, q_mid, opts[i], None, MARGIN, strategy)
             dt = time.perf_counter() - t0
-            ok = res.result.success and check(robot, res.result.values, T)[0]
-            if ok and mesh.min_distance(res.result.values) < MARGIN - 1e-6:
-                verified_fail[strategy] += 1
-                ok = False
-            rows[strategy][0].append(dt)
-            rows[strategy][1].append(ok and dt <= ALLOWED_S)
-            late[strategy] += ok and dt > ALLOWED_S
+            found.append((strategy, i, dt, res.result.values if res.result.success else None))
         if ets is not None:
             t0 = time.perf_counter()
             q = rtb_clear(ets, robot, checker, T, q_mid, rng)
-            dt = time.perf_counter() - t0
-            ok = q is not None and check(robot, q, T)[0]
-            if ok and q is not None and mesh.min_distance(q) < MARGIN - 1e-6:
-                verified_fail["ik_LM"] += 1
-                ok = False
-            rows["ik_LM"][0].append(dt)
-            rows["ik_LM"][1].append(ok and dt <= ALLOWED_S)
-            late["ik_LM"] += ok and dt > ALLOWED_S
+            found.append(("ik_LM", i, time.perf_counter() - t0, q))
+    for key, i, dt, q in found:  # the independent check, kept out of the timed loop's caches
+        ok = q is not None and check(robot, q, targets[i])[0]
+        if ok and q is not None and mesh.min_distance(q) < MARGIN - 1e-6:
+            verified_fail[key] += 1
+            ok = False
+        rows[key][0].append(dt)
+        rows[key][1].append(ok and dt <= ALLOWED_S)
+        late[key] += ok and dt > ALLOWED_S
     out: dict = {
         "robot": name,
         "n": n,

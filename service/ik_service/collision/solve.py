@@ -27,8 +27,10 @@ Two strategies for a solution that is too close:
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import time
+from collections.abc import Iterator
 from typing import Literal, NamedTuple
 
 import numpy as np
@@ -82,10 +84,10 @@ def solve_clear(
     t0 = time.perf_counter()
     robot = solver.robot
     deadline = t0 + options.timeout_ms * 1e-3
-    seed_values = robot.mid_values() if seed is None else robot.check_values(seed, "seed")
+    # the first solve checks the seed (InvalidSeed before any work)
+    seed_values = solver._mid if seed is None else np.asarray(seed, dtype=float)
     one = _single(options)
-    rng = np.random.default_rng(options.rng_seed)
-    starts = solver._starts(solver._tip(tip), seed_values, rng, target)  # the plain solver's order
+    starts: Iterator[np.ndarray] | None = None  # after the seed, in the plain solver's order
     best: tuple[SolveResult, Proximity] | None = None
     accepted: tuple[SolveResult, Proximity] | None = None
     last: SolveResult | None = None
@@ -95,8 +97,15 @@ def solve_clear(
         if attempts > 0 and time.perf_counter() >= deadline:
             timed_out = True
             break
-        start = next(starts)
-        res = solver.solve(target, start, one.with_rng_seed(attempts), tip)
+        if attempts == 0:
+            start = seed_values
+        else:
+            if starts is None:  # made only when the seed is not enough
+                rng = np.random.default_rng(options.rng_seed)
+                every = solver._starts(solver._tip(tip), seed_values, rng, target)
+                starts = itertools.islice(every, 1, None)
+            start = next(starts)
+        res = solver.solve(target, start, one, tip)
         attempts += 1
         iterations += res.iterations
         last = res
@@ -117,7 +126,7 @@ def solve_clear(
             if pushed is None:
                 res = dataclasses.replace(res, status=Status.NO_SOLUTION)
                 break
-            res = solver.solve(target, pushed, one.with_rng_seed(attempts), tip)
+            res = solver.solve(target, pushed, one, tip)
             iterations += res.iterations
         if res.success:
             if accepted is None or _nearer(res.values, accepted[0].values, seed_values):
@@ -127,9 +136,9 @@ def solve_clear(
     elapsed = time.perf_counter() - t0
     restarts = max(attempts - 1, 0)
     if accepted is not None:
-        res, prox = accepted
-        out = dataclasses.replace(res, iterations=iterations, restarts=restarts, elapsed_s=elapsed)
-        return ClearResult(out, prox, candidates)
+        res, prox = accepted  # a result of this call's own: its counts are the whole search's
+        res.iterations, res.restarts, res.elapsed_s = iterations, restarts, elapsed
+        return ClearResult(res, prox, candidates)
     if best is not None:
         res, prox = best
         status = Status.NO_SOLUTION
@@ -143,19 +152,20 @@ def solve_clear(
     return ClearResult(out, prox, candidates)
 
 
-_SINGLE: dict[SolveOptions, SolveOptions] = {}
+_SINGLE: dict[int, tuple[SolveOptions, SolveOptions]] = {}
 
 
 def _single(options: SolveOptions) -> SolveOptions:
-    """``options`` for one attempt from one start (cached: options are frozen)."""
-    one = _SINGLE.get(options)
-    if one is None:
-        one = dataclasses.replace(
-            options, max_restarts=0, mode="speed", first_start=0, record=False, rng_seed=None
-        )
-        if len(_SINGLE) > 256:
-            _SINGLE.clear()
-        _SINGLE[options] = one
+    """``options`` for one attempt from one start (cached by identity: options are frozen)."""
+    held = _SINGLE.get(id(options))
+    if held is not None and held[0] is options:
+        return held[1]
+    one = dataclasses.replace(
+        options, max_restarts=0, mode="speed", first_start=0, record=False, rng_seed=None
+    )
+    if len(_SINGLE) > 256:
+        _SINGLE.clear()
+    _SINGLE[id(options)] = (options, one)  # the key object is kept alive: its id stays its own
     return one
 
 
