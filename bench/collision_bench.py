@@ -36,7 +36,7 @@ import pinocchio as pin
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from ik_bench import check, rtb_ets
+from ik_bench import check, rtb_ets, rtb_wanted
 from ik_service.collision import CollisionChecker, Scene, for_preset
 from ik_service.collision.geometry import PRESET_SRDF
 from ik_service.collision.solve import solve_clear
@@ -228,15 +228,7 @@ def main() -> int:
     ap.add_argument("--no-rtb", action="store_true", help="skip roboticstoolbox-python")
     ap.add_argument("--json", help="write the results to this file")
     args = ap.parse_args()
-    with_rtb = not args.no_rtb
-    if with_rtb:
-        try:
-            import roboticstoolbox  # noqa: F401
-        except ImportError:
-            print(
-                "roboticstoolbox-python not installed: pip install -e '.[bench]'", file=sys.stderr
-            )
-            with_rtb = False
+    with_rtb = rtb_wanted(args.no_rtb)
     rows = [bench_robot(r, args.n, args.seed, with_rtb) for r in args.robots]
     print(f"{'robot':<8}{'solver':<8}{'success%':>9}{'median':>8}{'mean':>8}{'p95':>8}{'max':>8}"
           "  (ms)  unverified  late")  # fmt: skip

@@ -130,6 +130,18 @@ def bench_robot(name: str, n: int, seed: int, rtb_tol: float, with_rtb: bool) ->
     return out
 
 
+def rtb_wanted(no_rtb: bool) -> bool:
+    """True unless ``--no-rtb`` was given or roboticstoolbox-python is not installed (said)."""
+    if no_rtb:
+        return False
+    try:
+        import roboticstoolbox  # noqa: F401
+    except ImportError:
+        print("roboticstoolbox-python not installed: pip install -e '.[bench]'", file=sys.stderr)
+        return False
+    return True
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--n", type=int, default=2000, help="targets per robot")
@@ -139,15 +151,7 @@ def main() -> int:
     ap.add_argument("--no-rtb", action="store_true", help="skip roboticstoolbox-python")
     ap.add_argument("--json", help="write the results to this file")
     args = ap.parse_args()
-    with_rtb = not args.no_rtb
-    if with_rtb:
-        try:
-            import roboticstoolbox  # noqa: F401
-        except ImportError:
-            print(
-                "roboticstoolbox-python not installed: pip install -e '.[bench]'", file=sys.stderr
-            )
-            with_rtb = False
+    with_rtb = rtb_wanted(args.no_rtb)
     rows = [bench_robot(r, args.n, args.seed, args.rtb_tol, with_rtb) for r in args.robots]
     hdr = f"{'robot':<13}{'solver':<10}{'success%':>9}{'mean':>8}{'median':>8}{'p95':>8}{'p99':>8}"
     print(hdr + "  (ms)")
