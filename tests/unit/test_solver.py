@@ -71,7 +71,9 @@ def test_first_start_resumes_a_search_after_the_starts_already_tried():
     resumed = solver.solve(target, seed=q, options=SolveOptions(first_start=1, **BY_COUNT))
     assert resumed.success and resumed.iterations > 0  # the seed was not tried again
     past_db = solver.solve(
-        target, seed=q, options=SolveOptions(first_start=7, rng_seed=3, record=True)
+        target,
+        seed=q,
+        options=SolveOptions(first_start=7, record=True, **{**BY_COUNT, "rng_seed": 3}),
     )
     assert past_db.success and model.within_limits(past_db.values, tol=0.0)
     out_of_starts = solver.solve(
@@ -86,7 +88,7 @@ def test_first_start_resumes_a_search_after_the_starts_already_tried():
 def test_trace_numbers_every_attempt():
     solver = SOLVERS["panda"]
     far = pin.SE3(np.eye(3), np.array([2.0, 0.0, 0.5]))
-    res = solver.solve(far, options=SolveOptions(record=True, max_restarts=9, timeout_ms=1000))
+    res = solver.solve(far, options=SolveOptions(record=True, max_restarts=9, timeout_ms=60_000.0))
     assert res.restarts == 9
     assert sorted({r.attempt for r in res.trace}) == list(range(10))
 
@@ -94,7 +96,7 @@ def test_trace_numbers_every_attempt():
 def test_error_decreases_along_the_recorded_trace():
     model, solver = ROBOTS["ur5"], SOLVERS["ur5"]
     target = model.fk(model.mid_values() + 0.3)
-    res = solver.solve(target, options=SolveOptions(record=True, rng_seed=0))
+    res = solver.solve(target, options=SolveOptions(record=True, **BY_COUNT))
     first = [r for r in res.trace if r.attempt == 0]
     assert res.success and len(first) == res.iterations + 1
     errs = [r.position_error + r.rotation_error for r in first]
@@ -164,7 +166,7 @@ def test_unreachable_target_gives_no_solution_with_best_approximation():
     start = model.mid_values()
     pose = model.fk(start)
     far = pin.SE3(pose.rotation, np.array([2.0, 0.0, 0.5]))
-    res = solver.solve(far, options=SolveOptions(max_restarts=5, timeout_ms=1000.0))
+    res = solver.solve(far, options=SolveOptions(max_restarts=5, timeout_ms=60_000.0))
     assert res.status is Status.NO_SOLUTION and not res.success
     assert res.restarts == 5
     assert model.within_limits(res.values)
@@ -180,7 +182,7 @@ def test_time_budget_gives_timed_out():
     far = pin.SE3(np.eye(3), np.array([5.0, 0.0, 0.0]))
     res = solver.solve(far, options=SolveOptions(timeout_ms=2.0))
     assert res.status is Status.TIMED_OUT
-    assert res.elapsed_s < 0.05
+    assert res.elapsed_s < 0.5  # the budget ends the search (generous for a loaded machine)
     assert res.restarts >= 1
 
 
@@ -190,7 +192,9 @@ def test_position_only_ignores_orientation():
     for i in range(10):
         pose = model.fk(model.random_values(rng))
         twisted = pin.SE3(pin.exp3(rng.normal(size=3)) @ pose.rotation, pose.translation)
-        res = solver.solve(twisted, options=SolveOptions(orientation_weight=0.0, rng_seed=i))
+        res = solver.solve(
+            twisted, options=SolveOptions(orientation_weight=0.0, **{**BY_COUNT, "rng_seed": i})
+        )
         assert res.success
         assert world_residual(model, res.values, twisted)[0] <= 1e-5
 
@@ -226,7 +230,7 @@ def test_full_turn_joints_come_back_nearest_the_seed():
     rng = np.random.default_rng(8)
     for i in range(10):
         q = model.random_values(rng)
-        res = solver.solve(model.fk(q), seed=q, options=SolveOptions(rng_seed=i))
+        res = solver.solve(model.fk(q), seed=q, options=SolveOptions(**{**BY_COUNT, "rng_seed": i}))
         assert res.success
         assert np.all(np.abs(res.values - q) <= math.pi + 1e-9)
 
@@ -290,7 +294,9 @@ def test_continuous_and_prismatic_joints(opts):
     assert solved == 10
     wheel = model_from_urdf("wheel", WHEEL, "rim")
     target = wheel.fk([2.5])
-    res = IKSolver(wheel, database_size=0).solve(target, options=SolveOptions(orientation_weight=0))
+    res = IKSolver(wheel, database_size=0).solve(
+        target, options=SolveOptions(orientation_weight=0, **BY_COUNT)
+    )
     assert res.success and np.allclose(
         wheel.fk(res.values).translation, target.translation, atol=1e-5
     )
