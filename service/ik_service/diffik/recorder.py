@@ -44,13 +44,17 @@ class TickRecorder:
     def record(
         self, tick: int, now: int, stamp: int, state: str, errors: tuple[Any, Any],
         q: list[float], dq: list[float], lateness_ns: int, age_s: float | None,
-        target: Target | None, info: Any,
+        target: Target | None, info: Any, min_distance: float | None = None,
     ) -> None:  # fmt: skip
-        """Hand the tracer this tick's record (``errors``: position and rotation norms)."""
+        """Hand the tracer this tick's record.
+
+        ``errors``: position and rotation norms [m, rad]; ``min_distance``: the closest
+        collision pair's distance [m], with collision avoidance (else None).
+        """
         cond, achieved = self._values(tick, target, info)
         self.on_tick(
             TickRecord(self.header, tick, now, stamp, state, errors[0], errors[1], q, dq,
-                       lateness_ns, age_s, cond, target, achieved)
+                       lateness_ns, age_s, cond, target, achieved, min_distance)
         )  # fmt: skip
 
     def _values(self, tick: int, target: Target | None, info: Any) -> tuple[Any, Any]:
