@@ -37,7 +37,12 @@ import msgpack
 import numpy as np
 import zenoh
 from ik_contract import keys
-from ik_contract.zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, options_from_args
+from ik_contract.zconfig import (
+    DEFAULT_ENDPOINT,
+    add_zenoh_arguments,
+    options_from_args,
+    viewer_problem,
+)
 
 DEFAULT_VIEWER = "rerun+http://127.0.0.1:9876/proxy"
 FLUSH_S = 0.1
@@ -190,8 +195,9 @@ class _SessionLog:
                 f"{root}/{entity}", indexes=idx, columns=rr.Scalars.columns(scalars=values)
             )
 
-        scalars("error/position", np.array([_num(m.get("pos_err")) for _, m in batch]))
-        scalars("error/rotation", np.array([_num(m.get("rot_err")) for _, m in batch]))
+        pos_mm = 1e3 * np.array([_num(m.get("pos_err")) for _, m in batch])
+        scalars("error/position", pos_mm)  # [mm], as the service's own trace
+        scalars("error/rotation", np.degrees([_num(m.get("rot_err")) for _, m in batch]))
         scalars("latency", (recv - stamp) / 1e9)
         n = len(self.names)
         q = np.array([(list(m["position"]) + [math.nan] * n)[:n] for _, m in batch], dtype=float)
@@ -249,9 +255,9 @@ def _blueprint(sessions: dict[str, _SessionLog]) -> Any:
         tabs.append(
             rrb.Vertical(
                 rrb.Horizontal(
-                    rrb.TimeSeriesView(name="position error [m]", origin=f"{root}/error/position"),
+                    rrb.TimeSeriesView(name="position error [mm]", origin=f"{root}/error/position"),
                     rrb.TimeSeriesView(
-                        name="rotation error [rad]", origin=f"{root}/error/rotation"
+                        name="rotation error [deg]", origin=f"{root}/error/rotation"
                     ),
                     rrb.TimeSeriesView(name="delivery latency [s]", origin=f"{root}/latency"),
                 ),
@@ -283,12 +289,18 @@ def run_trace(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    viewer = args.viewer or DEFAULT_VIEWER
+    if args.save is None:
+        problem = viewer_problem(viewer)
+        if problem is not None:  # the SDK would retry for many seconds, then fail at exit
+            print(f"ik trace: {problem}, or write a file with --save FILE", file=sys.stderr)
+            return 3
     rec = rr.RecordingStream("ik-trace", recording_id=f"ik-trace-{args.model}-{time.time_ns()}")
     if args.save is not None:
         args.save.parent.mkdir(parents=True, exist_ok=True)
         rec.set_sinks(rr.FileSink(args.save))
     else:
-        rec.set_sinks(rr.GrpcSink(args.viewer or DEFAULT_VIEWER))
+        rec.set_sinks(rr.GrpcSink(viewer))
     if args.urdf is not None:
         extra = package_path_for(args.urdf)
         current = [p for p in os.environ.get("ROS_PACKAGE_PATH", "").split(os.pathsep) if p]
@@ -333,8 +345,13 @@ def run_trace(args: argparse.Namespace) -> int:
                 if closed >= set(sessions) or silent:
                     break
         sub.undeclare()
-    rec.flush()
-    rec.disconnect()
+    try:
+        rec.flush(timeout_sec=2.0)
+    except RuntimeError as exc:  # a viewer that went away while tracing
+        print(f"ik trace: not every reference reached the sink: {exc}", file=sys.stderr)
+        rr.unregister_shutdown()  # and do not wait for it again at exit
+    else:
+        rec.disconnect()
     summary = {
         "refs": sum(s.count for s in sessions.values()),
         "sessions": sorted(sessions),

@@ -1,6 +1,9 @@
 """The session state machine of streaming differential IK (pure: typed inputs, typed outputs).
 
-States: ``idle`` (no fresh target, holding; measured joints re-synchronise the reference) ->
+States: ``waiting_for_state`` (opened without initial joints: nothing is published until the
+first measured joints arrive, which become the reference exactly; no measured joints within
+``idle_timeout`` close the session with reason ``no_state``) -> ``idle`` (no fresh target,
+holding; measured joints re-synchronise the reference) ->
 ``tracking`` (a fresh target: one :class:`~ik_service.diffik.tick.DiffIK` step per tick) ->
 ``halting`` (stale target, pause, close or a withheld step: a ramp to zero velocity within the
 acceleration limits) -> ``halted`` (holding) -> ``closed``. A fresh target moves ``idle`` or
@@ -34,6 +37,7 @@ import numpy as np
 
 from ik_service.diffik.limits import acceleration_limits
 from ik_service.diffik.params import SessionParams
+from ik_service.diffik.recorder import TickRecorder
 from ik_service.diffik.records import (
     Counters,
     Reference,
@@ -48,9 +52,6 @@ from ik_service.diffik.tick import FAULTS, DiffIK, StepInfo
 from ik_service.errors import IKError, InvalidOptions, InvalidTarget
 from ik_service.models.robot import RobotModel
 from ik_service.numerics.lie import quaternion
-
-COND_EVERY = 10
-"""The condition number in traces is refreshed every 10 ticks (an eigenvalue solve)."""
 
 STATUS_PERIOD_NS = 50_000_000
 """Status reports go out on every state change and at least every 50 ms (20 Hz)."""
@@ -77,14 +78,15 @@ class Session:
         clock: Callable[[], int] = time.monotonic_ns,
         wall_clock: Callable[[], int] = time.time_ns,
     ) -> None:
-        """Create a session (state ``idle``).
+        """Create a session (``idle`` at ``initial``; without it ``waiting_for_state``).
 
         Args:
             sid: session id.
             model_id: model id.
             robot: the model.
             params: parameters (``tip`` None: the model's default tip).
-            initial: initial joint values; default the mid-limit configuration.
+            initial: initial joint values; None: publish nothing until measured joints arrive
+                (:meth:`offer_state`), then start exactly there.
             publish_ref: called with each tick's reference.
             publish_status: called with each status report.
             on_tick: optional tracer hook, called with one tick record per tick.
@@ -100,14 +102,14 @@ class Session:
         """
         tip = robot.check_tip(params.tip)
         self.params = params if params.tip == tip else dataclasses.replace(params, tip=tip)
-        values = robot.mid_values() if initial is None else robot.check_values(initial, "initial")
+        waiting = initial is None  # the core's mid-limit values are then never published
+        values = robot.mid_values() if waiting else robot.check_values(initial, "initial")
         self.sid, self.model_id, self.robot = sid, model_id, robot
         self.core = DiffIK(robot, self.params, values)
         self.joint_names = robot.joint_names
-        self.state = State.IDLE
+        self.state = State.WAITING_FOR_STATE if waiting else State.IDLE
         self.reason = "opened"
         self._publish_ref, self._publish_status = publish_ref, publish_status
-        self.on_tick = on_tick
         self._on_closed = on_closed
         self._clock, self._wall = clock, wall_clock
         now = clock()
@@ -126,10 +128,11 @@ class Session:
         self._paused = False
         self._closing: str | None = None
         self.count = Counters()
-        self._cond_due = True  # the next tick record with a Jacobian carries it
-        self._idle_pose: Any = None  # tip pose while no target was ever received (for traces)
         self.trace_header = TraceHeader(
             sid, model_id, self.core.tip, self.joint_names, now, DiffIK.condition, quaternion
+        )
+        self._recorder = (
+            TickRecorder(self.trace_header, on_tick, self.core) if on_tick is not None else None
         )
         self._pos_err: float | None = None
         self._rot_err: float | None = None
@@ -271,7 +274,7 @@ class Session:
             self._last_activity_ns = max(self._last_activity_ns, target.arrival_ns)
         fresh = age_ns is not None and age_ns <= self._stale_ns
         if not self._transition(now, target, fresh):
-            return  # closed
+            return  # closed, or still waiting for measured joints (nothing to publish)
         info = self._step(now, target, age_ns)
         if self.state is State.CLOSED:
             return
@@ -280,8 +283,10 @@ class Session:
             self._send_status(now)
 
     def _transition(self, now: int, target: Target | None, fresh: bool) -> bool:
-        """The state changes a tick starts with; False when the session closed."""
+        """The state changes a tick starts with; False when there is nothing to publish."""
         state = self.state
+        if state is State.WAITING_FOR_STATE:
+            return self._wait_for_state(now)
         if state is State.TRACKING and (self._closing or self._paused or not fresh):
             reason = self._closing or ("paused" if self._paused else "stale_target")
             self._change(State.HALTING, reason, now)
@@ -297,13 +302,38 @@ class Session:
                 self._change(State.TRACKING, "target", now)
         return True
 
-    def _why_close(self, now: int) -> str | None:
+    def _wait_for_state(self, now: int) -> bool:
+        """Waiting: the first measured joints become the reference (``idle``; True: publish it).
+
+        That tick holds there (the first reference equals the measured joints); tracking starts
+        on the next tick. Without measured joints nothing is published: False, after closing
+        when the session must close (``no_state`` after ``idle_timeout`` from open).
+        """
+        measured = self._measured
+        if measured is None:
+            why = self._why_close(now, activity_ns=self.opened_ns)
+            if why is not None:
+                self._closing = "no_state" if why == "idle_timeout" else why
+                self._close(now)
+            elif now - self._last_status_ns >= STATUS_PERIOD_NS:
+                self._send_status(now)
+            return False
+        self._last_state_seq = measured[0]
+        self.core.resync(measured[1])
+        if self._recorder is not None:
+            self._recorder.moved()
+        self._last_activity_ns = now
+        self._change(State.IDLE, "state_received", now)
+        return True
+
+    def _why_close(self, now: int, activity_ns: int | None = None) -> str | None:
         """Why an idle or halted session closes now, or None."""
         if self._closing:
             return self._closing
         if self._require_alive and not self._alive_seen and now > self._alive_deadline_ns:
             return "no_liveliness"
-        if now - self._last_activity_ns > self._idle_ns:
+        last = self._last_activity_ns if activity_ns is None else activity_ns
+        if now - last > self._idle_ns:
             return "idle_timeout"
         return None
 
@@ -345,7 +375,8 @@ class Session:
         ):
             self._last_state_seq = measured[0]
             self.core.resync(measured[1])
-            self._idle_pose = None
+            if self._recorder is not None:
+                self._recorder.moved()
 
     def _errors(self, e: np.ndarray) -> None:  # norms of [e_p; e_R] (hypot: no overflow)
         self._pos_err = math.hypot(e[0], e[1], e[2])
@@ -363,33 +394,11 @@ class Session:
             Reference(self.sid, self.count.ticks, stamp, self.joint_names, q, dq, self._pos_err,
                       self._rot_err, state, target_seq, age_s)
         )  # fmt: skip
-        if self.on_tick is not None:
-            cond, achieved = self._trace_values(target, info)
+        if self._recorder is not None:
             d = None if (g := self.core.collisions) is None else g.distance
-            self.on_tick(
-                TickRecord(self.trace_header, self.count.ticks, now, stamp, state, self._pos_err,
-                           self._rot_err, q, dq, self.count.last_lateness_ns, age_s, cond,
-                           target, achieved, d)
-            )  # fmt: skip
-
-    def _trace_values(self, target: Target | None, info: Any) -> tuple[Any, Any]:
-        """``(cond, achieved)`` of a tick record (see :class:`TickRecord`).
-
-        The core's ``R``, ``p``, ``J`` are buffers reused by the next tick: their bytes are
-        copied; ``J`` only when the condition number is due.
-        """
-        if info is not None:
-            achieved: Any = (info.R.tobytes(), info.p.tobytes())
-            if self._cond_due or self.count.ticks % COND_EVERY == 1:
-                self._cond_due = False
-                return info.J.tobytes(), achieved
-            return None, achieved  # the condition number is unchanged since the last record
-        self._cond_due = True
-        if target is not None:  # the final record of a halted session that closes
-            return math.nan, self.core.pose()
-        if self._idle_pose is None:  # no target yet: q changes only on resync
-            self._idle_pose = self.core.pose()
-        return math.nan, self._idle_pose
+            self._recorder.record(self.count.ticks, now, stamp, state,
+                                  (self._pos_err, self._rot_err), q, dq,
+                                  self.count.last_lateness_ns, age_s, target, info, d)  # fmt: skip
 
     def _fault(self, code: int, target: Target, now: int) -> None:
         """A step that would have published a bad reference (undone by the core): halt.

@@ -36,7 +36,7 @@ from ik_service.trace.columns import (
     group_ticks_by_session,
 )
 from ik_service.trace.config import TraceConfig
-from ik_service.trace.recording import Recording, ensure_package_path
+from ik_service.trace.recording import Recording, ensure_package_path, skip_exit_flush
 from ik_service.trace.robot import urdf_file_of
 from ik_service.trace.scene import log_scene
 from ik_service.trace.views import SessionView, SolveView
@@ -136,6 +136,8 @@ class Tracer:
         self._flush_generation = 0
         self._in_pass = False
         self._stats = TraceStats()
+        self._closers: list[threading.Thread] = []
+        self._close_s = 30.0  # what a session's file gets to close (and compact) [s]
         self.run_name = config.resolved_run_name()
 
     # -- lifecycle ------------------------------------------------------------------------------
@@ -165,19 +167,42 @@ class Tracer:
         self._thread.start()
         return self
 
-    def close(self) -> None:
-        """Send what is pending, stop the logger thread and close every recording (idempotent)."""
+    def close(self, timeout_s: float = 30.0) -> bool:
+        """Send what is pending, stop the logger thread and close every recording (idempotent).
+
+        Waits at most about ``timeout_s`` [s]: a sink that cannot take the data in time (a
+        viewer that went away mid-run) is given up with a warning, and what it did not take is
+        dropped. Returns True when everything closed in time.
+        """
         if self._thread is None:
-            return
+            return True
+        deadline = time.monotonic() + timeout_s
+        self._close_s = timeout_s
         self._stop.set()
         self._wake.set()
-        self._thread.join(timeout=30.0)
+        self._thread.join(timeout=timeout_s)
         self._thread = None
+        closer = threading.Thread(
+            target=self._close_recordings, args=(timeout_s,), name="ik-trace-close", daemon=True
+        )
+        closer.start()
+        closer.join(max(0.0, deadline - time.monotonic()))
+        if closer.is_alive():
+            log.warning("tracing: the sinks did not finish within %g s; the rest is dropped",
+                        timeout_s)  # fmt: skip
+            skip_exit_flush()
+            return False
+        return True
+
+    def _close_recordings(self, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
         for sid in list(self._sessions):
             self._end_session(sid)
         if self._run is not None:
-            self._run.close()
+            self._run.close(timeout_s)
             self._run = None
+        for closer in self._closers:
+            closer.join(max(0.0, deadline - time.monotonic()))
 
     def __enter__(self) -> Tracer:
         return self.start()
@@ -276,7 +301,7 @@ class Tracer:
     # -- logger thread --------------------------------------------------------------------------
 
     def _loop(self) -> None:
-        interval = self.config.flush_interval_s
+        interval = self.config.logger_period_s
         while True:
             self._wake.wait(timeout=interval)
             with self._flushed:
@@ -399,9 +424,21 @@ class Tracer:
         return state
 
     def _end_session(self, sid: str) -> None:
-        state = self._sessions.pop(sid, None)
-        if state is not None and state.own_recording:
-            state.recording.close()
+        """Send the session's final layout, then close its own file (if it has one).
+
+        The layout is framed on its path with steady-state scales; the file closes and is
+        compacted on a thread of its own (off the logger thread).
+        """
+        state = self._sessions.get(sid)
+        if state is None:
+            return
+        self._send_blueprint(state.recording)
+        del self._sessions[sid]
+        if state.own_recording:
+            closer = threading.Thread(target=state.recording.close, args=(self._close_s,),
+                                      daemon=True, name=f"ik-trace-close-{sid}")  # fmt: skip
+            closer.start()
+            self._closers.append(closer)
 
     def _log_solve(self, ev: _SolveEvent, new_tabs: set[Recording]) -> None:
         assert self._run is not None

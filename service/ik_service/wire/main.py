@@ -25,6 +25,7 @@ from ik_contract.zconfig import (
 )
 
 from ik_service.errors import IKError
+from ik_service.wire import oplog
 from ik_service.wire.config import ServiceConfig, load_toml
 from ik_service.wire.logs import setup_logging
 
@@ -209,6 +210,11 @@ def attach_tracer(args: argparse.Namespace, service: Any) -> Any:
     return tracer
 
 
+TRACE_CLOSE_S = 1.0
+"""At shutdown the trace sinks get this long [s] to take what is pending (a viewer that went
+away is not waited for: SIGTERM stops the service within 2 s)."""
+
+
 def ros2_config(args: argparse.Namespace, cfg: ServiceConfig) -> Any:
     """The ROS 2 adapter's checked settings when it is enabled, else None (nothing imported).
 
@@ -273,6 +279,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     t0 = time.monotonic()
+    oplog.log_endpoints(zconf)
+    oplog.compile_kernels_if_cold()
     try:
         service = IKService(cfg, zconf)
     except IKError as exc:
@@ -289,7 +297,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             adapter.close()
         service.close()
         if tracer is not None:
-            tracer.close()
+            tracer.close(timeout_s=TRACE_CLOSE_S)
         return 1
     log.info("ready", extra={"startup_s": round(time.monotonic() - t0, 3)})
     try:
@@ -300,7 +308,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             adapter.close()
         service.close()
         if tracer is not None:
-            tracer.close()
+            tracer.close(timeout_s=TRACE_CLOSE_S)
     return 0
 
 
