@@ -202,9 +202,15 @@ def test_distance_mode_returns_a_solution_nearer_the_seed():
     for i in range(8):
         target = model.fk(model.random_values(rng))
         seed = model.random_values(rng)
-        fast = solver.solve(target, seed=seed, options=SolveOptions(rng_seed=i, max_restarts=20, timeout_ms=60_000.0))
+        fast = solver.solve(
+            target,
+            seed=seed,
+            options=SolveOptions(rng_seed=i, max_restarts=20, timeout_ms=60_000.0),
+        )
         near = solver.solve(
-            target, seed=seed, options=SolveOptions(rng_seed=i, max_restarts=20, timeout_ms=60_000.0, mode="distance")
+            target,
+            seed=seed,
+            options=SolveOptions(rng_seed=i, max_restarts=20, timeout_ms=60_000.0, mode="distance"),
         )
         assert near.success and fast.success
         d_fast = np.linalg.norm(fast.values - seed)
@@ -246,7 +252,6 @@ def test_second_tip_moves_only_its_arm():
     assert np.array_equal(res.values[left], seed[left])
 
 
-
 @pytest.mark.parametrize(
     "opts",
     [
@@ -277,9 +282,7 @@ def test_continuous_and_prismatic_joints(opts):
         x = model.random_values(rng)
         x[[3, 5]] += rng.choice([-2 * np.pi, 2 * np.pi], 2)  # continuous joints beyond one turn
         target = model.fk(x)
-        res = solver.solve(
-            target, options=SolveOptions(**BY_COUNT, error=opts.error)
-        )
+        res = solver.solve(target, options=SolveOptions(**BY_COUNT, error=opts.error))
         solved += res.success
         assert model.within_limits(res.values, tol=0.0)
         if res.success:

@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -13,13 +14,16 @@ import numpy as np
 import pinocchio as pin
 from scipy.spatial import cKDTree
 
+from ik_service.errors import InvalidTarget
 from ik_service.models.chain import Chain
 from ik_service.models.robot import RobotModel
 from ik_service.numerics.chain import fk_batch
 from ik_service.numerics.turns import nearest_turns
-from ik_service.solver import kernel, reference
+from ik_service.solver import kernel, reference, task_search
 from ik_service.solver.kernel import SearchStats
 from ik_service.solver.lm import LM_RECORD
+from ik_service.solver.task_search import TaskProblem
+from ik_service.solver.tasks import AxisBounds, FrameTask, Posture
 from ik_service.solver.types import IterationRecord, SolveOptions, SolveResult, Status
 
 _DEFAULT_OPTIONS = SolveOptions()
@@ -209,6 +213,79 @@ class IKSolver:
             elapsed_s=time.perf_counter() - t0,
             tip=ctx.chain.tip,
             trace=found.records,
+        )
+
+    def solve_tasks(
+        self,
+        tasks: Sequence[FrameTask],
+        seed: np.ndarray | None = None,
+        options: SolveOptions | None = None,
+        bounds: AxisBounds | None = None,
+        posture: Posture | None = None,
+    ) -> SolveResult:
+        """Solve for several tip targets at once, with per-axis bounds and a posture (all optional).
+
+        The search is :mod:`ik_service.solver.task_search` (Pinocchio and numpy; the plain
+        :meth:`solve` keeps its compiled kernel). Starts: the seed, the seed database's neighbours
+        of the first target (one tip only), then random values of every joint on a tip's chain.
+        ``options.error``, ``step`` and ``damping`` are not used (world-aligned error, LM damping);
+        in ``distance`` mode the solution nearest the posture (else the seed) is returned.
+
+        Returns:
+            The result; ``position_residual`` and ``rotation_residual`` are the worst tip's,
+            ``tasks`` holds every tip's, ``tip`` is the first target's.
+
+        Raises:
+            FrameNotFound: an unknown tip. InvalidTarget: no targets, or a tip given twice.
+            InvalidSeed: a seed or posture of the wrong size, not finite, or outside limits.
+        """
+        t0 = time.perf_counter()
+        opts = options or _DEFAULT_OPTIONS
+        if not tasks:
+            raise InvalidTarget("a task solve needs at least one tip target")
+        tips = [self.robot.check_tip(t.tip) for t in tasks]
+        if len(set(tips)) != len(tips):
+            raise InvalidTarget(f"each tip may have one target; got tips {tips}")
+        tasks = [dataclasses.replace(t, tip=tip) for t, tip in zip(tasks, tips, strict=True)]
+        seed_values = self._mid if seed is None else self.robot.check_values(seed, "seed")
+        if posture is not None:
+            values = self.robot.check_values(posture.values, "posture")
+            posture = dataclasses.replace(posture, values=values)
+        problem = TaskProblem(self.robot, tasks, opts, bounds, posture)
+        rng = np.random.default_rng(opts.rng_seed)
+        contexts = [self._tip(t) for t in tips]
+        db = self._database(contexts[0]) if len(tips) == 1 else None
+        near = db.nearest(tasks[0].target, 6) if db is not None else np.empty((0, 0))
+        every = task_search.starts(
+            self.robot, seed_values, contexts[0].chain.index, near,
+            np.unique(np.concatenate([c.chain.index for c in contexts])), rng,
+        )  # fmt: skip
+        starts = itertools.islice(every, opts.first_start, None)
+        reference = seed_values if posture is None else posture.values
+        limits = (self._lower, self._upper, self._wrap)
+        deadline = t0 + opts.timeout_ms * 1e-3
+        found = task_search.search(
+            problem, starts, reference, limits, deadline, opts.max_restarts - opts.first_start + 1
+        )
+        status = (
+            Status.SOLVED
+            if found.solved
+            else Status.TIMED_OUT
+            if found.timed_out
+            else Status.NO_SOLUTION
+        )
+        residuals = problem.residuals(found.final)
+        return SolveResult(
+            joint_names=list(self._names),
+            values=found.values,
+            status=status,
+            position_residual=max(r.position for r in residuals),
+            rotation_residual=max(r.rotation for r in residuals),
+            iterations=found.iterations,
+            restarts=max(found.attempts + opts.first_start - 1, 0),
+            elapsed_s=time.perf_counter() - t0,
+            tip=tips[0],
+            tasks=residuals,
         )
 
     def _solve_fast(

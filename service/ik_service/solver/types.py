@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 from dataclasses import dataclass, field
@@ -13,6 +14,7 @@ import pinocchio as pin
 from ik_service.errors import InvalidOptions, InvalidTarget
 from ik_service.numerics.records import record
 from ik_service.solver.kernel import KernelParams
+from ik_service.solver.tasks import TaskResidual
 
 ErrorConvention = Literal["world", "body"]
 StepForm = Literal["task", "joint"]
@@ -177,6 +179,7 @@ class SolveResult:
         elapsed_s: wall time of the solve [s].
         tip: the tip frame solved for.
         trace: per-iteration records when ``SolveOptions.record`` is set.
+        tasks: per-tip residuals of a task solve (``IKSolver.solve_tasks``); empty otherwise.
 
     """
 
@@ -190,6 +193,7 @@ class SolveResult:
     elapsed_s: float
     tip: str
     trace: list[IterationRecord] = field(default_factory=list)
+    tasks: list[TaskResidual] = field(default_factory=list)
 
     @property
     def success(self) -> bool:
@@ -198,7 +202,7 @@ class SolveResult:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-data form (joint values as a list)."""
-        return {
+        out: dict[str, Any] = {
             "joint_names": list(self.joint_names),
             "values": [float(x) for x in self.values],
             "status": self.status.value,
@@ -210,6 +214,9 @@ class SolveResult:
             "elapsed_s": self.elapsed_s,
             "tip": self.tip,
         }
+        if self.tasks:
+            out["tasks"] = [dataclasses.asdict(t) for t in self.tasks]
+        return out
 
 
 def parse_pose(
