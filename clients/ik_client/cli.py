@@ -6,6 +6,8 @@
     ik describe panda
     ik fk panda --q 0 0 0 -1.5 0 1.5 0
     ik solve panda --pos 0.4 0.1 0.5 --quat 1 0 0 0 [--seed ...] [--json]
+    ik solve panda --pos ... --quat ... --free-axis rz [--bound z 0.002] [--posture Q ...]
+    ik solve baxter --task left_gripper X Y Z QX QY QZ QW --task right_gripper ... [WEIGHT]
     ik bench panda --n 1000
     ik register my_arm arm.urdf --tip tool0 [--lock J ...] [--replace]
     ik unregister my_arm
@@ -34,6 +36,7 @@ from ik_contract.zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, options_f
 from ik_client.client import IKClient
 from ik_client.errors import AccessDeniedError, IKClientError, ServiceError, TransportError
 from ik_client.figure_eight import add_stream_parser, cmd_stream
+from ik_client.tasks import AXES, axes, task
 from ik_client.types import ModelInfo, SolveResult
 
 
@@ -81,7 +84,16 @@ def _result_json(r: SolveResult) -> dict[str, Any]:
         "restarts": r.restarts,
         "solve_us": r.solve_us,
         "tip": r.tip,
-    }
+    } | (
+        {
+            "tasks": [
+                {"tip": t.tip, "residual": {"position": t.position, "rotation": t.rotation}}
+                for t in r.tasks
+            ]
+        }
+        if r.tasks
+        else {}
+    )
 
 
 def cmd_models(ik: IKClient, args: argparse.Namespace) -> int:
@@ -144,12 +156,60 @@ def _solve_kwargs(args: argparse.Namespace) -> dict[str, Any]:
         kw["tolerance"] = tuple(args.tol)
     if args.seed is not None:
         kw["seed"] = list(args.seed)
+    if args.free_axis or args.bound:
+        bounds = {axis: float(value) for axis, value in args.bound or ()}
+        kw["axes"] = axes(args.free_axis or (), bounds, args.axes_frame)
+    if args.posture is not None:
+        kw["posture"] = list(args.posture)
+        kw["posture_weight"] = args.posture_weight
     return kw
 
 
+def _tasks_of(given: list[list[str]]) -> list[dict[str, Any]]:
+    """``--task TIP X Y Z QX QY QZ QW [WEIGHT]`` values -> ``tasks`` entries (ValueError if bad)."""
+    out = []
+    for t in given:
+        if len(t) not in (8, 9):
+            raise ValueError(f"--task takes TIP X Y Z QX QY QZ QW [WEIGHT], got {' '.join(t)}")
+        v = [float(x) for x in t[1:]]
+        out.append(task(t[0], (v[:3], v[3:7]), v[7] if len(v) == 8 else None))
+    return out
+
+
+def _task_arguments(s: argparse.ArgumentParser) -> None:
+    """The ``ik solve`` flags of task solves (several tips, axis bounds, posture)."""
+    s.add_argument(
+        "--task", action="append", nargs="+", metavar="TIP X Y Z QX QY QZ QW [WEIGHT]",
+        help="a tip's target (repeat once per tip: one solve for all of them)",
+    )  # fmt: skip
+    s.add_argument(
+        "--free-axis", action="append", choices=AXES, metavar="AXIS",
+        help=f"an axis of the pose error left free, one of {', '.join(AXES)} (repeatable)",
+    )  # fmt: skip
+    s.add_argument(
+        "--bound", action="append", nargs=2, metavar=("AXIS", "VALUE"),
+        help="a bound on one axis of the pose error [m or rad] (repeatable)",
+    )  # fmt: skip
+    s.add_argument(
+        "--axes-frame", choices=("tip", "base"), default="tip",
+        help="frame of --free-axis and --bound: the target's axes (tip) or the base's",
+    )  # fmt: skip
+    s.add_argument("--posture", type=float, nargs="+", help="preferred joint values, model order")
+    s.add_argument("--posture-weight", type=float, help="the posture's pull (default 0.01)")
+
+
 def cmd_solve(ik: IKClient, args: argparse.Namespace) -> int:
-    """``ik solve MODEL --pos X Y Z --quat X Y Z W``."""
-    r = ik.solve(args.model, args.pos, args.quat, **_solve_kwargs(args))
+    """``ik solve MODEL --pos X Y Z --quat X Y Z W``, or ``--task ...`` once per tip."""
+    kw = _solve_kwargs(args)
+    if args.task:
+        if args.pos is not None or args.quat is not None or args.tip is not None:
+            raise ValueError("give either --task (once per tip) or --pos/--quat/--tip")
+        kw.pop("tip")
+        r = ik.solve_tasks(args.model, _tasks_of(args.task), **kw)
+    elif args.pos is None or args.quat is None:
+        raise ValueError("ik solve needs --pos and --quat, or --task once per tip")
+    else:
+        r = ik.solve(args.model, args.pos, args.quat, **kw)
     if args.json:
         print(json.dumps(_result_json(r), indent=2))
         return 0 if r.success else 1
@@ -160,6 +220,8 @@ def cmd_solve(ik: IKClient, args: argparse.Namespace) -> int:
         f"residual: position {r.position_residual:.3g} m, rotation {r.rotation_residual:.3g} rad; "
         f"{r.iterations} iterations, {r.restarts} restarts, {r.solve_us:.0f} us solve"
     )
+    for t in r.tasks:
+        print(f"  tip {t.tip}: position {t.position:.3g} m, rotation {t.rotation:.3g} rad")
     return 0 if r.success else 1
 
 
@@ -291,13 +353,12 @@ def parser() -> argparse.ArgumentParser:
         )
         s.add_argument("model")
         if name == "solve":
-            s.add_argument("--pos", type=float, nargs=3, required=True, metavar=("X", "Y", "Z"))
-            s.add_argument(
-                "--quat", type=float, nargs=4, required=True, metavar=("X", "Y", "Z", "W")
-            )
+            s.add_argument("--pos", type=float, nargs=3, metavar=("X", "Y", "Z"))
+            s.add_argument("--quat", type=float, nargs=4, metavar=("X", "Y", "Z", "W"))
             s.add_argument("--seed", type=float, nargs="+", help="seed joint values in model order")
             s.add_argument("--tol", type=float, nargs=2, metavar=("POS", "ROT"), help="[m] [rad]")
             s.add_argument("--solve-mode", choices=("speed", "distance"), dest="solve_mode")
+            _task_arguments(s)
         else:
             s.add_argument("--n", type=int, default=200, help="number of solves")
         s.add_argument("--tip")

@@ -48,6 +48,7 @@ from ik_client.errors import (
     ProtocolError,
     error_for,
 )
+from ik_client.tasks import TaskSolves
 from ik_client.types import (
     FKResult,
     ModelInfo,
@@ -68,7 +69,7 @@ def _deadline_ms(timeout_s: float, timeout_ms: float | None) -> float:
     return max(float(timeout_ms or 5.0), round(timeout_s * 1000.0 * DEADLINE_SHARE, 3))
 
 
-class IKClient:
+class IKClient(TaskSolves):
     """A zenoh session talking to IK service instances (a context manager).
 
     Args:
@@ -286,6 +287,9 @@ class IKClient:
         rng_seed: int | None = None,
         max_iterations: int | None = None,
         timeout: float | None = None,
+        axes: dict[str, Any] | None = None,
+        posture: Any = None,
+        posture_weight: float | None = None,
     ) -> SolveResult:
         """Solve IK for one target.
 
@@ -303,6 +307,9 @@ class IKClient:
             max_iterations: iterations per attempt.
             timeout: transport timeout [s] (default: client timeout + the time budget); the
                 service is told to give up at most of it (``deadline_ms``).
+            axes: per-axis tolerance bounds (:func:`ik_client.tasks.axes`), or None.
+            posture: preferred joint values (``{name: value}`` or model order), or None.
+            posture_weight: the posture's weight (default: the service's).
 
         Returns:
             The result; ``success`` is False (with the best approximation) for NO_IK_SOLUTION and
@@ -313,7 +320,13 @@ class IKClient:
             tolerance, weights, tip=tip, timeout_ms=timeout_ms, mode=mode, rng_seed=rng_seed,
             max_iterations=max_iterations,
         )  # fmt: skip
+        body |= self._task_fields(model, body, axes, posture, posture_weight)
         body["target"] = target
+        return self._solve_one(model, body, timeout, timeout_ms)
+
+    def _solve_one(
+        self, model: str, body: dict[str, Any], timeout: float | None, timeout_ms: float | None
+    ) -> SolveResult:
         if timeout is None:
             timeout = self.timeout + (timeout_ms or 5.0) / 1000.0
         body["deadline_ms"] = _deadline_ms(timeout, timeout_ms)
@@ -336,14 +349,17 @@ class IKClient:
         rng_seed: int | None = None,
         max_iterations: int | None = None,
         timeout: float | None = None,
+        axes: dict[str, Any] | None = None,
+        posture: Any = None,
+        posture_weight: float | None = None,
     ) -> list[SolveResult]:
         """Solve many targets in one request; results in the order of ``targets``.
 
         Args:
             model: model id.
             targets: each a :class:`Pose`, ``(position, orientation)`` or a wire pose map.
-            seed, tip, timeout_ms, tolerance, weights, mode, rng_seed, max_iterations: as
-                :meth:`solve`, applied to every target.
+            seed, tip, timeout_ms, tolerance, weights, mode, rng_seed, max_iterations, axes,
+                posture, posture_weight: as :meth:`solve`, applied to every target.
             timeout: transport timeout [s] (default scales with the batch and the time budget);
                 the service is told to give up at most of it (``deadline_ms``): targets it could
                 not start by then come back TIMED_OUT without a solution.
@@ -356,6 +372,7 @@ class IKClient:
             tolerance, weights, tip=tip, timeout_ms=timeout_ms, mode=mode, rng_seed=rng_seed,
             max_iterations=max_iterations,
         )  # fmt: skip
+        body |= self._task_fields(model, body, axes, posture, posture_weight)
         body["targets"] = wire
         if timeout is None:
             timeout = self.timeout + len(wire) * (timeout_ms or 5.0) / 1000.0

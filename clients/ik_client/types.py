@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 from ik_client.errors import CODES, error_for
 
@@ -124,6 +124,16 @@ class Unregistered:
         return cls(str(r["model"]), int(r.get("sessions_closed", 0)), str(r.get("service", "")))
 
 
+class TaskResidual(NamedTuple):
+    """One tip's residuals in a solve of several tips."""
+
+    tip: str
+    position: float
+    """[m]"""
+    rotation: float
+    """[rad]"""
+
+
 @dataclass(eq=False)
 class SolveResult:
     """One solve's outcome.
@@ -141,7 +151,9 @@ class SolveResult:
         iterations: solver iterations.
         restarts: solver restarts.
         solve_us: solver time [us].
-        tip: tip frame solved for.
+        tip: tip frame solved for (the first tip of a solve of several).
+        tasks: per-tip residuals of a solve of several tips (``(tip, position [m], rotation
+            [rad])``), empty otherwise.
     """
 
     code: int
@@ -156,6 +168,7 @@ class SolveResult:
     restarts: int = 0
     solve_us: float = math.nan
     tip: str = ""
+    tasks: tuple[TaskResidual, ...] = ()
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
 
     @property
@@ -195,6 +208,14 @@ class SolveResult:
             restarts=int(r.get("restarts", 0)),
             solve_us=float(r.get("solve_us", math.nan)),
             tip=str(r.get("tip", "")),
+            tasks=tuple(
+                TaskResidual(
+                    str(t["tip"]),
+                    float(t["residual"]["position"]),
+                    float(t["residual"]["rotation"]),
+                )
+                for t in r.get("tasks", ())
+            ),
             raw=r,
         )
 
@@ -256,6 +277,7 @@ __all__ = [
     "ModelInfo",
     "Pose",
     "SolveResult",
+    "TaskResidual",
     "Unregistered",
     "as_joints",
     "as_pose",

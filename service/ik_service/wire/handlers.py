@@ -6,13 +6,14 @@ They are shared by the service process (info, fk, register) and the worker proce
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import pinocchio as pin
 
 from ik_service.errors import InvalidOptions, TooLarge
 from ik_service.models import Registry, RobotModel
+from ik_service.solver.tasks import AxisBounds, FrameTask, Posture
 from ik_service.solver.types import SolveOptions, SolveResult, make_pose, pose_to_lists
 from ik_service.wire.codec import body
 from ik_service.wire.codes import STATUS_CODES, Code
@@ -102,7 +103,9 @@ def base_options(request: dict[str, Any], limits: Limits, record: bool = False) 
 
 def _freeze(value: Any) -> Any:
     if isinstance(value, dict):
-        return tuple(sorted(value.items()))
+        return tuple(sorted((k, _freeze(v)) for k, v in value.items()))
+    if isinstance(value, list):
+        return tuple(_freeze(v) for v in value)
     return value
 
 
@@ -208,6 +211,59 @@ def seed(robot: RobotModel, request: dict[str, Any]) -> np.ndarray | None:
     return None if s is None else joints_of(robot, s, "seed")
 
 
+class TaskExtras(NamedTuple):
+    """The options of a solve request that make it a task solve (``IKSolver.solve_tasks``)."""
+
+    bounds: AxisBounds | None
+    posture: Posture | None
+
+
+def is_task_solve(request: dict[str, Any]) -> bool:
+    """True when a solve request has ``tasks``, a ``posture`` or ``tolerance.axes``."""
+    return "tasks" in request or "posture" in request or "axes" in (request.get("tolerance") or {})
+
+
+def task_extras(robot: RobotModel, request: dict[str, Any]) -> TaskExtras | None:
+    """Per-axis bounds and posture of a request, or None when it has neither nor ``tasks``.
+
+    Raises:
+        InvalidOptions: a bad bound or posture weight. InvalidSeed, JointNotFound: a bad posture.
+    """
+    axes = (request.get("tolerance") or {}).get("axes")
+    post = request.get("posture")
+    if not is_task_solve(request):
+        return None
+    bounds = None
+    if axes is not None:
+        bounds = AxisBounds.of(axes.get("bounds"), axes.get("free", ()), axes.get("frame", "tip"))
+    posture = None
+    if post is not None:
+        values = joints_of(robot, post["joints"], "posture")
+        posture = Posture(values, float(post.get("weight", Posture.weight)))
+    return TaskExtras(bounds, posture)
+
+
+def frame_tasks(
+    request: dict[str, Any],
+    target: dict[str, Any] | None,
+    tip: str,
+    where: str = "target",
+) -> list[FrameTask]:
+    """The tip targets of a task solve: the request's ``tasks``, else ``target`` at ``tip``.
+
+    Raises:
+        InvalidTarget: a target that is not finite or unit, or a bad weight.
+    """
+    if target is not None:
+        return [FrameTask(tip, target_pose(target, where))]
+    return [
+        FrameTask(
+            t["tip"], target_pose(t["target"], f"tasks[{i}].target"), float(t.get("weight", 1.0))
+        )
+        for i, t in enumerate(request["tasks"])
+    ]
+
+
 def result_fields(result: SolveResult) -> dict[str, Any]:
     """The solve-result fields of a :class:`SolveResult` (code, solution, residuals, counts)."""
     code = STATUS_CODES[result.status]
@@ -228,6 +284,17 @@ def result_fields(result: SolveResult) -> dict[str, Any]:
         "restarts": int(result.restarts),
         "solve_us": float(result.elapsed_s) * 1e6,
         "tip": result.tip,
+    } | _task_fields(result)
+
+
+def _task_fields(result: SolveResult) -> dict[str, Any]:
+    if not result.tasks:
+        return {}
+    return {
+        "tasks": [
+            {"tip": t.tip, "residual": {"position": t.position, "rotation": t.rotation}}
+            for t in result.tasks
+        ]
     }
 
 
@@ -303,11 +370,14 @@ __all__ = [
     "check_work",
     "deadline_ms",
     "fk",
+    "frame_tasks",
     "info",
+    "is_task_solve",
     "joints_of",
     "options",
     "register",
     "result_fields",
     "seed",
     "target_pose",
+    "task_extras",
 ]

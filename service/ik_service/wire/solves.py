@@ -199,6 +199,7 @@ class Solves:
         if (
             solver is None
             or s.request.get("mode") == "distance"
+            or handlers.is_task_solve(s.request)  # several tips, bounds or posture: a worker's
             or s.request.get("max_iterations", 0) > FAST_MAX_ITERATIONS
             or not self._local_lock.acquire(blocking=False)
         ):

@@ -137,7 +137,12 @@ class SolverState:
             )
         seed = handlers.seed(robot, request)
         tip = robot.check_tip(request.get("tip"))
-        targets = request["targets"] if "targets" in request else [request["target"]]
+        extras = handlers.task_extras(robot, request)
+        targets: list[dict[str, Any] | None]
+        if "tasks" in request:
+            targets = [None]
+        else:
+            targets = request["targets"] if "targets" in request else [request["target"]]
         results: list[dict[str, Any]] = []
         traces: list[Any] = []
         check_pose = ik_contract.definition_validator("pose") if offset is not None else None
@@ -153,13 +158,19 @@ class SolverState:
                     except ik_contract.JsonSchemaValueException as exc:
                         path = ["targets", offset + i, *ik_contract.error_path(exc)]  # type: ignore[operator]
                         raise MalformedRequest(f"{where}: {exc.message}", path) from None
-                res = solver.solve(handlers.target_pose(t, where), seed, opts, tip)
+                if extras is not None:
+                    tasks = handlers.frame_tasks(request, t, tip, where)
+                    res = solver.solve_tasks(tasks, seed, opts, extras.bounds, extras.posture)
+                else:
+                    assert t is not None  # only a request with tasks has no target
+                    res = solver.solve(handlers.target_pose(t, where), seed, opts, tip)
             except IKError as exc:
                 results.append(result_item(exc))
                 continue
             results.append(handlers.result_fields(res))
             if trace:
-                traces.append(trace_of(model, request, (offset or 0) + i, t, seed, res))
+                shown = t if t is not None else request["tasks"][0]["target"]
+                traces.append(trace_of(model, request, (offset or 0) + i, shown, seed, res))
         return results, traces
 
     def handle(self, job: jobs.Job) -> jobs.Answer:
