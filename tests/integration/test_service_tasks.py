@@ -92,7 +92,7 @@ def test_free_yaw_and_posture_over_the_wire(service: Service, raw: Raw) -> None:
         assert all(b.success for b in batch)
         with pytest.raises(InvalidSeedError, match="posture"):
             ik.solve("panda", *turned_pose, posture=[9.0] * 7, **GENEROUS)
-        with pytest.raises(MalformedRequestError, match="posture.weight"):
+        with pytest.raises(MalformedRequestError, match=r"posture\.weight"):
             ik.solve("panda", *turned_pose, posture=REST, posture_weight=-1.0)
 
 
