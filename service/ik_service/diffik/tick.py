@@ -37,6 +37,7 @@ import pinocchio as pin
 from ik_service.diffik import _kernels
 from ik_service.diffik.limits import acceleration_limits, input_bounds, velocity_limits
 from ik_service.diffik.params import SessionParams
+from ik_service.diffik.tasks import SessionTasks, TaskStepper
 from ik_service.errors import InvalidTarget
 from ik_service.models.robot import RobotModel
 from ik_service.numerics.lie import quaternion
@@ -172,6 +173,21 @@ class DiffIK:
         )
         self.params = params
         self.set_params(params)
+        self._tasks: TaskStepper | None = None
+
+    def set_tasks(self, tasks: SessionTasks | None) -> None:
+        """Steer further tips and/or keep a posture (:mod:`.tasks`); None: the plain tick.
+
+        Raises:
+            FrameNotFound: an unknown tip. InvalidOptions: a tip given twice.
+            InvalidSeed: a posture of the wrong size or outside the limits.
+        """
+        self._tasks = None if tasks is None else TaskStepper(self, tasks)
+
+    @property
+    def tasks(self) -> TaskStepper | None:
+        """The stacked-task step in use, or None (the plain tick)."""
+        return self._tasks
 
     # -- parameters ------------------------------------------------------------------------------
 
@@ -262,7 +278,10 @@ class DiffIK:
             R_d = np.ascontiguousarray(pin.exp3(advance * twist[3:]) @ R_d)
         np.copyto(self._q_prev, self.q)
         np.copyto(self._dq_prev, self.dq)
-        scale, clamped, accel = self._step(R_d, p_d, twist, dt)
+        if self._tasks is None:
+            scale, clamped, accel = self._step(R_d, p_d, twist, dt)
+        else:
+            scale, clamped, accel = self._tasks.step(self, R_d, p_d, twist, dt)
         fault = self._check()
         return StepInfo(self._R, self._p, self._e, self._J, scale, clamped, accel, fault)
 
@@ -372,18 +391,32 @@ class DiffIK:
     # -- internals -------------------------------------------------------------------------------
 
     def _qp(self, J: np.ndarray, V: np.ndarray, dt: float) -> tuple[np.ndarray, int]:
-        import daqp  # imported lazily: only QP sessions pay for it
-
         P, c, lb, ub = self._qp_buf
         _kernels.qp_problem(
             J, V, self.rho, self.vmax, self.amax, self.lo, self.hi, self.q, self.dq, dt,
             P, c, lb, ub,
         )  # fmt: skip
+        return self._solve_qp(P, c, lb, ub, J, V, dt)
+
+    def _solve_qp(
+        self,
+        P: np.ndarray,
+        c: np.ndarray,
+        lb: np.ndarray,
+        ub: np.ndarray,
+        J: np.ndarray,
+        V: np.ndarray,
+        dt: float,
+    ) -> tuple[np.ndarray, int]:
+        """Solve the QP; if the solver fails, the DLS step of ``J``, ``V`` within the limits."""
+        import daqp  # imported lazily: only QP sessions pay for it
+
         dq, _, flag, _ = daqp.solve(P, c, self._qp_A, ub, lb)
         active = _kernels.clip_active(dq, lb, ub) if flag >= 1 else -1
         if active < 0:
             self._qp_failures += 1
-            dq = J.T @ np.linalg.solve(J @ J.T + max(self.rho, 1e-9) * self._eye6, V)
+            eye = self._eye6 if J.shape[0] == 6 else np.eye(J.shape[0])
+            dq = J.T @ np.linalg.solve(J @ J.T + max(self.rho, 1e-9) * eye, V)
             ratio = float(np.max(np.abs(dq) * self.inv_vmax))
             if ratio > 1.0:
                 dq /= ratio
