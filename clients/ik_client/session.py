@@ -87,7 +87,10 @@ def open_session(
         initial: initial joints ``{"name": [...], "position": [...]}``.
         **params: session parameters (``tip``, ``rate_hz``, ``tau``, ``damping``,
             ``velocity_scale``, ``limit_margin``, ``stale_timeout``, ``halt_time``,
-            ``idle_timeout``, ``liveliness_grace``, ``solver``, ``exact_jacobian``).
+            ``idle_timeout``, ``liveliness_grace``, ``solver``, ``exact_jacobian``), and the
+            stacked tasks: ``tips=[{"tip": ..., "weight": ...}]`` (further tips, given targets
+            with :meth:`Session.send_target`'s ``tips``) and ``posture={"joints": {...},
+            "gain": k, "weight": w}`` (a rest posture kept in the null space).
 
     Raises:
         ServiceError: (a typed subclass) the service refused: unknown model, bad parameter,
@@ -159,12 +162,18 @@ class Session:
 
     # -- streams ---------------------------------------------------------------------------------
 
-    def send_target(self, pose: Pose, twist: Sequence[float] | None = None) -> int:
+    def send_target(
+        self,
+        pose: Pose,
+        twist: Sequence[float] | None = None,
+        tips: Mapping[str, Pose] | None = None,
+    ) -> int:
         """Publish a target pose (and an optional world-aligned feed-forward twist).
 
         Args:
             pose: ``{"position": [x, y, z], "orientation": [qx, qy, qz, qw]}`` [m] or a tuple.
             twist: ``[vx, vy, vz, wx, wy, wz]`` [m/s, rad/s].
+            tips: targets of the further tips the session was opened with, ``{tip: pose}``.
 
         Returns:
             The message's ``seq``.
@@ -179,6 +188,8 @@ class Session:
         }
         if twist is not None:
             msg["twist"] = [float(v) for v in twist]
+        if tips:
+            msg["tips"] = [{"tip": tip, "pose": _pose_map(p)} for tip, p in tips.items()]
         self._target_pub.put(msgpack.packb(msg))
         return self._seq
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import subprocess
+import time
 from collections.abc import Iterator
 
 import ik_contract
@@ -132,3 +133,40 @@ def test_cli_solves_several_tips_and_a_free_axis(service: Service, raw: Raw) -> 
     assert free.returncode == 0 and "SUCCESS" in free.stdout, free.stderr
     bad = subprocess.run([*args, "baxter", "--task", "left_gripper", "1", "2"], **run)
     assert bad.returncode == 2 and "--task takes" in bad.stderr
+
+
+def test_a_session_steers_both_grippers_of_baxter_with_a_posture(service: Service, raw: Raw):
+    with IKClient(service.endpoint) as ik:
+        names, q0 = near_middle(ik, 4)
+        initial = {"name": names, "position": q0}
+        posture = {"joints": initial, "gain": 1.0}
+        goals = {}
+        for tip, dp in (("left_gripper", [0.04, 0.0, 0.03]), ("right_gripper", [0.0, -0.04, 0.03])):
+            p = fk(raw, "baxter", names, q0, tip)
+            goals[tip] = {
+                "position": list(np.add(p["position"], dp)),
+                "orientation": p["orientation"],
+            }
+        with ik.open_session(
+            "baxter", tip="left_gripper", rate_hz=100, initial=initial,
+            tips=[{"tip": "right_gripper"}], posture=posture,
+        ) as sess:  # fmt: skip
+            last = None
+            for _ in range(300):  # 3 s of targets at 100 Hz (stale after 0.1 s without one)
+                sess.send_target(
+                    goals["left_gripper"], tips={"right_gripper": goals["right_gripper"]}
+                )
+                refs = sess.drain()
+                last = refs[-1] if refs else last
+                st = sess.status
+                if last is not None and st is not None and (st.get("pos_err") or 1) < 1e-4:
+                    break
+                time.sleep(0.01)
+            assert last is not None
+            q = list(last["position"])
+            sess.send_target(goals["left_gripper"], tips={"nose": goals["right_gripper"]})
+            st = sess.wait_status(lambda s: s.get("rejected", 0) >= 1, timeout=10.0)
+            assert st is not None and "not steered" in st.get("last_error", "")
+    for tip, goal in goals.items():
+        got = fk(raw, "baxter", names, q, tip)
+        assert np.linalg.norm(np.subtract(got["position"], goal["position"])) < 1e-3, tip

@@ -38,6 +38,7 @@ class TargetCommand(NamedTuple):
             or None.
         position: the position as sent [m] (for traces).
         orientation: the quaternion as sent, ``[x, y, z, w]`` (for traces).
+        others: targets of the session's further tips (``diffik.tasks``), possibly none.
     """
 
     seq: int
@@ -46,6 +47,15 @@ class TargetCommand(NamedTuple):
     twist: np.ndarray | None
     position: list[float]
     orientation: list[float]
+    others: tuple[TipTarget, ...] = ()
+
+
+class TipTarget(NamedTuple):
+    """The target of one further tip of a session: rotation (3, 3), position (3,) [m], world."""
+
+    tip: str
+    R: np.ndarray
+    p: np.ndarray
 
 
 @dataclass(frozen=True)

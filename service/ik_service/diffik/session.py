@@ -314,6 +314,7 @@ class Session:
             assert target is not None
             cmd = target.command
             advance = age_ns / 1e9 if age_ns else 0.0
+            core.set_tip_targets(cmd.others)
             info = core.track((cmd.R, cmd.p), cmd.twist, self.dt, advance)
             if not info.fault:
                 self._errors(info.e)

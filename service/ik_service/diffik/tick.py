@@ -29,6 +29,7 @@ error obeys ``de/dt = -K e`` to first order: it decays at the time constants ``t
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import NamedTuple, TypeAlias
 
 import numpy as np
@@ -37,8 +38,9 @@ import pinocchio as pin
 from ik_service.diffik import _kernels
 from ik_service.diffik.limits import acceleration_limits, input_bounds, velocity_limits
 from ik_service.diffik.params import SessionParams
+from ik_service.diffik.records import TipTarget
 from ik_service.diffik.tasks import SessionTasks, TaskStepper
-from ik_service.errors import InvalidTarget
+from ik_service.errors import InvalidOptions, InvalidTarget
 from ik_service.models.robot import RobotModel
 from ik_service.numerics.lie import quaternion
 
@@ -183,6 +185,19 @@ class DiffIK:
             InvalidSeed: a posture of the wrong size or outside the limits.
         """
         self._tasks = None if tasks is None else TaskStepper(self, tasks)
+
+    def set_tip_targets(self, targets: Sequence[TipTarget]) -> None:
+        """Targets of further tips (see :meth:`set_tasks`); each must be one this core steers.
+
+        Raises:
+            InvalidOptions: a tip this core does not steer.
+        """
+        if not targets:
+            return
+        if self._tasks is None:
+            raise InvalidOptions(f"this session steers only its tip '{self.tip}'")
+        for t in targets:
+            self._tasks.set_target(t.tip, t.R, t.p)
 
     @property
     def tasks(self) -> TaskStepper | None:

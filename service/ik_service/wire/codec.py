@@ -18,7 +18,8 @@ import ik_contract
 import msgpack
 import numpy as np
 
-from ik_service.diffik.records import Reference, StatusReport, TargetCommand
+from ik_service.diffik.records import Reference, StatusReport, TargetCommand, TipTarget
+from ik_service.diffik.tasks import SessionTasks
 from ik_service.errors import IKError, InvalidTarget, MalformedRequest, TooLarge, UnsupportedVersion
 from ik_service.models.robot import RobotModel
 from ik_service.solver.types import parse_pose
@@ -212,7 +213,34 @@ def target_command(msg: Mapping[str, Any]) -> TargetCommand:
         twist = np.asarray(raw, dtype=float).reshape(-1)
         if twist.shape != (6,) or not np.all(np.isfinite(twist)):
             raise InvalidTarget("twist must be 6 finite numbers [vx, vy, vz, wx, wy, wz]")
-    return TargetCommand(int(msg["seq"]), R, p, twist, list(position), list(orientation))
+    others = tuple(
+        TipTarget(t["tip"], *parse_pose(t["pose"]["position"], t["pose"]["orientation"],
+                                        f"tips[{i}] pose"))
+        for i, t in enumerate(msg.get("tips", ()))
+    )  # fmt: skip
+    return TargetCommand(int(msg["seq"]), R, p, twist, list(position), list(orientation), others)
+
+
+def session_tasks(robot: RobotModel, req: Mapping[str, Any]) -> SessionTasks | None:
+    """The further tips and posture of a session open request, or None when it has neither.
+
+    Raises:
+        InvalidSeed, JointNotFound: a bad posture. InvalidOptions: a bad weight or gain.
+    """
+    if "tips" not in req and "posture" not in req:
+        return None
+    tips = tuple((t["tip"], float(t.get("weight", 1.0))) for t in req.get("tips", ()))
+    post = req.get("posture")
+    if post is None:
+        return SessionTasks(tips)
+    joints = post["joints"]
+    values = robot.values_from_named(list(joints["name"]), list(joints["position"]), "posture")
+    return SessionTasks(
+        tips,
+        values,
+        float(post.get("gain", SessionTasks.posture_gain)),
+        float(post.get("weight", SessionTasks.posture_weight)),
+    )
 
 
 def state_values(robot: RobotModel, msg: Mapping[str, Any]) -> tuple[int, np.ndarray]:

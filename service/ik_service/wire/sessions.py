@@ -216,6 +216,7 @@ class SessionManager:
         if "initial" in req:
             joints = req["initial"]
             initial = robot.values_from_named(joints["name"], joints["position"], "initial")
+        tasks = codec.session_tasks(robot, req)
         with self._lock:
             if len(self._live) >= self.config.max_sessions:
                 raise errors.SessionLimit(self.config.max_sessions)
@@ -227,6 +228,8 @@ class SessionManager:
         entities: list[Any] = []
         try:
             live = self._declare(z, model, sid, token, skeys, robot, params, initial, entities)
+            if tasks is not None:  # before the first tick
+                live.session.core.set_tasks(tasks)
         except BaseException:
             for e in entities:
                 _undeclare_quietly(e)
@@ -290,6 +293,12 @@ class SessionManager:
         def on_target(sample: zenoh.Sample) -> None:
             try:
                 cmd = codec.target_command(codec.stream(sample.payload.to_bytes(), "target", token))
+                steered = sess.core.tasks.tips if sess.core.tasks is not None else ()
+                stray = [t.tip for t in cmd.others if t.tip not in steered]
+                if stray:
+                    raise errors.InvalidTarget(
+                        f"tips {stray} are not steered by this session; it steers {list(steered)}"
+                    )
             except (codec.Rejected, errors.IKError) as exc:
                 sess.reject(str(exc))
             else:
