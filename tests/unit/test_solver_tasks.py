@@ -166,3 +166,35 @@ def test_bad_task_inputs_are_refused_with_what_is_valid():
         AxisBounds.of(free=["yaw"])
     with pytest.raises(InvalidOptions, match=">= 0"):
         AxisBounds(np.array([-1.0, 0, 0, 0, 0, 0]))
+
+
+@pytest.mark.parametrize("extras", ["none", "bounds", "posture", "both"])
+def test_the_compiled_attempt_follows_the_pinocchio_reference(extras):
+    """Same start, same problem: the kernel and the numpy/Pinocchio attempt end at one point."""
+    from ik_service.solver.task_search import TaskProblem
+
+    rng = np.random.default_rng(17)
+    q = BAXTER.random_values(rng)
+    tasks = [
+        FrameTask(t, BAXTER.fk(q, t), w) for t, w in (("left_gripper", 1.0), ("right_gripper", 2.0))
+    ]
+    bounds = (
+        AxisBounds.of({"x": 0.01, "ry": 0.05}, free=["rz"])
+        if extras in ("bounds", "both")
+        else None
+    )
+    posture = Posture(BAXTER.random_values(rng), 0.05) if extras in ("posture", "both") else None
+    problem = TaskProblem(BAXTER, tasks, SolveOptions(), bounds, posture)
+    limits = (BAXTER.lower, BAXTER.upper, BAXTER.full_turn.copy())
+    agree = 0
+    for _ in range(6):
+        start = BAXTER.random_values(rng)
+        fast = problem.attempt(start, *limits)
+        slow = problem.reference_attempt(start, *limits)
+        same = bool(np.allclose(fast.x, slow.x, atol=1e-6)) and fast.iterations == slow.iterations
+        if same:
+            assert fast.converged == slow.converged
+            np.testing.assert_allclose(fast.final.position, slow.final.position, atol=1e-6)
+            np.testing.assert_allclose(fast.final.rotation, slow.final.rotation, atol=1e-6)
+        agree += same
+    assert agree >= 5  # rounding may flip one accept/reject decision near the end

@@ -246,20 +246,24 @@ class IKSolver:
         tips = [self.robot.check_tip(t.tip) for t in tasks]
         if len(set(tips)) != len(tips):
             raise InvalidTarget(f"each tip may have one target; got tips {tips}")
-        tasks = [dataclasses.replace(t, tip=tip) for t, tip in zip(tasks, tips, strict=True)]
+        tasks = [
+            t if t.tip == tip else dataclasses.replace(t, tip=tip)
+            for t, tip in zip(tasks, tips, strict=True)
+        ]
         seed_values = self._mid if seed is None else self.robot.check_values(seed, "seed")
         if posture is not None:
             values = self.robot.check_values(posture.values, "posture")
             posture = dataclasses.replace(posture, values=values)
         problem = TaskProblem(self.robot, tasks, opts, bounds, posture)
-        rng = np.random.default_rng(opts.rng_seed)
         contexts = [self._tip(t) for t in tips]
         db = self._database(contexts[0]) if len(tips) == 1 else None
-        near = db.nearest(tasks[0].target, 6) if db is not None else np.empty((0, 0))
-        every = task_search.starts(
-            self.robot, seed_values, contexts[0].chain.index, near,
-            np.unique(np.concatenate([c.chain.index for c in contexts])), rng,
-        )  # fmt: skip
+        first = tasks[0].target
+
+        def near() -> np.ndarray:
+            return db.nearest(first, 6) if db is not None else np.empty((0, 0))
+
+        chains = [c.chain.index for c in contexts]
+        every = task_search.starts(self.robot, seed_values, chains, near, opts.rng_seed)
         starts = itertools.islice(every, opts.first_start, None)
         reference = seed_values if posture is None else posture.values
         limits = (self._lower, self._upper, self._wrap)
@@ -267,13 +271,9 @@ class IKSolver:
         found = task_search.search(
             problem, starts, reference, limits, deadline, opts.max_restarts - opts.first_start + 1
         )
-        status = (
-            Status.SOLVED
-            if found.solved
-            else Status.TIMED_OUT
-            if found.timed_out
-            else Status.NO_SOLUTION
-        )
+        status = Status.SOLVED if found.solved else Status.NO_SOLUTION
+        if found.timed_out:
+            status = Status.TIMED_OUT
         residuals = problem.residuals(found.final)
         return SolveResult(
             joint_names=list(self._names),

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -32,11 +32,13 @@ import pinocchio as pin
 
 from ik_service.models.robot import RobotModel
 from ik_service.numerics.turns import limit_values, nearest_turns
-from ik_service.solver.lm import LM
+from ik_service.solver import task_kernel
+from ik_service.solver.lm import LM, LM_RECORD
 from ik_service.solver.tasks import AxisBounds, FrameTask, Posture, TaskResidual
 from ik_service.solver.types import SolveOptions
 
 _WORLD = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+_EMPTY = np.empty(0)
 
 
 class Evaluation(NamedTuple):
@@ -99,6 +101,38 @@ class TaskProblem:
         self.check_p = options.position_weight > 0
         self.check_r = options.orientation_weight > 0
         self._e = np.empty(6)
+        self.arrays = self._arrays(bounds)
+
+    def _arrays(self, bounds: AxisBounds | None) -> task_kernel.TaskArrays:
+        """The padded arrays of the compiled attempt."""
+        robot, tasks = self.robot, self.tasks
+        chains = [robot.chain(t.tip) for t in tasks]
+        k, m = len(chains), max(len(c.index) for c in chains)
+        placement = np.tile(np.eye(4), (k, m, 1, 1))
+        axis = np.zeros((k, m, 3))
+        kind = np.zeros((k, m), dtype=chains[0].kind.dtype)
+        index = np.zeros((k, m), dtype=chains[0].index.dtype)
+        for i, c in enumerate(chains):
+            j = len(c.index)
+            placement[i, :j], axis[i, :j], kind[i, :j], index[i, :j] = (
+                c.placement,
+                c.axis,
+                c.kind,
+                c.index,
+            )
+        post = self.posture
+        return task_kernel.TaskArrays(
+            placement, axis, kind, np.array([c.tip_placement for c in chains]), index,
+            np.array([len(c.index) for c in chains], dtype=np.int64),
+            np.array([t.target.rotation for t in tasks]),
+            np.array([t.target.translation for t in tasks]),
+            np.ascontiguousarray(self.scale), bounds is not None and bounds.frame == "tip",
+            np.zeros(6) if bounds is None else np.array(bounds.bounds), bounds is not None,
+            np.zeros(self.n) if post is None else np.array(post.values, dtype=float),
+            0.0 if post is None else math.sqrt(post.weight),
+            np.array([self.opts.position_tolerance, self.opts.rotation_tolerance]),
+            np.array([self.check_p, self.check_r]),
+        )  # fmt: skip
 
     def evaluate(self, x: np.ndarray, with_posture: bool) -> Evaluation:
         """Residual, Jacobian and per-tip norms at joint values ``x`` (see the module docstring)."""
@@ -170,7 +204,34 @@ class TaskProblem:
         wrap: np.ndarray,
         posture: bool = True,
     ) -> AttemptOutcome:
-        """From ``x0``: the posture phase (if there is a posture and ``posture``), then the task."""
+        """From ``x0``: the posture phase (if there is a posture and ``posture``), then the task.
+
+        Compiled (:mod:`ik_service.solver.task_kernel`); :meth:`reference_attempt` is the same
+        in numpy and Pinocchio. The outcome's ``final`` holds the per-tip norms (``E``, ``r``
+        and ``J`` are not filled in).
+        """
+        a, x, iterations = self.arrays, x0.copy(), 0
+        k = len(self.tasks)
+        pos, rot = np.empty(k), np.empty(k)
+        chains = (a.placement, a.axis, a.kind, a.tip, a.joint_index, a.joint_count, a.target_R,
+                  a.target_p, a.scale, a.tip_frame, a.bounds, a.has_bounds, a.posture,
+                  a.posture_sw, a.tolerances, a.checks)  # fmt: skip
+        rest = (self.opts.kernel_record, LM_RECORD, lower, upper, wrap, x)
+        if posture and self.posture is not None:
+            iterations += task_kernel.lm_phase(*chains, True, *rest, pos, rot)[1]
+        solved, it = task_kernel.lm_phase(*chains, False, *rest, pos, rot)
+        final = Evaluation(math.nan, _EMPTY, _EMPTY, pos, rot, solved)
+        return AttemptOutcome(solved, iterations + it, x, final)
+
+    def reference_attempt(
+        self,
+        x0: np.ndarray,
+        lower: np.ndarray,
+        upper: np.ndarray,
+        wrap: np.ndarray,
+        posture: bool = True,
+    ) -> AttemptOutcome:
+        """:meth:`attempt` in numpy and Pinocchio (the readable version the tests compare)."""
         x, iterations = x0.copy(), 0
         if posture and self.posture is not None:
             _, it, x, _ = self._lm(x, True, lower, upper, wrap)
@@ -190,12 +251,9 @@ class TaskProblem:
         eye = np.eye(n)
         blocked = np.zeros(n, dtype=np.bool_)
         ev = self.evaluate(x, with_posture)
-        lam, stall = opts.lm_lambda, 0
-        for it in range(opts.max_iterations + 1):
-            if not with_posture and ev.solved:
-                return AttemptOutcome(True, it, x, ev)
-            if it == opts.max_iterations:
-                break
+        lam, stall, steps = opts.lm_lambda, 0, 0
+        while not (not with_posture and ev.solved) and steps < opts.max_iterations:
+            steps += 1
             rho = lam * ev.E + opts.rho
             A = ev.J.T @ ev.J + rho * eye
             g = ev.J.T @ ev.r
@@ -220,29 +278,30 @@ class TaskProblem:
                 stall += 1
             if stall >= LM.max_stalls or lam > LM.lambda_max:
                 break
-        if with_posture:
-            return AttemptOutcome(False, it, x, ev)
-        return AttemptOutcome(ev.solved, it, x, ev)
+        return AttemptOutcome(ev.solved and not with_posture, steps, x, ev)
 
 
 def starts(
     robot: RobotModel,
     seed: np.ndarray,
-    first_index: np.ndarray,
-    neighbours: np.ndarray,
-    index: np.ndarray,
-    rng: np.random.Generator,
+    chains: Sequence[np.ndarray],
+    neighbours: Callable[[], np.ndarray],
+    rng_seed: int | None,
 ) -> Iterator[np.ndarray]:
-    """Start configurations: the seed, ``neighbours``, then random values of ``index``.
+    """Start configurations: the seed, ``neighbours()``, then random values of the chains' joints.
 
-    A row of ``neighbours`` gives the joints ``first_index`` (the rest from the seed); a random
-    start is the seed with uniform random values of the joints ``index`` within limits.
+    ``chains`` are the tips' ``Chain.index`` arrays. A row of ``neighbours()`` (called only when
+    the seed does not do) gives the joints of the first chain, the rest from the seed; a random
+    start is the seed with uniform random values of every chain joint within limits (the
+    generator made lazily too: most solves end at the seed).
     """
     yield seed
-    for row in neighbours:
+    for row in neighbours():
         start = seed.copy()
-        start[first_index] = row
+        start[chains[0]] = row
         yield start
+    index = np.unique(np.concatenate(chains))
+    rng = np.random.default_rng(rng_seed)
     while True:
         start = seed.copy()
         start[index] = robot.random_values(rng)[index]
