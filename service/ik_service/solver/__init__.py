@@ -7,6 +7,7 @@ Use :class:`IKSolver` (one per model)::
 """
 
 from ik_service.solver.solver import IKSolver, SeedDatabase
+from ik_service.solver.tasks import AxisBounds, FrameTask, Posture, TaskResidual
 from ik_service.solver.types import (
     IterationRecord,
     SolveOptions,
@@ -17,12 +18,16 @@ from ik_service.solver.types import (
 )
 
 __all__ = [
+    "AxisBounds",
+    "FrameTask",
     "IKSolver",
     "IterationRecord",
+    "Posture",
     "SeedDatabase",
     "SolveOptions",
     "SolveResult",
     "Status",
+    "TaskResidual",
     "make_pose",
     "pose_to_lists",
 ]

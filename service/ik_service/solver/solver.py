@@ -151,6 +151,7 @@ class IKSolver:
                 quick = SolveOptions(record=record, timeout_ms=1.0, rng_seed=0)
                 self.solve(reachable, tip=tip, options=quick)
                 self.solve(far, tip=tip, options=quick)
+            self.solve_tasks([FrameTask(tip, far)], options=quick, posture=Posture(self._mid))
 
     def _database(self, ctx: _TipContext) -> SeedDatabase | None:
         if ctx.database is None and self.database_size > 0:
