@@ -1,4 +1,4 @@
-"""Task solves and stacked session tasks: several tips, free yaw, posture (solver and tick, in-process).
+"""Task solves and stacked session tasks: several tips, free yaw, posture (in-process).
 
 1. Two tips: baxter, N random configurations, both grippers' FK poses as one two-tip solve from
    the mid-limit seed (5 ms budget, tolerances 1e-5): success and time.
@@ -103,7 +103,9 @@ def posture(n: int) -> dict[str, float]:
         task = [FrameTask(robot.default_tip, target)]
         plain = solver.solve_tasks(task, options=opts)
         pulled, t = timed(
-            lambda: solver.solve_tasks(task, options=opts, posture=Posture(rest, 0.05))
+            lambda task=task, opts=opts, rest=rest: solver.solve_tasks(
+                task, options=opts, posture=Posture(rest, 0.05)
+            )
         )
         if plain.success and pulled.success:
             ok += 1
