@@ -12,6 +12,6 @@ def test_readme_task_solve_snippet_runs(capsys):
     section = text.split("### Several tips, a posture, per-axis tolerances", 1)[1]
     code = section.split("```python", 1)[1].split("```", 1)[0]
     scope: dict = {}
-    exec(compile(code, "README.md", "exec"), scope)  # noqa: S102 - our own README
+    exec(compile(code, "README.md", "exec"), scope)
     assert "solved" in capsys.readouterr().out.lower()
     assert scope["result"].success
