@@ -4,8 +4,9 @@
    the mid-limit seed (5 ms budget, tolerances 1e-5): success and time.
 2. Free yaw: panda, N FK targets turned by a random angle about the tool's z axis, solved with
    ``rz`` free (5 ms): success and time, beside the plain solve of the unturned targets.
-3. Posture: panda, N FK targets and N random rest postures; the joint distance of the solution to
-   the posture, plain task solve against one with the posture (weight 0.05): medians.
+3. Posture: panda, N/3 FK targets and as many random rest postures; the joint distance of the
+   solution to the posture [rad], plain task solve against one with the posture (weight 0.05),
+   and with the posture in distance mode (5 ms spent, the solution nearest the posture): medians.
 4. Session posture: a panda session core tracks a closed tip path (period 8 s, 0.15 m, 0.4 rad)
    for 60 s of simulated time at 100 Hz from the rest posture; the elbow's (``panda_link4``)
    distance from its rest position at each period start (pure null-space motion), without and
@@ -94,7 +95,7 @@ def posture(n: int) -> dict[str, float]:
     solver = IKSolver(robot)
     solver.warm_up()
     rng = np.random.default_rng(3)
-    d_plain, d_post, ms_post = [], [], []
+    d_plain, d_post, d_spent, ms_post = [], [], [], []
     ok = 0
     for i in range(n):
         target = robot.fk(robot.random_values(rng))
@@ -107,15 +108,21 @@ def posture(n: int) -> dict[str, float]:
                 task, options=opts, posture=Posture(rest, 0.05)
             )
         )
-        if plain.success and pulled.success:
+        spent = solver.solve_tasks(
+            task, options=SolveOptions(timeout_ms=5.0, mode="distance", rng_seed=i),
+            posture=Posture(rest, 0.05),
+        )  # fmt: skip
+        if plain.success and pulled.success and spent.success:
             ok += 1
             d_plain.append(float(np.linalg.norm(plain.values - rest)))
             d_post.append(float(np.linalg.norm(pulled.values - rest)))
+            d_spent.append(float(np.linalg.norm(spent.values - rest)))
             ms_post.append(t)
     return {
-        "both_solved_pct": 100 * ok / n,
+        "all_solved_pct": 100 * ok / n,
         "distance_plain_median_rad": float(np.median(d_plain)),
         "distance_posture_median_rad": float(np.median(d_post)),
+        "distance_posture_distance_mode_5ms_median_rad": float(np.median(d_spent)),
         "posture_median_ms": float(np.median(ms_post)),
     }
 

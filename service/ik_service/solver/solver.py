@@ -227,8 +227,9 @@ class IKSolver:
         """Solve for several tip targets at once, with per-axis bounds and a posture (all optional).
 
         The search is :mod:`ik_service.solver.task_search` (Pinocchio and numpy; the plain
-        :meth:`solve` keeps its compiled kernel). Starts: the seed, the seed database's neighbours
-        of the first target (one tip only), then random values of every joint on a tip's chain.
+        :meth:`solve` keeps its compiled kernel). Starts: the seed, the seed databases'
+        neighbours of the targets (start k: each tip's k-th nearest), then random values of every
+        joint on a tip's chain.
         ``options.error``, ``step`` and ``damping`` are not used (world-aligned error, LM damping);
         in ``distance`` mode the solution nearest the posture (else the seed) is returned.
 
@@ -257,11 +258,16 @@ class IKSolver:
             posture = dataclasses.replace(posture, values=values)
         problem = TaskProblem(self.robot, tasks, opts, bounds, posture)
         contexts = [self._tip(t) for t in tips]
-        db = self._database(contexts[0]) if len(tips) == 1 else None
-        first = tasks[0].target
 
-        def near() -> np.ndarray:
-            return db.nearest(first, 6) if db is not None else np.empty((0, 0))
+        def near() -> np.ndarray:  # each tip's database neighbours of its target, row by row
+            out = np.tile(seed_values, (6, 1))
+            for ctx, task in zip(contexts, tasks, strict=True):
+                db = self._database(ctx)
+                if db is None:
+                    return out[:0]
+                rows = db.nearest(task.target, 6)
+                out[: len(rows), ctx.chain.index] = rows
+            return out
 
         chains = [c.chain.index for c in contexts]
         every = task_search.starts(self.robot, seed_values, chains, near, opts.rng_seed)

@@ -290,16 +290,13 @@ def starts(
 ) -> Iterator[np.ndarray]:
     """Start configurations: the seed, ``neighbours()``, then random values of the chains' joints.
 
-    ``chains`` are the tips' ``Chain.index`` arrays. A row of ``neighbours()`` (called only when
-    the seed does not do) gives the joints of the first chain, the rest from the seed; a random
-    start is the seed with uniform random values of every chain joint within limits (the
-    generator made lazily too: most solves end at the seed).
+    ``chains`` are the tips' ``Chain.index`` arrays; ``neighbours()`` (called only when the seed
+    does not do) gives whole start configurations (k, n). A random start is the seed with uniform
+    random values of every chain joint within limits (the generator made lazily too: most solves
+    end at the seed).
     """
     yield seed
-    for row in neighbours():
-        start = seed.copy()
-        start[chains[0]] = row
-        yield start
+    yield from neighbours()
     index = np.unique(np.concatenate(chains))
     rng = np.random.default_rng(rng_seed)
     while True:
