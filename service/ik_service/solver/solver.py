@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import math
 import time
@@ -14,7 +13,6 @@ import numpy as np
 import pinocchio as pin
 from scipy.spatial import cKDTree
 
-from ik_service.errors import InvalidTarget
 from ik_service.models.chain import Chain
 from ik_service.models.robot import RobotModel
 from ik_service.numerics.chain import fk_batch
@@ -226,12 +224,12 @@ class IKSolver:
     ) -> SolveResult:
         """Solve for several tip targets at once, with per-axis bounds and a posture (all optional).
 
-        The search is :mod:`ik_service.solver.task_search` (Pinocchio and numpy; the plain
-        :meth:`solve` keeps its compiled kernel). Starts: the seed, the seed databases'
-        neighbours of the targets (start k: each tip's k-th nearest), then random values of every
-        joint on a tip's chain.
-        ``options.error``, ``step`` and ``damping`` are not used (world-aligned error, LM damping);
-        in ``distance`` mode the solution nearest the posture (else the seed) is returned.
+        The search is :mod:`ik_service.solver.task_search` on its own compiled attempt (the plain
+        :meth:`solve` never comes here). Starts: the seed, the seed databases' neighbours of the
+        targets (start k: each tip's k-th nearest), then random values of every joint on a tip's
+        chain. ``options.error``, ``step`` and ``damping`` are not used (world-aligned error, LM
+        damping); in ``distance`` mode the solution nearest the posture (else the seed) is
+        returned.
 
         Returns:
             The result; ``position_residual`` and ``rotation_residual`` are the worst tip's,
@@ -243,19 +241,9 @@ class IKSolver:
         """
         t0 = time.perf_counter()
         opts = options or _DEFAULT_OPTIONS
-        if not tasks:
-            raise InvalidTarget("a task solve needs at least one tip target")
-        tips = [self.robot.check_tip(t.tip) for t in tasks]
-        if len(set(tips)) != len(tips):
-            raise InvalidTarget(f"each tip may have one target; got tips {tips}")
-        tasks = [
-            t if t.tip == tip else dataclasses.replace(t, tip=tip)
-            for t, tip in zip(tasks, tips, strict=True)
-        ]
+        tasks, posture = task_search.checked(self.robot, tasks, posture)
+        tips = [t.tip for t in tasks]
         seed_values = self._mid if seed is None else self.robot.check_values(seed, "seed")
-        if posture is not None:
-            values = self.robot.check_values(posture.values, "posture")
-            posture = dataclasses.replace(posture, values=values)
         problem = TaskProblem(self.robot, tasks, opts, bounds, posture)
         contexts = [self._tip(t) for t in tips]
 

@@ -22,6 +22,7 @@ the attempt is phase two alone.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -30,6 +31,7 @@ from typing import NamedTuple
 import numpy as np
 import pinocchio as pin
 
+from ik_service.errors import InvalidTarget
 from ik_service.models.robot import RobotModel
 from ik_service.numerics.turns import limit_values, nearest_turns
 from ik_service.solver import task_kernel
@@ -279,6 +281,29 @@ class TaskProblem:
             if stall >= LM.max_stalls or lam > LM.lambda_max:
                 break
         return AttemptOutcome(ev.solved and not with_posture, steps, x, ev)
+
+
+def checked(
+    robot: RobotModel, tasks: Sequence[FrameTask], posture: Posture | None
+) -> tuple[list[FrameTask], Posture | None]:
+    """The tasks with their tips resolved, and the posture with checked values.
+
+    Raises:
+        FrameNotFound: an unknown tip. InvalidTarget: no targets, or a tip given twice.
+        InvalidSeed: a posture of the wrong size, not finite, or outside limits.
+    """
+    if not tasks:
+        raise InvalidTarget("a task solve needs at least one tip target")
+    tips = [robot.check_tip(t.tip) for t in tasks]
+    if len(set(tips)) != len(tips):
+        raise InvalidTarget(f"each tip may have one target; got tips {tips}")
+    out = [
+        t if t.tip == tip else dataclasses.replace(t, tip=tip)
+        for t, tip in zip(tasks, tips, strict=True)
+    ]
+    if posture is not None:
+        posture = dataclasses.replace(posture, values=robot.check_values(posture.values, "posture"))
+    return out, posture
 
 
 def starts(
