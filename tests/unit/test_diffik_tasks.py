@@ -104,3 +104,18 @@ def test_without_tasks_the_plain_tick_is_used_and_bad_tasks_are_refused():
     assert core.tasks is not None
     with pytest.raises(InvalidOptions, match="not steered"):
         core.tasks.set_target("panda_hand", np.eye(3), np.zeros(3))
+
+
+def test_further_tip_targets_are_bounded_before_the_tick():
+    from ik_service.diffik.records import TipTarget
+    from ik_service.errors import InvalidTarget
+
+    core = DiffIK(BAXTER, SessionParams(tip="left_gripper"), BAXTER.mid_values())
+    core.set_tasks(SessionTasks(tips=(("right_gripper", 1.0),)))
+    assert core.tasks is not None
+    near = BAXTER.fk(BAXTER.mid_values(), "right_gripper")
+    core.tasks.check([TipTarget("right_gripper", near.rotation, near.translation)])
+    with pytest.raises(InvalidTarget, match="from the base"):
+        core.tasks.check([TipTarget("right_gripper", np.eye(3), np.array([1e6, 0.0, 0.0]))])
+    with pytest.raises(InvalidTarget, match="not steered"):
+        core.tasks.check([TipTarget("head", np.eye(3), np.zeros(3))])

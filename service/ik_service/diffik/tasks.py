@@ -30,7 +30,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ik_service.diffik import _kernels
-from ik_service.errors import InvalidOptions
+from ik_service.diffik.limits import input_bounds
+from ik_service.diffik.records import TipTarget
+from ik_service.errors import InvalidOptions, InvalidTarget
 
 if TYPE_CHECKING:
     from ik_service.diffik.tick import DiffIK
@@ -73,6 +75,7 @@ class _Tip:
         self.tip = tip
         self.chain = (chain.placement, chain.axis, chain.kind, chain.tip_placement, chain.index)
         self.sw = math.sqrt(weight)
+        self.max_distance = input_bounds(core.robot, tip)[0]
         pose = core.robot.fk(core.q, tip)
         self.R_d = np.ascontiguousarray(pose.rotation)
         self.p_d = np.ascontiguousarray(pose.translation)
@@ -185,6 +188,29 @@ class TaskStepper:
             P += w * self.eye_n
             c -= w * pull
         return core._solve_qp(P, c, lb, ub, J, V, dt)
+
+    def check(self, targets: Sequence[TipTarget]) -> None:
+        """Refuse targets of tips this core does not steer, or farther than the tip can follow.
+
+        Called where a target message arrives (before it reaches the tick); the bound is the
+        session tip's (:func:`.limits.input_bounds`), per tip.
+
+        Raises:
+            InvalidTarget: naming the tip and what is valid.
+        """
+        by_tip = {t.tip: t for t in self.others}
+        for target in targets:
+            t = by_tip.get(target.tip)
+            if t is None:
+                raise InvalidTarget(
+                    f"tip '{target.tip}' is not steered by this session; it steers {list(by_tip)}"
+                )
+            d = math.hypot(*target.p)
+            if not d <= t.max_distance:
+                raise InvalidTarget(
+                    f"target of tip '{t.tip}' is {d:.6g} m from the base; at most "
+                    f"{t.max_distance:.4g} m (twice its reach plus 1 m) is accepted"
+                )
 
     @property
     def tips(self) -> Sequence[str]:

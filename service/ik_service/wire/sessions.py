@@ -293,12 +293,10 @@ class SessionManager:
         def on_target(sample: zenoh.Sample) -> None:
             try:
                 cmd = codec.target_command(codec.stream(sample.payload.to_bytes(), "target", token))
-                steered = sess.core.tasks.tips if sess.core.tasks is not None else ()
-                stray = [t.tip for t in cmd.others if t.tip not in steered]
-                if stray:
-                    raise errors.InvalidTarget(
-                        f"tips {stray} are not steered by this session; it steers {list(steered)}"
-                    )
+                if cmd.others:  # the further tips' targets, bounded like the tip's own
+                    if sess.core.tasks is None:
+                        raise errors.InvalidTarget("this session steers no further tips")
+                    sess.core.tasks.check(cmd.others)
             except (codec.Rejected, errors.IKError) as exc:
                 sess.reject(str(exc))
             else:
