@@ -1,8 +1,11 @@
-"""The search of a task solve: stacked tips, per-axis bounds, posture (Pinocchio and numpy).
+"""The search of a task solve: stacked tips, per-axis bounds, posture.
 
 Chosen by :meth:`~ik_service.solver.IKSolver.solve_tasks` only; a plain solve never comes here
 (the compiled single-tip kernel stays as it is). :mod:`ik_service.solver.tasks` defines the
-problem; here:
+problem; :class:`TaskProblem` holds it, runs its attempts in the compiled
+:mod:`ik_service.solver.task_kernel` and keeps the same math in numpy and Pinocchio
+(:meth:`TaskProblem.evaluate`, :meth:`TaskProblem.reference_attempt`) as the reference the tests
+compare; :func:`search` runs the restarts. The math:
 
 - the residual stacks one block per tip, ``r_i = s_i (B_i e_i - clip(B_i e_i, -b, b))`` with
   ``s_i = diag(sqrt(w_i w_p) I3, sqrt(w_i w_o) I3)``, and its matching Jacobian
