@@ -12,8 +12,7 @@ import ik_contract
 import numpy as np
 import pinocchio as pin
 import pytest
-import zenoh
-from conftest import PY, ROOT, Raw, Service, poll, zconf
+from conftest import PY, ROOT, Raw, Service
 
 from ik_client import IKClient, InvalidSeedError, MalformedRequestError
 from ik_client.tasks import axes, task
@@ -30,6 +29,7 @@ GENEROUS = {"timeout_ms": 2000.0, "rng_seed": 1}
 
 @pytest.fixture(scope="module")
 def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
+    """panda and baxter (conftest's ``zsession`` and ``raw`` connect to this one)."""
     tmp = tmp_path_factory.mktemp("tasks")
     svc = Service(tmp, "--models", "panda,baxter", "--workers", "1", "--no-data-dir")
     try:
@@ -37,13 +37,6 @@ def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Service]:
     finally:
         rc = svc.stop()
     assert rc == 0, svc.text()[-3000:]
-
-
-@pytest.fixture(scope="module")
-def raw(service: Service) -> Iterator[Raw]:
-    with zenoh.open(zconf(service.endpoint)) as z:
-        poll(lambda: list(z.liveliness().get("ik/v1/alive/service/*", timeout=1.0)), 10, "alive")
-        yield Raw(z)
 
 
 def fk(raw: Raw, model: str, names: list[str], values: list[float], tip: str) -> dict:
