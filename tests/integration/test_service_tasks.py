@@ -21,9 +21,10 @@ pytestmark = pytest.mark.integration
 
 PANDA = [f"panda_joint{i}" for i in range(1, 8)]
 REST = [0.0, -0.785, 0.0, -2.356, 0.0, 1.571, 0.785]
-BY_COUNT = {"timeout_ms": 2000.0, "max_restarts": 30, "rng_seed": 1}
-"""Searches bounded by their restarts, with a big time budget."""
-GENEROUS = {"timeout_ms": 2000.0, "rng_seed": 1}
+BY_COUNT = {"timeout_ms": 2000.0, "max_restarts": 30, "rng_seed": 1, "timeout": 60.0}
+"""Searches bounded by their restarts, with a big time budget; the transport waits long (the
+first task solve of a worker waits for its warm-up, which takes seconds on a loaded machine)."""
+GENEROUS = {"timeout_ms": 2000.0, "rng_seed": 1, "timeout": 60.0}
 """``IKClient.solve`` takes no ``max_restarts``: a big budget (a solution ends the search)."""
 
 
@@ -108,12 +109,12 @@ def test_cli_solves_several_tips_and_a_free_axis(service: Service, raw: Raw) -> 
         for j in ("s0", "s1", "e0", "e1", "w0", "w1", "w2")
     ]
     q = [0.1] * 14
-    args = [PY, "-m", "ik_client.cli", "--connect", service.endpoint, "solve"]
+    args = [PY, "-m", "ik_client.cli", "--connect", service.endpoint, "--timeout", "60", "solve"]
     tasks = []
     for tip in ("left_gripper", "right_gripper"):
         p = fk(raw, "baxter", names, q, tip)
         tasks += ["--task", tip, *map(str, p["position"] + p["orientation"])]
-    run = dict(cwd=ROOT, capture_output=True, text=True, timeout=60)
+    run = dict(cwd=ROOT, capture_output=True, text=True, timeout=120)
     out = subprocess.run([*args, "baxter", *tasks, "--timeout-ms", "2000", "--json"], **run)
     assert out.returncode == 0, out.stderr
     r = json.loads(out.stdout)
