@@ -6,7 +6,7 @@
 
     with IKClient() as ik:                      # connects to tcp/127.0.0.1:7447
         print([m.model for m in ik.models()])
-        r = ik.solve("panda", [0.4, 0.1, 0.5], [1, 0, 0, 0])
+        r = ik.solve("panda", [0.4, 0.1, 0.5], [1, 0, 0, 0])  # quaternion x y z w
         print(r.success, r.solution)
 
 Each query goes with zenoh's default target (BEST_MATCHING): when several service instances serve
@@ -44,6 +44,7 @@ from ik_client.diagnose import alive_services, connect_error, no_reply_error
 from ik_client.errors import (
     CODES,
     AccessDeniedError,
+    ConfigError,
     NoServiceError,
     ProtocolError,
     error_for,
@@ -123,18 +124,26 @@ class IKClient(TaskSolves):
         """Open the zenoh session and wait (up to ``wait_s``) until a service is visible.
 
         Raises:
-            ConnectError: zenoh could not open the session (nothing listens, or the link was
-                refused, e.g. a client certificate the router does not accept).
+            ConfigError: the zenoh configuration is not usable (an endpoint without its
+                protocol, such as ``127.0.0.1:7447`` for ``tcp/127.0.0.1:7447``; an unreadable
+                config file; a bad ``cfg`` value).
+            ConnectError: zenoh could not open the session (nothing listens, e.g. no router in
+                ``mode="client"``, or the link was refused, e.g. a client certificate the router
+                does not accept).
         """
         if self.session is None:
-            conf = self.options.to_config()
+            try:
+                conf = self.options.to_config()
+            except ValueError as exc:
+                raise ConfigError(str(exc)) from exc
             try:
                 self.session = zenoh.open(conf)
             except zenoh.ZError as exc:
                 raise connect_error(conf, exc) from exc
-            self._token = self.session.liveliness().declare_token(
-                keys.client_alive(str(self.session.zid()))
-            )
+            with transport.zenoh_errors("declare the client's liveliness token"):
+                self._token = self.session.liveliness().declare_token(
+                    keys.client_alive(str(self.session.zid()))
+                )
             where = ", ".join(self.options.connect) or "the configured endpoints"
             self._queriers = transport.Queriers(self.session, where)
             deadline = time.monotonic() + wait_s
@@ -168,7 +177,8 @@ class IKClient(TaskSolves):
 
     def services(self, timeout: float = 1.0) -> list[str]:
         """Zenoh ids of the service instances alive (their liveliness tokens)."""
-        return alive_services(self._z(), timeout)
+        with transport.zenoh_errors("list the service instances"):
+            return alive_services(self._z(), timeout)
 
     def request(
         self, key: str, body: dict[str, Any], timeout: float | None = None
@@ -212,23 +222,26 @@ class IKClient(TaskSolves):
         """
         key = keys.svc("*", "info")
         t0 = time.monotonic()
-        replies = self._z().get(
-            key,
-            payload=transport.envelope({}),
-            encoding=transport.ENCODING,
-            consolidation=zenoh.ConsolidationMode.NONE,
-            timeout=timeout,
-        )
         found: dict[str, ModelInfo] = {}
-        for reply in replies:
-            try:  # a zenoh timeout, a rejected request, or a bad reply: not a model
-                r = transport.decode_reply(key, reply)
-            except ProtocolError:
-                continue
-            if r.get("error_code") == CODES["SUCCESS"] and r.get("model") not in found:
-                found[r["model"]] = ModelInfo.from_wire(r)
+        with transport.zenoh_errors(f"query {key}"):
+            replies = self._z().get(
+                key,
+                payload=transport.envelope({}),
+                encoding=transport.ENCODING,
+                consolidation=zenoh.ConsolidationMode.NONE,
+                timeout=timeout,
+            )
+            for reply in replies:
+                try:  # a zenoh timeout, a rejected request, or a bad reply: not a model
+                    r = transport.decode_reply(key, reply)
+                except ProtocolError:
+                    continue
+                if r.get("error_code") == CODES["SUCCESS"] and r.get("model") not in found:
+                    found[r["model"]] = ModelInfo.from_wire(r)
         if not found:
-            err = no_reply_error(self._z(), key, time.monotonic() - t0, timeout)
+            where = self._queriers.where if self._queriers is not None else "the endpoints"
+            with transport.zenoh_errors(f"query {key}"):
+                err = no_reply_error(self._z(), key, time.monotonic() - t0, timeout, where=where)
             if isinstance(err, AccessDeniedError):
                 raise err
             if isinstance(err, NoServiceError) and not self.services(min(1.0, timeout)):
@@ -286,6 +299,7 @@ class IKClient(TaskSolves):
         mode: str | None = None,
         rng_seed: int | None = None,
         max_iterations: int | None = None,
+        max_restarts: int | None = None,
         timeout: float | None = None,
         axes: dict[str, Any] | None = None,
         posture: Any = None,
@@ -296,7 +310,8 @@ class IKClient(TaskSolves):
         Args:
             model: model id.
             position: ``[x, y, z]`` [m] (or a :class:`Pose`, then leave ``orientation`` out).
-            orientation: unit quaternion ``[qx, qy, qz, qw]``.
+            orientation: unit quaternion ``[qx, qy, qz, qw]`` (x y z w: the identity is
+                ``[0, 0, 0, 1]``).
             seed: start configuration (``{name: value}`` or values in model order).
             tip: tip frame.
             timeout_ms: solver time budget [ms].
@@ -305,6 +320,9 @@ class IKClient(TaskSolves):
             mode: ``speed`` or ``distance``.
             rng_seed: seed of the random restarts.
             max_iterations: iterations per attempt.
+            max_restarts: starts after the first (the seed); the search ends when they are
+                tried (``NO_IK_SOLUTION`` if none converged) or the budget runs out first
+                (``TIMED_OUT``).
             timeout: transport timeout [s] (default: client timeout + the time budget); the
                 service is told to give up at most of it (``deadline_ms``).
             axes: per-axis tolerance bounds (:func:`ik_client.tasks.axes`), or None.
@@ -318,7 +336,7 @@ class IKClient(TaskSolves):
         target = as_pose(position if orientation is None else (position, orientation))
         body = self._seed(model, seed) | solve_options(
             tolerance, weights, tip=tip, timeout_ms=timeout_ms, mode=mode, rng_seed=rng_seed,
-            max_iterations=max_iterations,
+            max_iterations=max_iterations, max_restarts=max_restarts,
         )  # fmt: skip
         body |= self._task_fields(model, body, axes, posture, posture_weight)
         body["target"] = target
@@ -348,6 +366,7 @@ class IKClient(TaskSolves):
         mode: str | None = None,
         rng_seed: int | None = None,
         max_iterations: int | None = None,
+        max_restarts: int | None = None,
         timeout: float | None = None,
         axes: dict[str, Any] | None = None,
         posture: Any = None,
@@ -358,8 +377,9 @@ class IKClient(TaskSolves):
         Args:
             model: model id.
             targets: each a :class:`Pose`, ``(position, orientation)`` or a wire pose map.
-            seed, tip, timeout_ms, tolerance, weights, mode, rng_seed, max_iterations, axes,
-                posture, posture_weight: as :meth:`solve`, applied to every target.
+            seed, tip, timeout_ms, tolerance, weights, mode, rng_seed, max_iterations,
+                max_restarts, axes, posture, posture_weight: as :meth:`solve`, applied to every
+                target.
             timeout: transport timeout [s] (default scales with the batch and the time budget);
                 the service is told to give up at most of it (``deadline_ms``): targets it could
                 not start by then come back TIMED_OUT without a solution.
@@ -370,7 +390,7 @@ class IKClient(TaskSolves):
         wire = [as_pose(t) for t in targets]
         body = self._seed(model, seed) | solve_options(
             tolerance, weights, tip=tip, timeout_ms=timeout_ms, mode=mode, rng_seed=rng_seed,
-            max_iterations=max_iterations,
+            max_iterations=max_iterations, max_restarts=max_restarts,
         )  # fmt: skip
         body |= self._task_fields(model, body, axes, posture, posture_weight)
         body["targets"] = wire
@@ -445,7 +465,8 @@ class IKClient(TaskSolves):
         """Open a streaming differential-IK session (see :mod:`ik_client.session`)."""
         from ik_client.session import open_session
 
-        return open_session(self._z(), model, **params)
+        with transport.zenoh_errors(f"open a session on {model}"):
+            return open_session(self._z(), model, **params)
 
 
 __all__ = ["IKClient"]
