@@ -83,7 +83,10 @@ def tasks_of(given: list[list[str]]) -> list[dict[str, Any]]:
     for t in given:
         if len(t) not in (8, 9):
             raise UsageError(f"--task takes TIP X Y Z QX QY QZ QW [WEIGHT], got {' '.join(t)}")
-        v = [cliutil.finite_float(x) for x in t[1:]]
+        try:
+            v = [cliutil.finite_float(x) for x in t[1:]]
+        except argparse.ArgumentTypeError as exc:
+            raise UsageError(f"--task {t[0]}: {exc}") from None
         out.append(task(t[0], (v[:3], v[3:7]), v[7] if len(v) == 8 else None))
     return out
 
