@@ -224,6 +224,9 @@ COMMANDS: dict[str, Callable[[IKClient, argparse.Namespace], int]] = {}
 
 
 def _run(args: argparse.Namespace) -> int:
+    check = getattr(args, "check", None)  # a subcommand's checks across its flags
+    if check is not None:
+        check(args)
     if getattr(args, "func_no_client", None) is not None:
         return int(args.func_no_client(args))
     func = getattr(args, "func", None) or COMMANDS[args.command]

@@ -15,6 +15,7 @@ from typing import Any
 from ik_client import cliutil
 from ik_client.client import IKClient
 from ik_client.cliutil import QUAT_HELP, UsageError, common, print_json, table
+from ik_client.tasks_cli import add_task_arguments, task_kwargs, task_result_json, tasks_of
 from ik_client.types import SolveResult, quat_from_rpy, quat_xyzw
 
 
@@ -30,7 +31,7 @@ def _result_json(r: SolveResult) -> dict[str, Any]:
         "restarts": r.restarts,
         "solve_us": r.solve_us,
         "tip": r.tip,
-    }
+    } | task_result_json(r)
 
 
 def _orientation(args: argparse.Namespace) -> tuple[float, float, float, float]:
@@ -72,29 +73,52 @@ def _solve_kwargs(ik: IKClient, args: argparse.Namespace) -> dict[str, Any]:
         "tolerance": None if args.tol is None else tuple(args.tol),
         "weights": None if args.weights is None else tuple(args.weights),
         "seed": _seed(ik, args),
-    }
+    } | task_kwargs(args)
+
+
+def _check(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Either ``--task`` (once per tip) or ``--pos`` with ``--quat``/``--rpy`` (usage error)."""
+    if args.task:
+        if args.pos is not None or args.quat is not None or args.rpy is not None or args.tip:
+            parser.error("give either --task (once per tip) or --pos with --quat or --rpy")
+        try:
+            tasks_of(args.task)
+        except UsageError as exc:
+            parser.error(str(exc))
+    elif args.pos is None or (args.quat is None and args.rpy is None):
+        parser.error("the following arguments are required: --pos and --quat or --rpy (or --task)")
 
 
 def cmd_solve(ik: IKClient, args: argparse.Namespace) -> int:
-    """``ik solve MODEL --pos X Y Z --quat X Y Z W`` (or ``--rpy R P Y``)."""
-    orientation = _orientation(args)
-    r = ik.solve(args.model, args.pos, orientation, **_solve_kwargs(ik, args))
+    """``ik solve MODEL --pos X Y Z --quat X Y Z W`` (or ``--rpy R P Y``), or ``--task`` per tip."""
+    orientation: tuple[float, float, float, float] | None = None
+    pos: list[float] = []
+    if args.task:
+        kw = _solve_kwargs(ik, args)
+        kw.pop("tip")
+        r = ik.solve_tasks(args.model, tasks_of(args.task), **kw)
+    else:
+        orientation, pos = _orientation(args), [float(v) for v in args.pos]
+        r = ik.solve(args.model, pos, orientation, **_solve_kwargs(ik, args))
     code = cliutil.OK if r.success else cliutil.NOT_SOLVED
     if args.json:
         print_json(_result_json(r))
         return code
     print(f"{r.name} ({r.code}){': ' + r.message if r.message else ''}")
-    q = orientation
-    print(
-        f"target: position {args.pos[0]:g} {args.pos[1]:g} {args.pos[2]:g} m, "
-        f"orientation x y z w {q[0]:.4g} {q[1]:.4g} {q[2]:.4g} {q[3]:.4g}"
-    )
+    if orientation is not None:
+        q, x = orientation, pos
+        print(
+            f"target: position {x[0]:g} {x[1]:g} {x[2]:g} m, "
+            f"orientation x y z w {q[0]:.4g} {q[1]:.4g} {q[2]:.4g} {q[3]:.4g}"
+        )
     rows = [[n, f"{v: .6f}"] for n, v in zip(r.joint_names, r.positions, strict=True)]
     print(table(rows, ["joint", "position"]))
     print(
         f"residual: position {r.position_residual:.3g} m, rotation {r.rotation_residual:.3g} rad; "
         f"{r.iterations} iterations, {r.restarts} restarts, {r.solve_us:.0f} us solve"
     )
+    for t in r.tasks:
+        print(f"  tip {t.tip}: position {t.position:.3g} m, rotation {t.rotation:.3g} rad")
     return code
 
 
@@ -108,10 +132,10 @@ def add_solve_parser(sub: Any) -> argparse.ArgumentParser:
     )
     s.add_argument("model", help="model id (ik models lists them)")
     s.add_argument(
-        "--pos", type=cliutil.finite_float, nargs=3, required=True, metavar=("X", "Y", "Z"),
-        help="target position in the world frame [m]",
+        "--pos", type=cliutil.finite_float, nargs=3, metavar=("X", "Y", "Z"),
+        help="target position in the world frame [m] (required unless --task)",
     )  # fmt: skip
-    rot = s.add_mutually_exclusive_group(required=True)
+    rot = s.add_mutually_exclusive_group()
     rot.add_argument(
         "--quat", type=cliutil.finite_float, nargs=4, metavar=("X", "Y", "Z", "W"),
         help=f"target orientation: {QUAT_HELP}; e.g. 1 0 0 0 is a half turn about x",
@@ -163,8 +187,9 @@ def add_solve_parser(sub: Any) -> argparse.ArgumentParser:
         help="solver time budget [ms] (service default 5)",
     )  # fmt: skip
     s.add_argument("--rng-seed", type=int, help="seed of the random restarts")
+    add_task_arguments(s)
     common(s)
-    s.set_defaults(func=cmd_solve)
+    s.set_defaults(func=cmd_solve, check=lambda args: _check(s, args))
     return s
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import itertools
 import math
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -17,9 +17,11 @@ from ik_service.models.chain import Chain
 from ik_service.models.robot import RobotModel
 from ik_service.numerics.chain import fk_batch
 from ik_service.numerics.turns import nearest_turns
-from ik_service.solver import kernel, reference
+from ik_service.solver import kernel, reference, task_search
 from ik_service.solver.kernel import SearchStats
 from ik_service.solver.lm import LM_RECORD
+from ik_service.solver.task_search import TaskProblem
+from ik_service.solver.tasks import AxisBounds, FrameTask, Posture
 from ik_service.solver.types import IterationRecord, SolveOptions, SolveResult, Status
 
 _DEFAULT_OPTIONS = SolveOptions()
@@ -147,6 +149,7 @@ class IKSolver:
                 quick = SolveOptions(record=record, timeout_ms=1.0, rng_seed=0)
                 self.solve(reachable, tip=tip, options=quick)
                 self.solve(far, tip=tip, options=quick)
+            self.solve_tasks([FrameTask(tip, far)], options=quick, posture=Posture(self._mid))
 
     def _database(self, ctx: _TipContext) -> SeedDatabase | None:
         if ctx.database is None and self.database_size > 0:
@@ -209,6 +212,75 @@ class IKSolver:
             elapsed_s=time.perf_counter() - t0,
             tip=ctx.chain.tip,
             trace=found.records,
+        )
+
+    def solve_tasks(
+        self,
+        tasks: Sequence[FrameTask],
+        seed: np.ndarray | None = None,
+        options: SolveOptions | None = None,
+        bounds: AxisBounds | None = None,
+        posture: Posture | None = None,
+    ) -> SolveResult:
+        """Solve for several tip targets at once, with per-axis bounds and a posture (all optional).
+
+        The search is :mod:`ik_service.solver.task_search` on its own compiled attempt (the plain
+        :meth:`solve` never comes here). Starts: the seed, the seed databases' neighbours of the
+        targets (start k: each tip's k-th nearest), then random values of every joint on a tip's
+        chain. ``options.error``, ``step`` and ``damping`` are not used (world-aligned error, LM
+        damping); in ``distance`` mode the solution nearest the posture (else the seed) is
+        returned.
+
+        Returns:
+            The result; ``position_residual`` and ``rotation_residual`` are the worst tip's,
+            ``tasks`` holds every tip's, ``tip`` is the first target's.
+
+        Raises:
+            FrameNotFound: an unknown tip. InvalidTarget: no targets, or a tip given twice.
+            InvalidSeed: a seed or posture of the wrong size, not finite, or outside limits.
+        """
+        t0 = time.perf_counter()
+        opts = options or _DEFAULT_OPTIONS
+        tasks, posture = task_search.checked(self.robot, tasks, posture)
+        tips = [t.tip for t in tasks]
+        seed_values = self._mid if seed is None else self.robot.check_values(seed, "seed")
+        problem = TaskProblem(self.robot, tasks, opts, bounds, posture)
+        contexts = [self._tip(t) for t in tips]
+
+        def near() -> np.ndarray:  # each tip's database neighbours of its target, row by row
+            out = np.tile(seed_values, (6, 1))
+            for ctx, task in zip(contexts, tasks, strict=True):
+                db = self._database(ctx)
+                if db is None:
+                    return out[:0]
+                rows = db.nearest(task.target, 6)
+                out[: len(rows), ctx.chain.index] = rows
+            return out
+
+        chains = [c.chain.index for c in contexts]
+        every = task_search.starts(self.robot, seed_values, chains, near, opts.rng_seed)
+        starts = itertools.islice(every, opts.first_start, None)
+        reference = seed_values if posture is None else posture.values
+        limits = (self._lower, self._upper, self._wrap)
+        deadline = t0 + opts.timeout_ms * 1e-3
+        found = task_search.search(
+            problem, starts, reference, limits, deadline, opts.max_restarts - opts.first_start + 1
+        )
+        status = Status.SOLVED if found.solved else Status.NO_SOLUTION
+        if found.timed_out:
+            status = Status.TIMED_OUT
+        residuals = problem.residuals(found.final)
+        return SolveResult(
+            joint_names=list(self._names),
+            values=found.values,
+            status=status,
+            position_residual=max(r.position for r in residuals),
+            rotation_residual=max(r.rotation for r in residuals),
+            iterations=found.iterations,
+            restarts=max(found.attempts + opts.first_start - 1, 0),
+            elapsed_s=time.perf_counter() - t0,
+            tip=tips[0],
+            tasks=residuals,
         )
 
     def _solve_fast(

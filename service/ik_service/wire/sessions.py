@@ -223,6 +223,7 @@ class SessionManager:
         if "initial" in req:
             joints = req["initial"]
             initial = robot.values_from_named(joints["name"], joints["position"], "initial")
+        tasks = codec.session_tasks(robot, req)
         if "ros2" in req and self.ros2 is None:
             raise errors.InvalidOptions("'ros2' streams need the service started with --ros2")
         with self._lock:
@@ -236,6 +237,8 @@ class SessionManager:
         entities: list[Any] = []
         try:
             live = self._declare(z, model, sid, token, skeys, robot, params, initial, entities)
+            if tasks is not None:  # before the first tick
+                live.session.core.set_tasks(tasks)
             if "ros2" in req:  # the adapter's streams ride on this session's state/ref keys
                 entities += self.ros2.attach(token, skeys, robot, params.rate_hz, req["ros2"])
         except BaseException:
@@ -314,6 +317,10 @@ class SessionManager:
         def on_target(sample: zenoh.Sample) -> None:
             try:
                 cmd = codec.target_command(codec.stream(sample.payload.to_bytes(), "target", token))
+                if cmd.others:  # the further tips' targets, bounded like the tip's own
+                    if sess.core.tasks is None:
+                        raise errors.InvalidTarget("this session steers no further tips")
+                    sess.core.tasks.check(cmd.others)
             except (codec.Rejected, errors.IKError) as exc:
                 sess.reject(str(exc))
             else:

@@ -23,7 +23,7 @@ from ik_contract.codes import Code
 
 from ik_service.collision import CollisionChecker, RobotGeometry, Scene, geometry_for
 from ik_service.collision.solve import ClearResult, solve_clear
-from ik_service.errors import IKError, InvalidModel, MalformedRequest
+from ik_service.errors import IKError, InvalidModel, InvalidOptions, MalformedRequest
 from ik_service.models import Registry
 from ik_service.solver import IKSolver, SolveResult
 from ik_service.wire import handlers, jobs
@@ -145,7 +145,12 @@ class SolverState:
             )
         seed = handlers.seed(robot, request)
         tip = robot.check_tip(request.get("tip"))
-        targets = request["targets"] if "targets" in request else [request["target"]]
+        extras = handlers.task_extras(robot, request)
+        targets: list[dict[str, Any] | None]
+        if "tasks" in request:
+            targets = [None]
+        else:
+            targets = request["targets"] if "targets" in request else [request["target"]]
         results: list[dict[str, Any]] = []
         traces: list[Any] = []
         check_pose = ik_contract.definition_validator("pose") if offset is not None else None
@@ -164,12 +169,22 @@ class SolverState:
                     except ik_contract.JsonSchemaValueException as exc:
                         path = ["targets", offset + i, *ik_contract.error_path(exc)]  # type: ignore[operator]
                         raise MalformedRequest(f"{where}: {exc.message}", path) from None
-                pose = handlers.target_pose(t, where)
-                if checker is None:
-                    res = solver.solve(pose, seed, opts, tip)
+                if extras is not None:
+                    if checker is not None:
+                        raise InvalidOptions(
+                            "avoid_collisions cannot be combined with tasks, posture or "
+                            "tolerance.axes yet; send them in separate requests"
+                        )
+                    tasks = handlers.frame_tasks(request, t, tip, where)
+                    res = solver.solve_tasks(tasks, seed, opts, extras.bounds, extras.posture)
                 else:
-                    clear = solve_clear(solver, checker, pose, seed, opts, tip, margin)
-                    res = clear.result
+                    assert t is not None  # only a request with tasks has no target
+                    pose = handlers.target_pose(t, where)
+                    if checker is None:
+                        res = solver.solve(pose, seed, opts, tip)
+                    else:
+                        clear = solve_clear(solver, checker, pose, seed, opts, tip, margin)
+                        res = clear.result
             except IKError as exc:
                 results.append(result_item(exc))
                 continue
@@ -178,7 +193,8 @@ class SolverState:
                 fields.update(clear_fields(clear, margin))
             results.append(fields)
             if trace:
-                traces.append(trace_of(model, request, (offset or 0) + i, t, seed, res))
+                shown = t if t is not None else request["tasks"][0]["target"]
+                traces.append(trace_of(model, request, (offset or 0) + i, shown, seed, res))
         return results, traces
 
     def checker(self, model: str, scene: Scene) -> CollisionChecker:
