@@ -330,6 +330,7 @@ class Recorder:
 
     def __init__(self, z: zenoh.Session, key: str) -> None:
         self.items: list[tuple[bytes, bytes]] = []
+        self.ticks: list[int] = []  # seq of each ref this process received (DROP may lose some)
         self._lock = threading.Lock()
         self.sub = z.declare_subscriber(key, self._on)
 
@@ -365,7 +366,7 @@ def streamed(
             "panda",
             rate_hz=100,
             initial={"name": PANDA, "position": Q0},
-            on_ref=lambda r: refs.append(list(r["position"])),
+            on_ref=lambda r: (refs.append(list(r["position"])), rec.ticks.append(r["seq"])),
             ros2=ros2,
         ):
             yield rec, refs
@@ -407,7 +408,8 @@ def test_session_streams_float64_multi_array_and_resyncs_from_joint_state(
         assert plain(ours) == plain(theirs)
         assert ours.layout.dim == [] and ours.layout.data_offset == 0
         assert tuple(ours.data.tolist()) in known  # a reference, in the controller's joint order
-    assert len(items) <= len(refs) // 2 + 2  # decimated by 2
+    span = max(rec.ticks) - min(rec.ticks) + 1  # ticks run while refs were received
+    assert len(items) <= span // 2 + 2  # decimated by 2
 
 
 def test_session_streams_one_point_joint_trajectories(z: zenoh.Session) -> None:

@@ -217,7 +217,13 @@ def test_tracer_sees_both_paths() -> None:
             a = raw.ask("ik/v1/panda/svc/solve", {"v": 1, "request_id": "a", "target": easy})
             b = raw.ask(
                 "ik/v1/panda/svc/solve",
-                {"v": 1, "request_id": "b", "target": FAR, "max_restarts": 20},
+                {
+                    "v": 1,
+                    "request_id": "b",
+                    "target": FAR,
+                    "max_restarts": 20,
+                    "timeout_ms": 10_000,
+                },
             )
             poll(lambda: len(seen) >= 2, 10, "two traces")
     finally:
