@@ -219,7 +219,10 @@ def test_locked_joints_do_not_count_as_degrees_of_freedom():
     text = urdf_hostile.star(70)
     lock = [f"j{i}" for i in range(10)]
     check_urdf_text(text, UrdfLimits(), lock)
-    model = model_from_urdf("wide", text, "l20", lock + [f"j{i}" for i in range(21, 70)])
+    off_chain = [f"j{i}" for i in range(10, 20)]  # the star's other branches: unlocked by name
+    model = model_from_urdf(
+        "wide", text, "l20", lock + [f"j{i}" for i in range(21, 70)], unlock=off_chain
+    )
     assert model.n == 11
 
 

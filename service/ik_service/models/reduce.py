@@ -3,6 +3,11 @@
 Locked joints are fixed at their neutral value (clipped into their limits) through
 ``pinocchio.buildReducedModel``; every joint left must be revolute, continuous or prismatic
 (1-DoF). The result is described joint by joint (:class:`JointInfo`).
+
+Which joints move (:func:`movable_joints`): by default those on the root-to-tip chains of the
+model's tips (the joints that support a tip frame, ``model.supports``); ``unlock`` adds more and
+``lock`` takes some away. A branching robot (a mobile manipulator with a head and wheels) thus
+keeps only its arm's degrees of freedom.
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from ik_service.errors import InvalidModel, JointNotFound
+from ik_service.errors import FrameNotFound, InvalidModel, JointNotFound
 
 _UNBOUNDED = 1e10
 """Pinocchio's limits at or beyond this magnitude mean "no limit"."""
@@ -82,6 +87,53 @@ def _rename_colliding_joints(full: pin.Model, joint_ids: list[int]) -> pin.Model
                 full.frames[i] = frame
         full.names[jid] = f"{old}__locked"
     return full
+
+
+_TIP_TYPES = (
+    pin.FrameType.BODY,
+    pin.FrameType.OP_FRAME,
+    pin.FrameType.FIXED_JOINT,
+    pin.FrameType.JOINT,
+)
+"""Frame types a tip may name in a full model, in order of preference."""
+
+
+def chain_joints(full: pin.Model, tips: Sequence[str]) -> list[str]:
+    """Names of the joints on the root-to-tip chains of ``tips``, in model order.
+
+    Raises:
+        FrameNotFound: if a tip is not a frame of the model.
+
+    """
+    on_chain: set[int] = set()
+    for tip in tips:
+        fid = next(
+            (i for t in _TIP_TYPES for i, f in enumerate(full.frames) if f.type == t and f.name == tip),
+            None,
+        )
+        if fid is None:
+            names = sorted({f.name for f in full.frames if f.type in _TIP_TYPES[:3]})
+            raise FrameNotFound(str(tip), names, "tip frame")
+        on_chain.update(j for j in full.supports[full.frames[fid].parentJoint] if j > 0)
+    return [full.names[j] for j in sorted(on_chain)]
+
+
+def movable_joints(
+    full: pin.Model, tips: Sequence[str], lock: Sequence[str] = (), unlock: Sequence[str] = ()
+) -> list[str]:
+    """The joints left movable: the tips' chains, plus ``unlock``, minus ``lock`` (model order).
+
+    Raises:
+        FrameNotFound: if a tip is not a frame of the model.
+        JointNotFound: if ``lock`` or ``unlock`` names a joint the model does not have.
+
+    """
+    names = [full.names[j] for j in range(1, full.njoints)]
+    for name in [*lock, *unlock]:
+        if name not in names:
+            raise JointNotFound(name, names)
+    keep = set(chain_joints(full, tips)) | set(unlock)
+    return [n for n in names if n in keep and n not in set(lock)]
 
 
 def reduce_model(

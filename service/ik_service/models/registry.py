@@ -10,15 +10,17 @@ import pinocchio as pin
 from ik_service.errors import InvalidModel, ModelExists, ModelNotFound
 from ik_service.models.catalogue import urdf_path
 from ik_service.models.presets import PRESETS
+from ik_service.models.reduce import movable_joints
 from ik_service.models.robot import RobotModel
 from ik_service.models.urdf import MAX_URDF_BYTES, UrdfLimits, build_model
+from ik_service.models.values import DEFAULT_MEASURED_TOLERANCE
 
 MODEL_ID = re.compile(r"^[a-z0-9_-]{1,64}$")
 """Valid model ids (they appear in zenoh key expressions)."""
 
 
-def load_preset(name: str) -> RobotModel:
-    """Build one preset model.
+def load_preset(name: str, measured_tolerance: float = DEFAULT_MEASURED_TOLERANCE) -> RobotModel:
+    """Build one preset model (``measured_tolerance``: see :class:`RobotModel`).
 
     Raises:
         ModelNotFound: if there is no such preset.
@@ -39,6 +41,7 @@ def load_preset(name: str) -> RobotModel:
         acceleration=dict(zip(preset.chain, preset.acceleration, strict=True))
         if preset.acceleration
         else None,
+        measured_tolerance=measured_tolerance,
     )
 
 
@@ -52,19 +55,29 @@ def model_from_urdf(
     max_bytes: int = MAX_URDF_BYTES,
     limits: UrdfLimits | None = None,
     description: str = "",
+    unlock: Iterable[str] = (),
+    source: str = "urdf",
+    measured_tolerance: float = DEFAULT_MEASURED_TOLERANCE,
 ) -> RobotModel:
     """Build a model from URDF text (parsed safely; meshes are never read).
+
+    Only the joints on the root-to-tip chains of the tips move; every other joint is locked at
+    its neutral value (clamped into its limits). ``unlock`` keeps more joints movable, ``lock``
+    locks joints on a chain too (:func:`ik_service.models.reduce.movable_joints`).
 
     Args:
         model_id: the new model's id (``[a-z0-9_-]{1,64}``).
         urdf: URDF document text.
         tip: default tip frame.
-        lock: joints to lock at their neutral value (clamped into limits).
+        lock: joints to lock at their neutral value (clamped into limits), on a chain or not.
         tips: further tip frames to advertise.
+        unlock: joints off the tips' chains to keep movable.
         max_bytes: size limit of the text (when ``limits`` is not given).
         limits: structural bounds checked before the model is built (default: ``UrdfLimits``
             with ``max_bytes``).
         description: one line for listings.
+        source: where the text came from (for descriptions: ``urdf``, ``file:<path>``).
+        measured_tolerance: see :class:`RobotModel` [rad] or [m].
 
     Raises:
         InvalidModel, TooLarge, JointNotFound, FrameNotFound: see the model builders; also
@@ -75,8 +88,15 @@ def model_from_urdf(
     lock = list(lock)
     full, _ = build_model(urdf, limits or UrdfLimits(max_bytes=max_bytes), lock)
     all_tips = [tip, *[t for t in tips if t != tip]]
+    keep = movable_joints(full, all_tips, lock, list(unlock))
     robot = RobotModel.from_pinocchio(
-        model_id, full, tips=all_tips, lock=lock, source="urdf", description=description
+        model_id,
+        full,
+        tips=all_tips,
+        keep=keep,
+        source=source,
+        description=description,
+        measured_tolerance=measured_tolerance,
     )
     robot.check_kinematics()
     return robot
@@ -103,9 +123,15 @@ class Registry:
             self.add(m)
 
     @classmethod
-    def with_presets(cls, names: Iterable[str] | None = None) -> Registry:
+    def with_presets(
+        cls,
+        names: Iterable[str] | None = None,
+        measured_tolerance: float = DEFAULT_MEASURED_TOLERANCE,
+    ) -> Registry:
         """A registry holding the given presets (all of them by default)."""
-        return cls(load_preset(n) for n in (PRESETS if names is None else names))
+        return cls(
+            load_preset(n, measured_tolerance) for n in (PRESETS if names is None else names)
+        )
 
     def add(self, model: RobotModel, *, replace: bool = False) -> RobotModel:
         """Add a model.

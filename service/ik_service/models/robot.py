@@ -30,15 +30,17 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from ik_service.errors import FrameNotFound, InvalidModel, InvalidSeed, JointNotFound
+from ik_service.errors import FrameNotFound, InvalidModel, JointNotFound
 from ik_service.models.chain import PRISMATIC, Chain, build_chain, read_only
 from ik_service.models.reduce import JointInfo, reduce_model
+from ik_service.models.values import (
+    DEFAULT_MEASURED_TOLERANCE,
+    MAX_UNBOUNDED_VALUE,
+    check_values,
+    values_from_named,
+)
 
 TWO_PI = math.tau
-
-MAX_UNBOUNDED_VALUE = 1e6
-"""Largest magnitude accepted for the value of a joint without limits (a continuous joint) [rad]
-or [m]: multi-turn encoder readings fit, and nothing near overflow reaches the math."""
 
 _TARGETABLE = (pin.FrameType.BODY, pin.FrameType.OP_FRAME, pin.FrameType.FIXED_JOINT)
 """Frame types a tip may be, in order of preference when a name is used by several frames."""
@@ -66,6 +68,8 @@ class RobotModel:
         tips: the advertised tip frames, default first.
         source: where the model came from.
         description: one line for listings.
+        measured_tolerance: how far outside a limit a given joint value (a seed, FK input or
+            measured state) may lie and still be accepted, clamped onto the limit [rad] or [m].
         lower, upper: (n,) joint limits [rad] or [m], ``+-inf`` where unbounded (read-only).
         velocity: (n,) velocity limits [rad/s] or [m/s] (read-only).
         acceleration: (n,) acceleration limits [rad/s^2] or [m/s^2], NaN where unknown
@@ -81,6 +85,7 @@ class RobotModel:
     tips: tuple[str, ...]
     source: str
     description: str = ""
+    measured_tolerance: float = DEFAULT_MEASURED_TOLERANCE
     lower: np.ndarray = field(init=False, repr=False)
     upper: np.ndarray = field(init=False, repr=False)
     velocity: np.ndarray = field(init=False, repr=False)
@@ -92,9 +97,11 @@ class RobotModel:
     _chain_lock: threading.Lock = field(init=False, repr=False)
     _thread: _ThreadData = field(init=False, repr=False)
     _continuous: bool = field(init=False, repr=False)
-    _index_of: dict[str, int] = field(init=False, repr=False)  # never written after __init__
-    _lower_tol: np.ndarray = field(init=False, repr=False)
-    _upper_tol: np.ndarray = field(init=False, repr=False)
+    index_of: dict[str, int] = field(init=False, repr=False)  # never written after __init__
+    accept_lower: np.ndarray = field(init=False, repr=False)
+    """(n,) lowest accepted given value: ``lower - measured_tolerance``, at least -1e6."""
+    accept_upper: np.ndarray = field(init=False, repr=False)
+    """(n,) highest accepted given value: ``upper + measured_tolerance``, at most 1e6."""
 
     def __post_init__(self) -> None:
         init = object.__setattr__  # a frozen dataclass sets its derived fields once, here
@@ -102,15 +109,16 @@ class RobotModel:
         init(self, "tips", tuple(self.tips))
         joints = self.joints
         init(self, "_continuous", any(j.type == "continuous" for j in joints))
-        init(self, "_index_of", {j.name: j.index for j in joints})
+        init(self, "index_of", {j.name: j.index for j in joints})
         lower = np.array([j.lower for j in joints], dtype=float)
         upper = np.array([j.upper for j in joints], dtype=float)
         init(self, "lower", read_only(lower))
         init(self, "upper", read_only(upper))
         init(self, "velocity", read_only(np.array([j.velocity for j in joints], dtype=float)))
         init(self, "acceleration", read_only(np.array([j.acceleration for j in joints], float)))
-        init(self, "_lower_tol", read_only(np.maximum(lower - 1e-9, -MAX_UNBOUNDED_VALUE)))
-        init(self, "_upper_tol", read_only(np.minimum(upper + 1e-9, MAX_UNBOUNDED_VALUE)))
+        tol = self.measured_tolerance
+        init(self, "accept_lower", read_only(np.maximum(lower - tol, -MAX_UNBOUNDED_VALUE)))
+        init(self, "accept_upper", read_only(np.minimum(upper + tol, MAX_UNBOUNDED_VALUE)))
         full_turn = [j.type != "prismatic" and j.upper - j.lower >= TWO_PI - 1e-9 for j in joints]
         init(self, "full_turn", read_only(np.array(full_turn, dtype=np.bool_)))
         ids: dict[str, int] = {}
@@ -141,6 +149,7 @@ class RobotModel:
         source: str = "",
         description: str = "",
         acceleration: dict[str, float] | None = None,
+        measured_tolerance: float = DEFAULT_MEASURED_TOLERANCE,
     ) -> RobotModel:
         """Reduce a full Pinocchio model to its movable chain and wrap it.
 
@@ -154,6 +163,7 @@ class RobotModel:
             description: one line for listings.
             acceleration: acceleration limits by joint name [rad/s^2] or [m/s^2] (URDF has none;
                 presets give the manufacturer's).
+            measured_tolerance: see the attribute of that name [rad] or [m].
 
         Raises:
             JointNotFound: if ``keep`` or ``lock`` names a joint the model does not have.
@@ -164,7 +174,7 @@ class RobotModel:
         if not tips:
             raise InvalidModel("a model needs at least one tip frame")
         model, joints = reduce_model(full, keep=keep, lock=lock, acceleration=acceleration)
-        return cls(model_id, model, joints, tuple(tips), source, description)
+        return cls(model_id, model, joints, tuple(tips), source, description, measured_tolerance)
 
     # -- names and sizes -------------------------------------------------------------------------
 
@@ -230,7 +240,7 @@ class RobotModel:
             JointNotFound: if the model has no such movable joint.
 
         """
-        index = self._index_of.get(name)
+        index = self.index_of.get(name)
         if index is None:
             raise JointNotFound(str(name), self.joint_names)
         return index
@@ -280,66 +290,29 @@ class RobotModel:
         return bool(np.all(values >= self.lower - tol) and np.all(values <= self.upper + tol))
 
     def check_values(self, values: Any, what: str = "seed") -> np.ndarray:
-        """Validate a joint-value vector and return it as floats.
+        """Validate a joint-value vector and return it as floats, clamped into the limits.
+
+        A value at most :attr:`measured_tolerance` outside a limit (an encoder at its limit) is
+        clamped onto it; see :func:`ik_service.models.values.check_values`.
 
         Raises:
-            InvalidSeed: if it has the wrong size, is not finite, or lies outside the limits.
+            InvalidSeed: if it has the wrong size, is not finite, or lies farther outside the
+                limits than the tolerance.
         """
-        try:
-            arr = np.array(values, dtype=float).reshape(-1)
-        except (TypeError, ValueError) as exc:
-            raise InvalidSeed(f"{what} must be a list of {self.n} numbers") from exc
-        if arr.shape != (self.n,):
-            raise InvalidSeed(
-                f"{what} has {arr.size} values; model '{self.id}' has {self.n} joints: "
-                f"{self.joint_names}"
-            )
-        # One vectorised test for the common case (comparisons with NaN are False).
-        if bool(np.all((arr >= self._lower_tol) & (arr <= self._upper_tol))):
-            return arr
-        if not np.all(np.isfinite(arr)):
-            bad = [self.joint_names[i] for i in np.flatnonzero(~np.isfinite(arr))]
-            raise InvalidSeed(f"{what} is not finite for joints {bad}")
-        huge = np.flatnonzero(np.abs(arr) > MAX_UNBOUNDED_VALUE)
-        if huge.size:
-            j = self.joints[int(huge[0])]
-            raise InvalidSeed(
-                f"{what} value {arr[huge[0]]:.6g} of joint '{j.name}' is out of range; "
-                f"values of joints without limits must be within +-{MAX_UNBOUNDED_VALUE:g}"
-            )
-        i = int(np.flatnonzero((arr < self._lower_tol) | (arr > self._upper_tol))[0])
-        j = self.joints[i]
-        raise InvalidSeed(
-            f"{what} value {arr[i]:.6g} of joint '{j.name}' is outside its limits "
-            f"[{j.lower:.6g}, {j.upper:.6g}]"
-        )
+        return check_values(self, values, what)
 
     def values_from_named(self, names: list[str], positions: list[float], what: str) -> np.ndarray:
         """Joint values from a JointState-like (names, positions) pair, in model order.
 
         Every movable joint must be named exactly once; names of locked joints are rejected.
+        The values are checked (and clamped) as by :meth:`check_values`.
 
         Raises:
-            InvalidSeed: on a size mismatch, a duplicate, or a missing joint.
+            InvalidSeed: on a size mismatch, a duplicate, a missing joint or a bad value.
             JointNotFound: on a name that is not a movable joint of the model.
 
         """
-        if len(names) != len(positions):
-            raise InvalidSeed(f"{what}: {len(names)} names but {len(positions)} positions")
-        if len(names) != self.n or set(names) != self._index_of.keys():
-            if len(set(names)) != len(names):
-                raise InvalidSeed(f"{what}: duplicate joint names in {names}")
-            for name in names:
-                self.joint_index(name)
-            missing = [n for n in self.joint_names if n not in set(names)]
-            raise InvalidSeed(f"{what}: missing joints {missing}")
-        values = np.empty(self.n)
-        try:
-            for name, pos in zip(names, positions, strict=True):
-                values[self._index_of[name]] = pos
-        except (TypeError, ValueError) as exc:
-            raise InvalidSeed(f"{what}: positions must be numbers") from exc
-        return self.check_values(values, what)
+        return values_from_named(self, names, positions, what)
 
     # -- kinematics ------------------------------------------------------------------------------
 

@@ -1,0 +1,96 @@
+"""Own robots: joints off the tips' chains locked, measured values clamped within a tolerance."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ik_service.errors import FrameNotFound, InvalidSeed, JointNotFound
+from ik_service.models import model_from_urdf, robots_dir
+from ik_service.solver import IKSolver, SolveOptions
+from tests.unit import urdfs
+
+TIAGO = robots_dir() / "tiago_description/robots/tiago.urdf"
+ARM = [f"arm_{i}_joint" for i in range(1, 8)]
+
+# Two branches from the base: an arm (a1, a2 to the tip) and a head (h1).
+BRANCHED = urdfs.robot(
+    "branched",
+    [
+        ("a1", "revolute", "base", "l1", "0 0 0.1", "0 0 1"),
+        ("a2", "revolute", "l1", "tip", "0 0 0.3", "0 1 0"),
+        ("h1", "revolute", "base", "head", "0 0 0.5", "0 0 1"),
+    ],
+)
+
+
+@pytest.fixture(scope="module")
+def tiago():
+    return model_from_urdf("tiago", TIAGO.read_text(), "arm_7_link")
+
+
+def test_tiago_keeps_only_the_torso_and_arm(tiago):
+    assert tiago.joint_names == ["torso_lift_joint", *ARM]
+    for gone in ("head_1_joint", "head_2_joint", "wheel_left_joint", "wheel_right_joint"):
+        assert gone not in tiago.joint_names
+    assert not any(n.startswith("hand_") for n in tiago.joint_names)
+
+
+def test_tiago_solves(tiago):
+    rng = np.random.default_rng(3)
+    target = tiago.fk(tiago.random_values(rng), "arm_7_link")
+    result = IKSolver(tiago).solve(target, options=SolveOptions(timeout_ms=10_000, max_restarts=50))
+    assert result.success
+    assert tiago.within_limits(result.values, tol=0.0)
+
+
+def test_unlock_and_lock_change_the_chain():
+    assert model_from_urdf("b", BRANCHED, "tip").joint_names == ["a1", "a2"]
+    assert model_from_urdf("b", BRANCHED, "tip", unlock=["h1"]).joint_names == ["a1", "a2", "h1"]
+    assert model_from_urdf("b", BRANCHED, "tip", ["a1"]).joint_names == ["a2"]
+    assert model_from_urdf("b", BRANCHED, "tip", tips=["head"]).joint_names == ["a1", "a2", "h1"]
+    with pytest.raises(JointNotFound, match="nope"):
+        model_from_urdf("b", BRANCHED, "tip", unlock=["nope"])
+    with pytest.raises(FrameNotFound, match="'nowhere'.*tip"):
+        model_from_urdf("b", BRANCHED, "nowhere")
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    joint=st.integers(0, 1),
+    side=st.sampled_from([-1.0, 1.0]),
+    frac=st.floats(0.0, 3.0, allow_nan=False),
+    tol=st.sampled_from([1e-6, 1e-4, 1e-2]),
+)
+def test_values_within_the_tolerance_are_clamped_beyond_refused(joint, side, frac, tol):
+    robot = model_from_urdf("b", BRANCHED, "tip", measured_tolerance=tol)
+    values = robot.mid_values()
+    bound = robot.upper[joint] if side > 0 else robot.lower[joint]
+    values[joint] = bound + side * frac * tol
+    if frac <= 0.999:
+        out = robot.check_values(values, "state joints")
+        assert out[joint] == bound
+        assert robot.within_limits(out, tol=0.0)
+        named = robot.values_from_named(robot.joint_names, values.tolist(), "seed")
+        assert named[joint] == bound
+    elif frac >= 1.001:
+        with pytest.raises(InvalidSeed) as info:
+            robot.check_values(values, "state joints")
+        message = info.value.message
+        assert robot.joint_names[joint] in message
+        assert f"{tol:g}" in message and "limits" in message
+
+
+def test_fk_and_solver_take_a_seed_just_outside_a_limit(tiago):
+    seed = tiago.mid_values()
+    seed[0] = tiago.upper[0] + 5e-5
+    clamped = tiago.check_values(seed)
+    assert clamped[0] == tiago.upper[0]
+    target = tiago.fk(clamped, "arm_7_link")
+    result = IKSolver(tiago).solve(target, seed=seed, options=SolveOptions(timeout_ms=10_000))
+    assert result.success and tiago.within_limits(result.values, tol=0.0)
+    assert math.isfinite(result.position_residual)
