@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from tests.unit import urdfs
 
 from ik_service.errors import FrameNotFound, InvalidSeed, JointNotFound
 from ik_service.models import model_from_urdf, robots_dir
 from ik_service.solver import IKSolver, SolveOptions
-from tests.unit import urdfs
 
 TIAGO = robots_dir() / "tiago_description/robots/tiago.urdf"
 ARM = [f"arm_{i}_joint" for i in range(1, 8)]
@@ -55,7 +55,7 @@ def test_unlock_and_lock_change_the_chain():
     assert model_from_urdf("b", BRANCHED, "tip", tips=["head"]).joint_names == ["a1", "a2", "h1"]
     with pytest.raises(JointNotFound, match="nope"):
         model_from_urdf("b", BRANCHED, "tip", unlock=["nope"])
-    with pytest.raises(FrameNotFound, match="'nowhere'.*tip"):
+    with pytest.raises(FrameNotFound, match=r"'nowhere'.*tip"):
         model_from_urdf("b", BRANCHED, "nowhere")
 
 

@@ -107,10 +107,10 @@ def chain_joints(full: pin.Model, tips: Sequence[str]) -> list[str]:
     """
     on_chain: set[int] = set()
     for tip in tips:
-        fid = next(
-            (i for t in _TIP_TYPES for i, f in enumerate(full.frames) if f.type == t and f.name == tip),
-            None,
+        found = (
+            i for t in _TIP_TYPES for i, f in enumerate(full.frames) if (f.type, f.name) == (t, tip)
         )
+        fid = next(found, None)
         if fid is None:
             names = sorted({f.name for f in full.frames if f.type in _TIP_TYPES[:3]})
             raise FrameNotFound(str(tip), names, "tip frame")
