@@ -29,7 +29,16 @@ _PACKAGE = re.compile(r"package://([^/]+)/(.*)", re.DOTALL)
 
 
 class DescriptionError(ValueError):
-    """A description file that cannot be read, expanded or is too large (reason in the message)."""
+    """A description file that cannot be read, expanded or is too large (reason in the message).
+
+    Attributes:
+        size: the size [bytes] when the file or its expansion is too large, else None.
+        limit: the size limit then [bytes].
+    """
+
+    def __init__(self, message: str, size: int | None = None, limit: int | None = None) -> None:
+        super().__init__(message)
+        self.size, self.limit = size, limit
 
 
 def is_xacro(path: str | Path) -> bool:
@@ -81,7 +90,9 @@ def _check_size(path: Path, size: int, max_bytes: int, what: str = "") -> None:
     if size > max_bytes:
         raise DescriptionError(
             f"{path}: the {what}description is {size} bytes, over the limit of {max_bytes} "
-            "(limits.max_urdf_bytes)"
+            "(limits.max_urdf_bytes)",
+            size,
+            max_bytes,
         )
 
 

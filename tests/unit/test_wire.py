@@ -197,7 +197,7 @@ def test_worker_messages_round_trip_and_unknown_ops_are_refused() -> None:
     messages = [
         jobs.SolveJob("ur5", True, b"\x80", 12.5, 3),
         jobs.ChunkJob("ur5", False, b"\x80", 40, 2.0),
-        jobs.RegisterJob("m", "<robot/>", "tool", ["j1"], ["a", "b"], "d"),
+        jobs.RegisterJob("m", "<robot/>", "tool", ["j1"], ["a", "b"], "d", ["h1"]),
         jobs.UnregisterJob("m"),
         jobs.SolveAnswer(b"\x80", [{"model": "ur5"}]),
         jobs.ChunkAnswer(2, 1, b"\x80\x80", None),
@@ -222,7 +222,7 @@ def test_worker_that_cannot_load_a_model_answers_a_clear_error():
 
     state = SolverState(["panda"], Limits())
     answer = state.handle(
-        jobs.RegisterJob("broken", urdf_hostile.arm(axis="0 0 0"), "tool", [], [], "")
+        jobs.RegisterJob("broken", urdf_hostile.arm(axis="0 0 0"), "tool", [], [], "", [])
     )
     assert isinstance(answer, jobs.Failed) and answer.code == Code.INVALID_MODEL
     raw_request = msgpack.packb(
@@ -254,7 +254,7 @@ def test_a_worker_unregisters_a_model_and_forgets_it() -> None:
     from ik_service.wire.worker import SolverState
 
     state = SolverState([], Limits())
-    register = jobs.RegisterJob("tl", _TWO_LINK, "tool", [], [], "")
+    register = jobs.RegisterJob("tl", _TWO_LINK, "tool", [], [], "", [])
     assert state.handle(register) == jobs.Ack() and "tl" in state.registry
     assert state.handle(jobs.UnregisterJob("tl")) == jobs.Ack()
     assert "tl" not in state.registry and "tl" not in state.solvers

@@ -45,6 +45,9 @@ class Limits:
             jobs, of which one client holds at most ``workers - 1`` workers at a time.
         watchdog_margin_ms: a worker that has not answered a job within its budget plus this
             margin [ms] is killed and replaced, and the job answered FAILURE.
+        measured_tolerance: how far outside a joint limit a given joint value (a seed, an FK
+            input, a session's initial or measured state) may lie and be accepted, clamped onto
+            the limit [rad] or [m]; farther is INVALID_ROBOT_STATE. 0 accepts none outside.
     """
 
     queue_size: int = 256
@@ -67,6 +70,7 @@ class Limits:
     max_deadline_ms: float = 600_000.0
     chunk_ms: float = 20.0
     watchdog_margin_ms: float = 2_000.0
+    measured_tolerance: float = 1e-4
 
     def urdf(self) -> UrdfLimits:
         """The bounds a registered URDF is checked against before it is built."""
@@ -113,6 +117,89 @@ class SessionsConfig:
                 raise InvalidOptions(f"sessions.{name} must be in [{lo:g}, {hi:g}], got {value!r}")
 
 
+@dataclass(frozen=True)
+class ModelFile:
+    """A robot model from a file, registered at start (a ``[[models]]`` table or ``--urdf``).
+
+    It is registered as a register request with the same fields would be (the structure checks,
+    the capped child build, the in-process build, the record in the data directory); a stored
+    model of the same id with other content is replaced.
+
+    Attributes:
+        id: the model id (``[a-z0-9_-]{1,64}``; default: the file name without its suffixes).
+        urdf: the URDF or xacro file (``.xacro``: expanded with the ``xacro`` package).
+        tips: tip frames, the default first (``tip = "..."`` or ``tips = [...]``).
+        lock: joints locked at neutral, on a chain or not.
+        unlock: joints off the tips' root-to-tip chains kept movable.
+        package_dirs: folders where ``package://PKG`` mesh names and xacro's ``$(find PKG)``
+            resolve (one holding ``PKG``, or ``PKG`` itself).
+        srdf: an SRDF file: its ``passive_joint`` entries are locked, and without ``tip`` the
+            ``tip_link`` of its first ``<chain>`` group is the tip.
+        description: one line for listings.
+    """
+
+    id: str
+    urdf: str
+    tips: tuple[str, ...]
+    lock: tuple[str, ...] = ()
+    unlock: tuple[str, ...] = ()
+    package_dirs: tuple[str, ...] = ()
+    srdf: str | None = None
+    description: str = ""
+
+    @classmethod
+    def parse(cls, table: dict[str, Any], base: Path, where: str) -> ModelFile:
+        """One ``[[models]]`` table; relative paths are taken from ``base`` (the TOML's folder).
+
+        Raises:
+            InvalidOptions: an unknown key, a missing ``urdf``, or no tip at all.
+        """
+        valid = {"id", "urdf", "tip", "tips", "lock", "unlock", "package_dirs", "srdf",
+                 "description"}  # fmt: skip
+        unknown = set(table) - valid
+        if unknown:
+            raise InvalidOptions(
+                f"unknown keys {sorted(unknown)} in {where}; valid: {sorted(valid)}"
+            )
+        if not isinstance(table.get("urdf"), str) or not table["urdf"]:
+            raise InvalidOptions(f'{where} needs urdf = "FILE" (a URDF or xacro file)')
+
+        def path(value: str) -> str:
+            p = Path(value).expanduser()
+            return str(p if p.is_absolute() else base / p)
+
+        def names(key: str) -> tuple[str, ...]:
+            value = table.get(key, [])
+            if isinstance(value, str):
+                value = [value]
+            if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+                raise InvalidOptions(f"{where}: {key} must be a list of names, got {value!r}")
+            return tuple(value)
+
+        tips = names("tip") + tuple(t for t in names("tips") if t not in names("tip"))
+        srdf = table.get("srdf")
+        urdf = path(table["urdf"])
+        model = cls(
+            id=str(table.get("id") or default_model_id(urdf)),
+            urdf=urdf,
+            tips=tips,
+            lock=names("lock"),
+            unlock=names("unlock"),
+            package_dirs=tuple(path(d) for d in names("package_dirs")),
+            srdf=path(srdf) if isinstance(srdf, str) and srdf else None,
+            description=str(table.get("description", "")),
+        )
+        if not model.tips and model.srdf is None:
+            raise InvalidOptions(f'{where} ({urdf}) needs tip = "LINK" (or tips, or an srdf)')
+        return model
+
+
+def default_model_id(path: str | Path) -> str:
+    """A model id from a file name: ``my_arm.urdf.xacro`` -> ``my_arm`` (lower case, ``_``)."""
+    stem = Path(path).name.split(".")[0].lower()
+    return "".join(c if c.isalnum() or c in "_-" else "_" for c in stem)[:64] or "model"
+
+
 def default_data_dir() -> str:
     """The per-user data directory: ``$XDG_STATE_HOME/ik-service``, else ``~/.local/state/...``.
 
@@ -139,6 +226,7 @@ class ServiceConfig:
             them in memory only (lost on restart). Default: :func:`default_data_dir`.
         limits: see :class:`Limits`.
         sessions: see :class:`SessionsConfig`.
+        model_files: models registered from files at start (``[[models]]``, ``--urdf``).
         zenoh: zenoh settings from the TOML ``[zenoh]`` table (``mode``, ``connect``, ``listen``,
             ``config``, ``multicast_scouting``, ``cfg``); flags override them.
     """
@@ -151,6 +239,7 @@ class ServiceConfig:
     limits: Limits = field(default_factory=Limits)
     sessions: SessionsConfig = field(default_factory=SessionsConfig)
     zenoh: dict[str, Any] = field(default_factory=dict)
+    model_files: list[ModelFile] = field(default_factory=list)
 
     def validate(self) -> ServiceConfig:
         """Check the values.
@@ -168,11 +257,21 @@ class ServiceConfig:
             raise InvalidOptions(f"fast_path must be true or false, got {self.fast_path!r}")
         if self.data_dir is not None and not isinstance(self.data_dir, str | os.PathLike):
             raise InvalidOptions(f"data_dir must be a path, got {self.data_dir!r}")
+        tol = self.limits.measured_tolerance
+        if isinstance(tol, bool) or not isinstance(tol, int | float) or not 0 <= tol <= 0.1:
+            raise InvalidOptions(f"limits.measured_tolerance must be in [0, 0.1], got {tol!r}")
         for f in fields(Limits):
             value = getattr(self.limits, f.name)
+            if f.name == "measured_tolerance":
+                continue
             if not isinstance(value, int | float) or value <= 0:
                 raise InvalidOptions(f"limits.{f.name} must be a positive number, got {value!r}")
         self.sessions.validate()
+        ids = [m.id for m in self.model_files]
+        if len(set(ids)) != len(ids):
+            raise InvalidOptions(
+                f"two models from files share an id: {sorted(ids)}; give each an id"
+            )
         lim = self.limits
         if lim.max_queued_targets < lim.max_batch:
             raise InvalidOptions(
@@ -193,7 +292,7 @@ def load_toml(path: str | Path) -> ServiceConfig:
     The file has a ``[service]`` table (``models``, ``workers``, ``log_level``, ``fast_path``,
     ``data_dir``: a path, ``~`` expanded, or ``""`` for no data directory), a ``[limits]`` table
     (the fields of :class:`Limits`), a ``[sessions]`` table (the fields of
-    :class:`SessionsConfig`) and a ``[zenoh]`` table.
+    :class:`SessionsConfig`), a ``[zenoh]`` table and ``[[models]]`` tables (:class:`ModelFile`).
 
     Raises:
         InvalidOptions: on an unreadable file or an unknown key.
@@ -202,7 +301,7 @@ def load_toml(path: str | Path) -> ServiceConfig:
         data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
     except (OSError, tomllib.TOMLDecodeError) as exc:
         raise InvalidOptions(f"cannot read config file {path}: {exc}") from exc
-    known = {"service", "limits", "sessions", "zenoh"}
+    known = {"service", "limits", "sessions", "zenoh", "models"}
     unknown = set(data) - known
     if unknown:
         raise InvalidOptions(f"unknown tables {sorted(unknown)} in {path}; valid: {sorted(known)}")
@@ -224,8 +323,18 @@ def load_toml(path: str | Path) -> ServiceConfig:
         raise InvalidOptions(
             f"unknown [sessions] keys {sorted(set(sess) - sess_valid)}; valid: {sorted(sess_valid)}"
         )
+    tables = data.get("models", [])
+    if not isinstance(tables, list) or not all(isinstance(t, dict) for t in tables):
+        raise InvalidOptions(f"models in {path} must be [[models]] tables (one per model)")
+    base = Path(path).resolve().parent
+    files = [
+        ModelFile.parse(t, base, f"[[models]] #{i + 1} of {path}") for i, t in enumerate(tables)
+    ]
     cfg = ServiceConfig(
-        limits=Limits(**lim), sessions=SessionsConfig(**sess), zenoh=dict(data.get("zenoh", {}))
+        limits=Limits(**lim),
+        sessions=SessionsConfig(**sess),
+        zenoh=dict(data.get("zenoh", {})),
+        model_files=files,
     )
     for key, value in svc.items():
         setattr(cfg, key, value)
@@ -234,4 +343,12 @@ def load_toml(path: str | Path) -> ServiceConfig:
     return cfg.validate()
 
 
-__all__ = ["Limits", "ServiceConfig", "SessionsConfig", "default_data_dir", "load_toml"]
+__all__ = [
+    "Limits",
+    "ModelFile",
+    "ServiceConfig",
+    "SessionsConfig",
+    "default_data_dir",
+    "default_model_id",
+    "load_toml",
+]

@@ -290,6 +290,8 @@ def register(
         tips=request.get("tips", ()),
         limits=limits.urdf(),
         description=request.get("description", ""),
+        unlock=request.get("unlock", ()),
+        measured_tolerance=limits.measured_tolerance,
     )
     if check_count and len(registry) >= limits.max_models:
         from ik_service.errors import TooLarge

@@ -74,17 +74,26 @@ class RegisterJob(NamedTuple):
     lock: list[str]
     tips: list[str]
     description: str
+    unlock: list[str]
 
     @classmethod
     def of(cls, model: str, reg: Registration) -> RegisterJob:
         """The job that adds ``reg`` under ``model``."""
-        return cls(model, reg.urdf, reg.tip, list(reg.lock), list(reg.tips), reg.description)
+        return cls(
+            model,
+            reg.urdf,
+            reg.tip,
+            list(reg.lock),
+            list(reg.tips),
+            reg.description,
+            list(reg.unlock),
+        )
 
     def registration(self) -> Registration:
         """The registration these fields carry."""
         return Registration.of(
             {"urdf": self.urdf, "tip": self.tip, "lock": self.lock, "tips": self.tips,
-             "description": self.description}
+             "description": self.description, "unlock": list(self.unlock)}
         )  # fmt: skip
 
 

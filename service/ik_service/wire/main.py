@@ -27,6 +27,7 @@ from ik_contract.zconfig import (
 from ik_service.errors import IKError
 from ik_service.wire.config import ServiceConfig, load_toml
 from ik_service.wire.logs import setup_logging
+from ik_service.wire.model_files import add_model_arguments, model_file_from_args
 
 
 def parser() -> argparse.ArgumentParser:
@@ -112,6 +113,7 @@ def parser() -> argparse.ArgumentParser:
         "--switch-interval", type=float, metavar="S", help="the process's GIL switch interval [s]"
     )
     p.add_argument("--log-level", choices=("debug", "info", "warning", "error"))
+    add_model_arguments(p)
     try:
         from ik_service.trace import add_trace_arguments
     except ImportError:  # tracing is optional
@@ -164,6 +166,11 @@ def build(args: argparse.Namespace) -> tuple[ServiceConfig, Any]:
         value = getattr(args, flag)
         if value is not None:
             setattr(cfg.sessions, name, value)
+    model = model_file_from_args(args)
+    if model is not None:
+        cfg.model_files = [m for m in cfg.model_files if m.id != model.id] + [model]
+    if args.measured_tolerance is not None:
+        cfg.limits.measured_tolerance = args.measured_tolerance
     cfg.validate()
     zopts = options_from_args(
         args, default_mode="peer", default_listen=[DEFAULT_ENDPOINT], base=cfg.zenoh

@@ -3,14 +3,16 @@
 A record is a JSON object::
 
     {"format": 1, "model": id, "state": "registered" | "unregistered", "stamp_ns": int,
-     "sha256": hex | null, "registration": {urdf, tip, tips, lock, description} | null,
+     "sha256": hex | null, "registration": {urdf, tip, tips, lock, [unlock,] description} | null,
      "checked": {"build_memory_mb": int, "build_timeout_s": float} | null}
 
 ``sha256`` is the SHA-256 of the canonical registration (:meth:`Registration.canonical`: the
-five fields as compact JSON with sorted keys, ASCII only, ``lock`` sorted). ``stamp_ns`` is the
-wall-clock time [ns] at which the accepting instance registered or unregistered the model; between
-two records of one id the newer wins (:func:`newest`). An ``unregistered`` record (no
-registration) keeps an instance that restarts with an old copy from bringing the model back.
+five fields, and ``unlock`` when it is not empty, as compact JSON with sorted keys, ASCII only,
+``lock`` and ``unlock`` sorted; a registration without ``unlock`` hashes as before it existed).
+``stamp_ns`` is the wall-clock time [ns] at which the accepting instance registered or
+unregistered the model; between two records of one id the newer wins (:func:`newest`). An
+``unregistered`` record (no registration) keeps an instance that restarts with an old copy from
+bringing the model back.
 ``checked`` names the caps of the capped child build (``ik_service.wire.builder``) the
 registration passed on this instance; it is never sent to other instances.
 
@@ -45,6 +47,7 @@ class Registration:
         tips: further tip frames, in the order given.
         lock: joints locked at neutral, sorted (their order does not matter).
         description: one line for listings.
+        unlock: joints off the tips' chains kept movable, sorted.
     """
 
     urdf: str
@@ -52,6 +55,7 @@ class Registration:
     tips: tuple[str, ...] = ()
     lock: tuple[str, ...] = ()
     description: str = ""
+    unlock: tuple[str, ...] = ()
 
     @classmethod
     def of(cls, request: Mapping[str, Any]) -> Registration:
@@ -62,17 +66,21 @@ class Registration:
             tips=tuple(str(t) for t in request.get("tips") or ()),
             lock=tuple(sorted(str(j) for j in request.get("lock") or ())),
             description=str(request.get("description") or ""),
+            unlock=tuple(sorted(str(j) for j in request.get("unlock") or ())),
         )
 
     def request(self) -> dict[str, Any]:
-        """The register request fields (without ``v``)."""
-        return {
+        """The register request fields (without ``v``; ``unlock`` only when not empty)."""
+        fields: dict[str, Any] = {
             "urdf": self.urdf,
             "tip": self.tip,
             "tips": list(self.tips),
             "lock": list(self.lock),
             "description": self.description,
         }
+        if self.unlock:
+            fields["unlock"] = list(self.unlock)
+        return fields
 
     def canonical(self) -> bytes:
         """Compact JSON of :meth:`request`, sorted keys, ASCII only: what :attr:`sha256` hashes."""
@@ -204,7 +212,7 @@ def _typed(raw: dict[str, Any]) -> dict[str, Any]:
     """``raw`` if its fields have the register request's types, else TypeError."""
     if not (isinstance(raw.get("urdf"), str) and isinstance(raw.get("tip"), str)):
         raise TypeError("urdf and tip must be strings")
-    for name in ("tips", "lock"):
+    for name in ("tips", "lock", "unlock"):
         items = raw.get(name, [])
         if not (isinstance(items, list) and all(isinstance(x, str) for x in items)):
             raise TypeError(f"{name} must be a list of strings")

@@ -8,9 +8,10 @@ before anything serves the model, then the workers, the fast path and the querya
 Identical content again is answered as before; other content under a used id is
 ``MODEL_EXISTS`` unless the request says ``replace: true``; presets are read-only.
 
-At start the data directory's models are built (:meth:`Registrations.load_stored`) and those of
+At start the data directory's models are built (:meth:`Registrations.load_stored`), those of
 the instances already running taken (:meth:`Registrations.sync_from_peers`, over
-:mod:`ik_service.wire.definitions`): every registration, wherever it came from, passes the same
+:mod:`ik_service.wire.definitions`), then the models from files (``--urdf``, ``[[models]]``:
+:meth:`Registrations.install_files`): every registration, wherever it came from, passes the same
 checks.
 """
 
@@ -28,7 +29,8 @@ from ik_service.errors import Busy, IKError, ModelExists, ModelNotFound, ModelRe
 from ik_service.models import Registry, RobotModel, check_model_id
 from ik_service.models.urdf import check_urdf_text
 from ik_service.wire import builder, codec, definitions, handlers, jobs, queries
-from ik_service.wire.config import Limits
+from ik_service.wire.config import Limits, ModelFile
+from ik_service.wire.model_files import registration_of
 from ik_service.wire.pool import WorkerPool
 from ik_service.wire.records import BuildCaps, Record, Registration, newest
 from ik_service.wire.registrar import Registrar
@@ -319,6 +321,35 @@ class Registrations:
                     "loaded": loaded,
                     "seconds": round(time.perf_counter() - t0, 3),
                 },
+            )
+
+    def install_files(self, files: list[ModelFile]) -> None:
+        """Register the models from files (start-up, on the starting thread, before the token).
+
+        Each goes through :meth:`install` (the capped child build included) unless the data
+        directory already holds the same content under its id; other content is replaced (the
+        file is the configuration).
+
+        Raises:
+            IKError: a model that cannot be read or registered (the message names its file);
+                the service does not start.
+            StoreError: its record could not be written.
+        """
+        for mf in files:
+            try:
+                if mf.id in self.presets:
+                    raise ModelExists(mf.id, "it is a preset of this instance; give the file an id")
+                reg = registration_of(mf, self.limits)
+                held = self.store.get(mf.id)
+                if mf.id in self.registry and held is not None and held.sha256 == reg.sha256:
+                    log.info("model from file unchanged", extra={"model": mf.id, "file": mf.urdf})
+                    continue
+                robot = self.install(mf.id, reg)
+            except IKError as exc:
+                raise type(exc).relayed(f"model '{mf.id}' from {mf.urdf}: {exc.message}") from exc
+            log.info(
+                "model from file registered",
+                extra={"model": mf.id, "file": mf.urdf, "joints": robot.joint_names},
             )
 
     def sync_from_peers(self, session: zenoh.Session) -> None:

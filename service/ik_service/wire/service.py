@@ -76,7 +76,7 @@ class IKService:
         self.config = config.validate()
         self.limits = config.limits
         self.zconf = zconf
-        self.registry = Registry.with_presets(config.models)
+        self.registry = Registry.with_presets(config.models, config.limits.measured_tolerance)
         level = logging.getLogger().getEffectiveLevel()
         self.pool = WorkerPool(config.workers, config.models, config.limits, level)
         self.local: SolverState | None = (
@@ -116,7 +116,8 @@ class IKService:
         The data directory is read, the workers start, and meanwhile the stored models are built
         and the fast path's solvers warmed; then zenoh opens, the fallback queryable is declared
         (registrations wait on the registrar until the end of the start), the models of the
-        instances already running are taken, every model's queryables are declared, the
+        instances already running are taken, the models from files (``--urdf``, ``[[models]]``)
+        registered, every model's queryables are declared, the
         registrar and the session ticks start, and the token is declared.
 
         Raises:
@@ -135,6 +136,7 @@ class IKService:
             keys.client_alive(), self._on_client_token
         )
         self.models.sync_from_peers(self.session)
+        self.models.install_files(self.config.model_files)
         self.sessions.start(self.session)
         for robot in list(self.registry):
             self.declare_model(robot)

@@ -70,7 +70,11 @@ class SolverState:
         registry: Registry | None = None,
         warm: bool = True,
     ) -> None:
-        self.registry = Registry.with_presets(presets) if registry is None else registry
+        self.registry = (
+            Registry.with_presets(presets, limits.measured_tolerance)
+            if registry is None
+            else registry
+        )
         self.limits = limits
         self.solvers: dict[str, IKSolver] = {}
         self.failed: dict[str, str] = {}
