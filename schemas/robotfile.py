@@ -41,6 +41,15 @@ class DescriptionError(ValueError):
         self.size, self.limit = size, limit
 
 
+def model_id_of(path: str | Path) -> str:
+    """The default model id of a file: ``My-Arm.urdf.xacro`` -> ``my-arm`` (``[a-z0-9_-]``)."""
+    stem = Path(path).name.split(".")[0].lower()
+    return (
+        "".join(c if c.isascii() and (c.isalnum() or c in "_-") else "_" for c in stem)[:64]
+        or "model"
+    )
+
+
 def is_xacro(path: str | Path) -> bool:
     """True for a xacro file (``.xacro``, e.g. ``robot.urdf.xacro``)."""
     return str(path).endswith(".xacro")
@@ -187,6 +196,7 @@ __all__ = [
     "DescriptionError",
     "expand_xacro",
     "is_xacro",
+    "model_id_of",
     "package_root",
     "read_description",
     "resolve_meshes",

@@ -7,7 +7,7 @@
     ik fk panda --q 0 0 0 -1.5 0 1.5 0
     ik solve panda --pos 0.4 0.1 0.5 --quat 1 0 0 0 [--seed ...] [--json]
     ik bench panda --n 1000
-    ik register my_arm arm.urdf --tip tool0 [--lock J ...] [--replace]
+    ik register arm.urdf --tip tool0 [--id my_arm] [--lock J ...] [--replace]
     ik unregister my_arm
     ik stream panda [--rate 500 --duration 10]   (a figure-eight session, prints the error)
     ik trace ...            (Rerun trace viewer helper, see ``ik trace --help``)
@@ -26,7 +26,6 @@ import os
 import sys
 import time
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 from ik_contract.zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, options_from_args
@@ -34,6 +33,7 @@ from ik_contract.zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, options_f
 from ik_client.client import IKClient
 from ik_client.errors import AccessDeniedError, IKClientError, ServiceError, TransportError
 from ik_client.figure_eight import add_stream_parser, cmd_stream
+from ik_client.register_cli import add_register_parser, cmd_register
 from ik_client.types import ModelInfo, SolveResult
 
 
@@ -232,28 +232,6 @@ def cmd_bench(ik: IKClient, args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_register(ik: IKClient, args: argparse.Namespace) -> int:
-    """``ik register MODEL URDF_FILE --tip TIP``."""
-    try:
-        urdf = Path(args.urdf).read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"cannot read {args.urdf}: {exc}") from exc
-    m = ik.register(
-        args.model,
-        urdf,
-        args.tip,
-        args.lock,
-        tips=args.tips,
-        description=args.description,
-        replace=args.replace,
-    )
-    if args.json:
-        print(json.dumps(_info_json(m), indent=2))
-    else:
-        print(f"registered {m.model}: {m.dof} joints, tips {', '.join(m.tips)}")
-    return 0
-
-
 def cmd_unregister(ik: IKClient, args: argparse.Namespace) -> int:
     """``ik unregister MODEL``."""
     r = ik.unregister(args.model, timeout=args.timeout)
@@ -304,16 +282,7 @@ def parser() -> argparse.ArgumentParser:
         s.add_argument("--timeout-ms", type=float, help="solver time budget [ms]")
         s.add_argument("--rng-seed", type=int)
         common(s)
-    s = sub.add_parser("register", help="register a model from a URDF file (every instance)")
-    s.add_argument("model", help="the new model's id ([a-z0-9_-]{1,64})")
-    s.add_argument("urdf", help="URDF file (meshes are never read)")
-    s.add_argument("--tip", required=True, help="default tip frame")
-    s.add_argument("--lock", nargs="+", default=[], metavar="JOINT", help="joints locked")
-    s.add_argument("--tips", nargs="+", default=[], metavar="FRAME", help="further tip frames")
-    s.add_argument("--description", default="", help="one line for listings")
-    s.add_argument(
-        "--replace", action="store_true", help="replace the model registered under this id"
-    )
+    s = add_register_parser(sub)
     common(s)
     s = sub.add_parser("unregister", help="remove a registered model (every instance)")
     s.add_argument("model")

@@ -374,6 +374,7 @@ class IKClient:
         description: str = "",
         replace: bool = False,
         timeout: float | None = None,
+        unlock: Sequence[str] = (),
     ) -> ModelInfo:
         """Register a model from URDF text (every instance registers it; the first reply counts).
 
@@ -385,11 +386,13 @@ class IKClient:
             model: the id (``[a-z0-9_-]{1,64}``).
             urdf: URDF text (meshes are never read).
             tip: default tip frame.
-            lock: joints to lock at neutral.
+            lock: joints to lock at neutral (on a tip's chain or not).
             tips: further tip frames.
             description: one line for listings.
             replace: replace a model registered under this id with other content.
             timeout: [s] (default: the client's timeout plus 30 s for the service's build).
+            unlock: joints off the tips' root-to-tip chains to keep movable (by default only the
+                chains' joints move; every other joint is locked at neutral).
 
         Raises:
             ModelExistsError: the id is taken by other content (or a preset) and ``replace`` is
@@ -400,6 +403,8 @@ class IKClient:
         body: dict[str, Any] = {"urdf": urdf, "tip": tip, "lock": list(lock)}
         if tips:
             body["tips"] = list(tips)
+        if unlock:
+            body["unlock"] = list(unlock)
         if description:
             body["description"] = description
         if replace:

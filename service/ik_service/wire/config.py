@@ -8,6 +8,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
+from ik_contract.robotfile import model_id_of
+
 from ik_service.errors import InvalidOptions
 from ik_service.models.urdf import UrdfLimits
 
@@ -180,7 +182,7 @@ class ModelFile:
         srdf = table.get("srdf")
         urdf = path(table["urdf"])
         model = cls(
-            id=str(table.get("id") or default_model_id(urdf)),
+            id=str(table.get("id") or model_id_of(urdf)),
             urdf=urdf,
             tips=tips,
             lock=names("lock"),
@@ -192,12 +194,6 @@ class ModelFile:
         if not model.tips and model.srdf is None:
             raise InvalidOptions(f'{where} ({urdf}) needs tip = "LINK" (or tips, or an srdf)')
         return model
-
-
-def default_model_id(path: str | Path) -> str:
-    """A model id from a file name: ``my_arm.urdf.xacro`` -> ``my_arm`` (lower case, ``_``)."""
-    stem = Path(path).name.split(".")[0].lower()
-    return "".join(c if c.isalnum() or c in "_-" else "_" for c in stem)[:64] or "model"
 
 
 def default_data_dir() -> str:
@@ -349,6 +345,5 @@ __all__ = [
     "ServiceConfig",
     "SessionsConfig",
     "default_data_dir",
-    "default_model_id",
     "load_toml",
 ]

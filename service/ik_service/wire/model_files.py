@@ -15,10 +15,10 @@ import argparse
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
-from ik_contract.robotfile import DescriptionError, read_description
+from ik_contract.robotfile import DescriptionError, model_id_of, read_description
 
 from ik_service.errors import InvalidModel, InvalidOptions, TooLarge
-from ik_service.wire.config import Limits, ModelFile, default_model_id
+from ik_service.wire.config import Limits, ModelFile
 from ik_service.wire.records import Registration
 
 
@@ -77,7 +77,7 @@ def model_file_from_args(args: argparse.Namespace) -> ModelFile | None:
     if not args.tip and not args.srdf:
         raise InvalidOptions(f"--urdf {args.urdf} needs --tip LINK (the frame to solve for)")
     return ModelFile(
-        id=args.id or default_model_id(args.urdf),
+        id=args.id or model_id_of(args.urdf),
         urdf=str(Path(args.urdf).expanduser().resolve()),
         tips=tuple(dict.fromkeys(args.tip)),
         lock=tuple(args.lock),
