@@ -97,6 +97,7 @@ def model_from_urdf(
         source=source,
         description=description,
         measured_tolerance=measured_tolerance,
+        urdf=urdf,
     )
     robot.check_kinematics()
     return robot

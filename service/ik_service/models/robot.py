@@ -68,6 +68,8 @@ class RobotModel:
         tips: the advertised tip frames, default first.
         source: where the model came from.
         description: one line for listings.
+        urdf: the URDF text a registered model was built from (traces draw it; empty for a
+            preset, whose file ships with example-robot-data).
         measured_tolerance: how far outside a limit a given joint value (a seed, FK input or
             measured state) may lie and still be accepted, clamped onto the limit [rad] or [m].
         lower, upper: (n,) joint limits [rad] or [m], ``+-inf`` where unbounded (read-only).
@@ -86,6 +88,7 @@ class RobotModel:
     source: str
     description: str = ""
     measured_tolerance: float = DEFAULT_MEASURED_TOLERANCE
+    urdf: str = field(default="", repr=False)
     lower: np.ndarray = field(init=False, repr=False)
     upper: np.ndarray = field(init=False, repr=False)
     velocity: np.ndarray = field(init=False, repr=False)
@@ -150,6 +153,7 @@ class RobotModel:
         description: str = "",
         acceleration: dict[str, float] | None = None,
         measured_tolerance: float = DEFAULT_MEASURED_TOLERANCE,
+        urdf: str = "",
     ) -> RobotModel:
         """Reduce a full Pinocchio model to its movable chain and wrap it.
 
@@ -164,6 +168,7 @@ class RobotModel:
             acceleration: acceleration limits by joint name [rad/s^2] or [m/s^2] (URDF has none;
                 presets give the manufacturer's).
             measured_tolerance: see the attribute of that name [rad] or [m].
+            urdf: the URDF text, for a model built from text (see the attribute).
 
         Raises:
             JointNotFound: if ``keep`` or ``lock`` names a joint the model does not have.
@@ -174,7 +179,9 @@ class RobotModel:
         if not tips:
             raise InvalidModel("a model needs at least one tip frame")
         model, joints = reduce_model(full, keep=keep, lock=lock, acceleration=acceleration)
-        return cls(model_id, model, joints, tuple(tips), source, description, measured_tolerance)
+        return cls(
+            model_id, model, joints, tuple(tips), source, description, measured_tolerance, urdf
+        )
 
     # -- names and sizes -------------------------------------------------------------------------
 

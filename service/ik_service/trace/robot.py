@@ -5,8 +5,9 @@ where the package has them) and the URDF's fixed transforms between named frames
 ``<frame_prefix><link>``; every update then sends the transforms of the moving joints, computed
 by the SDK's URDF joint model, on one entity ``<root>/joint_tf`` (one row per joint per time
 point). Joints of the URDF that the model does not move (a reduced chain: gripper fingers, ...)
-are logged once, static, at their neutral value. Without a URDF (an uploaded model) a skeleton
-through the joint origins, computed with Pinocchio's forward kinematics, is drawn instead.
+are logged once, static, at their neutral value. A model built from URDF text is drawn from that
+text (:func:`urdf_file_of`); without a URDF a skeleton through the joint origins, computed with
+Pinocchio's forward kinematics, is drawn instead.
 
 Entities under ``<root>`` (``sessions/<sid>`` or ``solves/<model>``)::
 
@@ -19,7 +20,10 @@ Entities under ``<root>`` (``sessions/<sid>`` or ``solves/<model>``)::
 
 from __future__ import annotations
 
+import hashlib
 import logging
+import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -38,13 +42,33 @@ _PRESET_SOURCE = "example-robot-data:"
 
 
 def urdf_file_of(robot: RobotModel) -> Path | None:
-    """Return the URDF file a model was built from, when it ships with example-robot-data."""
+    """Return the URDF file to draw a model from, or None (a skeleton is drawn).
+
+    A preset's file ships with example-robot-data. A model built from URDF text (registered, or
+    from a file at start) with a ``<visual>`` is written once to a file named by the text's hash
+    in the temporary folder; its mesh names were made absolute when its file was read
+    (``ik_contract.robotfile``), and ``package://`` names left are resolved by the SDK through
+    ``ROS_PACKAGE_PATH``.
+    """
     if robot.source.startswith(_PRESET_SOURCE):
         try:
             return urdf_path(robot.source[len(_PRESET_SOURCE) :])
         except IKError:
             return None
-    return None
+    if "<visual" not in robot.urdf:  # nothing to draw: the skeleton shows more
+        return None
+    digest = hashlib.sha256(robot.urdf.encode("utf-8")).hexdigest()[:32]
+    path = Path(tempfile.gettempdir()) / "ik-trace-urdf" / f"{digest}.urdf"
+    try:
+        if not path.is_file():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            partial = path.with_suffix(f".{os.getpid()}.tmp")
+            partial.write_text(robot.urdf, encoding="utf-8")
+            partial.replace(path)
+    except OSError as exc:
+        log.warning("tracing: cannot write the URDF of %s (%s); drawing a skeleton", robot.id, exc)
+        return None
+    return path
 
 
 def robot_reach(robot: RobotModel) -> float:
