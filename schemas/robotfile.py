@@ -50,6 +50,31 @@ def model_id_of(path: str | Path) -> str:
     )
 
 
+def shipped_file(source: str) -> Path | None:
+    """The file of a model whose info ``source`` is ``example-robot-data:REL``, if installed here.
+
+    Looks in the installed ``example-robot-data`` distribution (its ``share/example-robot-data/
+    robots`` folder); None for another source or when the package is not installed.
+    """
+    prefix = "example-robot-data:"
+    if not source.startswith(prefix):
+        return None
+    import importlib.metadata
+
+    try:
+        dist = importlib.metadata.distribution("example-robot-data")
+    except importlib.metadata.PackageNotFoundError:
+        return None
+    marker = "share/example-robot-data/robots"
+    for entry in dist.files or ():
+        text = str(entry)
+        pos = text.find(marker)
+        if pos >= 0:
+            path = Path(str(dist.locate_file(text[: pos + len(marker)]))) / source[len(prefix) :]
+            return path if path.is_file() else None
+    return None
+
+
 def is_xacro(path: str | Path) -> bool:
     """True for a xacro file (``.xacro``, e.g. ``robot.urdf.xacro``)."""
     return str(path).endswith(".xacro")
@@ -200,4 +225,5 @@ __all__ = [
     "package_root",
     "read_description",
     "resolve_meshes",
+    "shipped_file",
 ]

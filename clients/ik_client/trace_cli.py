@@ -5,7 +5,10 @@ model) over zenoh and logs, per reference: the position and rotation error, the 
 and velocities, the state (a text line at each change), the delivery latency (receive time minus
 the reference's ``stamp_ns``, both wall clocks) and the gaps in ``seq`` (references this process
 never received). Timelines: ``seq`` (the session's tick) and ``time`` (the reference's stamp).
-With ``--urdf FILE`` the robot is drawn too, moved by the references (joints matched by name).
+The robot is drawn too, moved by the references (joints matched by name): from ``--urdf FILE``
+(a URDF or xacro file; ``package://`` meshes from ``--package-dir``, the file's folders and
+``ROS_PACKAGE_PATH``), else, for a preset, from the example-robot-data installed here (the
+model's info names its file).
 
 ::
 
@@ -36,7 +39,7 @@ from typing import Any
 import msgpack
 import numpy as np
 import zenoh
-from ik_contract import keys
+from ik_contract import VERSION, keys
 from ik_contract.zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, options_from_args
 
 DEFAULT_VIEWER = "rerun+http://127.0.0.1:9876/proxy"
@@ -74,7 +77,19 @@ def add_trace_parser(subparsers: Any, *, zenoh_options: bool = True) -> argparse
         metavar="URL",
         help=f"stream to a running viewer (default {DEFAULT_VIEWER}; the default sink)",
     )
-    p.add_argument("--urdf", type=Path, metavar="FILE", help="draw this robot, moved by the refs")
+    p.add_argument(
+        "--urdf",
+        type=Path,
+        metavar="FILE",
+        help="draw this URDF or xacro file, moved by the refs (default: a preset's own file)",
+    )
+    p.add_argument(
+        "--package-dir",
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="where package://PKG mesh names of --urdf resolve (repeatable)",
+    )
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--max-refs", type=int, default=None, help="stop after this many references")
     p.add_argument(
@@ -136,6 +151,42 @@ def package_path_for(urdf: Path) -> list[str]:
                 found.append(str(parent.parent))
                 break
     return found
+
+
+def resolved_urdf(path: Path, package_dirs: list[str]) -> Path:
+    """A URDF file with absolute mesh names (a xacro expanded), written beside the temp files.
+
+    Raises:
+        ValueError: the file cannot be read or expanded (:mod:`ik_contract.robotfile`).
+    """
+    import tempfile
+
+    from ik_contract.robotfile import read_description
+
+    text = read_description(path, package_dirs=package_dirs, max_bytes=64_000_000)
+    out = Path(tempfile.mkdtemp(prefix="ik-trace-")) / f"{path.name.split('.')[0]}.urdf"
+    out.write_text(text, encoding="utf-8")
+    return out
+
+
+def preset_urdf(z: zenoh.Session, model: str) -> Path | None:
+    """The URDF file of a preset model, from its info's ``source`` and example-robot-data here.
+
+    None (no robot drawn, the plots only) when the model is not a preset, the service does not
+    answer within 3 s, or example-robot-data is not installed.
+    """
+    from ik_contract.robotfile import shipped_file
+
+    request = msgpack.packb({"v": VERSION})
+    for reply in z.get(keys.svc(model, "info"), payload=request, timeout=3.0):
+        if reply.ok is None:
+            continue
+        try:
+            info = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
+        except Exception:
+            return None
+        return shipped_file(str(info.get("source", ""))) if isinstance(info, dict) else None
+    return None
 
 
 def _num(x: Any) -> float:
@@ -293,6 +344,11 @@ def run_trace(args: argparse.Namespace) -> int:
         extra = package_path_for(args.urdf)
         current = [p for p in os.environ.get("ROS_PACKAGE_PATH", "").split(os.pathsep) if p]
         os.environ["ROS_PACKAGE_PATH"] = os.pathsep.join(extra + current)
+        try:
+            args.urdf = resolved_urdf(args.urdf, args.package_dir)
+        except ValueError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
     key = keys.stream(args.model, args.session, "ref")
     collector = _Collector()
     stop = threading.Event()
@@ -302,6 +358,8 @@ def run_trace(args: argparse.Namespace) -> int:
     closed: set[str] = set()
     start = time.monotonic()
     with zenoh.open(zconf) as z:
+        if args.urdf is None:
+            args.urdf = preset_urdf(z, args.model)
         sub = z.declare_subscriber(key, collector)
         print(f"tracing {key}", flush=True)
         while not stop.is_set():
