@@ -173,7 +173,7 @@ def test_urdf_flags_and_their_errors(tmp_path: Path) -> None:
 def test_registration_errors_name_the_file(tmp_path: Path) -> None:
     args = parser().parse_args(["--urdf", str(tmp_path / "nope.urdf"), "--tip", "tool"])
     (model,) = build(args)[0].model_files
-    with pytest.raises(InvalidModel, match="nope.urdf: no such file"):
+    with pytest.raises(InvalidModel, match=r"nope\.urdf: no such file"):
         registration_of(model, Limits())
     big = parser().parse_args(["--urdf", str(write_arm(tmp_path)), "--tip", "tool"])
     (model,) = build(big)[0].model_files
