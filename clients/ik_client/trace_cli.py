@@ -359,7 +359,8 @@ def run_trace(args: argparse.Namespace) -> int:
     start = time.monotonic()
     with zenoh.open(zconf) as z:
         if args.urdf is None:
-            args.urdf = preset_urdf(z, args.model)
+            preset = preset_urdf(z, args.model)
+            args.urdf = None if preset is None else resolved_urdf(preset, [])
         sub = z.declare_subscriber(key, collector)
         print(f"tracing {key}", flush=True)
         while not stop.is_set():

@@ -91,6 +91,14 @@ def test_own_robots_are_solved_streamed_traced_and_survive_a_restart(tmp_path: P
     svc = Service(tmp_path, "--models", "panda", "--workers", "1", *start_up,
                   "--rerun-save", str(traces)).ready()  # fmt: skip
     try:
+        cli_rrd = tmp_path / "cli.rrd"
+        tracer = subprocess.Popen(
+            [PY, "-m", "ik_client.trace_cli", "panda", "*", "--connect", svc.endpoint,
+             "--save", str(cli_rrd), "--until-closed", "--duration", "60"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        assert tracer.stdout is not None
+        assert "tracing" in tracer.stdout.readline()
         reg = ik_cli(svc, "register", str(tmp_path / "tiago.urdf"), "--tip", "arm_7_link",
                      "--package-dir", str(SHARE), "--json")  # fmt: skip
         assert reg.returncode == 0, reg.stderr
@@ -98,13 +106,22 @@ def test_own_robots_are_solved_streamed_traced_and_survive_a_restart(tmp_path: P
         sids = {}
         with IKClient(svc.endpoint) as ik, zenoh.open(zconf(svc.endpoint)) as z:
             assert ik.describe("jaco").dof == 6
-            for model in ("jaco", "tiago"):
+            for model in ("jaco", "tiago", "panda"):
                 sids[model] = stream_briefly(z, ik, model, solve_one(ik, model))
+        _, err = tracer.communicate(timeout=60)
+        assert tracer.returncode == 0, err
     finally:
+        if tracer.poll() is None:
+            tracer.kill()
         assert svc.stop() == 0, svc.text()[-3000:]
     (rrd,) = sorted(traces.glob("*.rrd"))
     assert {"j2s6s200_link_base", "j2s6s200_link_4"} <= meshes_of(rrd, sids["jaco"])
     assert {"arm_1_link", "arm_6_link", "base_link"} <= meshes_of(rrd, sids["tiago"])
+    # ik trace without --urdf drew the preset from the example-robot-data installed here.
+    drawn = [c for c in rr.chunk.RrdReader(cli_rrd).stream().to_chunks()
+             if c.entity_path.startswith(f"/urdf_{sids['panda']}/panda/visual_geometries/")
+             and "Asset3D:blob" in c.to_record_batch().schema.names]  # fmt: skip
+    assert drawn, "ik trace drew no panda mesh"
 
     again = Service(tmp_path, "--models", "panda", "--workers", "1", *start_up).ready()
     try:
