@@ -94,3 +94,39 @@ def test_fk_and_solver_take_a_seed_just_outside_a_limit(tiago):
     result = IKSolver(tiago).solve(target, seed=seed, options=SolveOptions(timeout_ms=10_000))
     assert result.success and tiago.within_limits(result.values, tol=0.0)
     assert math.isfinite(result.position_residual)
+
+
+def test_the_wire_handlers_clamp_within_the_configured_tolerance():
+    from ik_service.models import Registry
+    from ik_service.wire import codec, handlers
+    from ik_service.wire.config import Limits
+
+    limits = Limits(measured_tolerance=1e-3)
+    registry = Registry()
+    request = {"urdf": BRANCHED, "tip": "tip", "unlock": ["h1"]}
+    robot = handlers.register(registry, "b", request, limits)
+    assert robot.measured_tolerance == 1e-3 and robot.joint_names == ["a1", "a2", "h1"]
+    names = robot.joint_names
+    near = {"name": names, "position": [2.0005, 0.0, -2.0009]}  # limits are +-2
+    far = {"name": names, "position": [2.002, 0.0, 0.0]}
+    assert handlers.fk(robot, {"joints": near})["pose"]["position"]
+    assert handlers.seed(robot, {"seed": near}).tolist() == [2.0, 0.0, -2.0]
+    _, values = codec.state_values(robot, {"seq": 3, "joints": near})
+    assert values.tolist() == [2.0, 0.0, -2.0]
+    for call in (
+        lambda: handlers.fk(robot, {"joints": far}),
+        lambda: codec.state_values(robot, {"seq": 4, "joints": far}),
+    ):
+        with pytest.raises(InvalidSeed, match=r"2\.002 of joint 'a1'.*\[-2, 2\].*0\.001"):
+            call()
+
+
+def test_unlock_enters_the_registration_hash_only_when_given():
+    from ik_service.wire.records import Record, Registration
+
+    plain = Registration.of({"urdf": BRANCHED, "tip": "tip"})
+    assert b"unlock" not in plain.canonical()  # records stored before unlock keep their hash
+    wide = Registration.of({"urdf": BRANCHED, "tip": "tip", "unlock": ["h1"]})
+    assert wide.sha256 != plain.sha256 and wide.request()["unlock"] == ["h1"]
+    again = Record.from_wire(Record("b", 1, wide).to_json(), "b", trust=True)
+    assert again.registration == wide
