@@ -60,6 +60,7 @@ HOSTILE = {
     "fixed-star": (urdf_hostile.star(4000, "fixed"), "l0"),
     "fixed-chain": (urdf_hostile.chain(4000, "fixed"), "l3999"),
     "wide": (urdf_hostile.star(1000), "l0"),
+    "long-chain": (urdf_hostile.chain(1000), "l999"),
 }
 
 
@@ -82,9 +83,11 @@ def test_urdfs_past_the_checks_cost_the_builder_child_not_the_service(services):
     svc = services["loose"]
     with zenoh.open(zconf(svc.endpoint)) as z:
         raw = Raw(z)
-        # A 4000-link chain crashes Pinocchio's recursive builder (stack); 1000 joints on one root
-        # need tens of GB of Pinocchio data: both fail in the capped child.
-        for name in ("fixed-chain", "wide"):
+        # A 4000-link chain crashes Pinocchio's recursive builder (stack); 1000 movable joints on
+        # the tip's chain need more Pinocchio data than the cap: both fail in the capped child.
+        # (1000 joints on one root with a tip on one of them are fine now: only the tip's chain
+        # moves, the other 999 are locked.)
+        for name in ("fixed-chain", "long-chain"):
             urdf, tip = HOSTILE[name]
             box: dict = {}
             done = threading.Event()
