@@ -57,8 +57,17 @@ def shipped_file(source: str) -> Path | None:
     robots`` folder); None for another source or when the package is not installed.
     """
     prefix = "example-robot-data:"
-    if not source.startswith(prefix):
-        return None
+    root = shipped_robots_dir() if source.startswith(prefix) else None
+    path = None if root is None else root / source[len(prefix) :]
+    return path if path is not None and path.is_file() else None
+
+
+def shipped_robots_dir() -> Path | None:
+    """The ``.../share/example-robot-data/robots`` folder of the installed example-robot-data.
+
+    Found through the distribution's own file list (never a hard-coded path); None when the
+    package is not installed or ships no such folder.
+    """
     import importlib.metadata
 
     try:
@@ -70,8 +79,7 @@ def shipped_file(source: str) -> Path | None:
         text = str(entry)
         pos = text.find(marker)
         if pos >= 0:
-            path = Path(str(dist.locate_file(text[: pos + len(marker)]))) / source[len(prefix) :]
-            return path if path.is_file() else None
+            return Path(str(dist.locate_file(text[: pos + len(marker)])))
     return None
 
 
@@ -226,4 +234,5 @@ __all__ = [
     "read_description",
     "resolve_meshes",
     "shipped_file",
+    "shipped_robots_dir",
 ]

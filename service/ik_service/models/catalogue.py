@@ -11,6 +11,8 @@ import functools
 import importlib.metadata
 from pathlib import Path
 
+from ik_contract.robotfile import shipped_robots_dir
+
 from ik_service.errors import InvalidModel
 
 _DIST = "example-robot-data"
@@ -25,15 +27,13 @@ def robots_dir() -> Path:
         InvalidModel: if example-robot-data is not installed or ships no robots folder.
 
     """
+    root = shipped_robots_dir()
+    if root is not None:
+        return root
     try:
-        dist = importlib.metadata.distribution(_DIST)
+        importlib.metadata.distribution(_DIST)
     except importlib.metadata.PackageNotFoundError as exc:
         raise InvalidModel(f"the '{_DIST}' package is not installed") from exc
-    for entry in dist.files or ():
-        text = str(entry)
-        pos = text.find(_MARKER)
-        if pos >= 0:
-            return Path(str(dist.locate_file(text[: pos + len(_MARKER)])))
     raise InvalidModel(f"the installed '{_DIST}' ships no '{_MARKER}' folder")
 
 
