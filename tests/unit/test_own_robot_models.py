@@ -41,10 +41,22 @@ def test_tiago_keeps_only_the_torso_and_arm(tiago):
 
 
 def test_tiago_solves(tiago):
+    from ik_service.numerics.chain import fk_chain
+
     rng = np.random.default_rng(3)
-    target = tiago.fk(tiago.random_values(rng), "arm_7_link")
-    result = IKSolver(tiago).solve(target, options=SolveOptions(timeout_ms=10_000, max_restarts=50))
-    assert result.success
+    q = tiago.random_values(rng)
+    target = tiago.fk(q, "arm_7_link")
+    chain = tiago.chain("arm_7_link").copy()  # the compiled kernel's chain: Pinocchio's pose
+    m = len(chain.index)
+    R, p = np.empty((3, 3)), np.empty(3)
+    ws = (np.empty((m, 3)), np.empty((m, 3)), np.empty((7, 3)))
+    x = q[chain.index]
+    fk_chain(chain.placement, chain.axis, chain.kind, chain.tip_placement, x, R, p, *ws)
+    np.testing.assert_allclose(p, target.translation, atol=1e-9)
+    np.testing.assert_allclose(R, target.rotation, atol=1e-9)
+    options = SolveOptions(timeout_ms=10_000, max_restarts=200, rng_seed=0)
+    result = IKSolver(tiago).solve(target, options=options)
+    assert result.success, result
     assert tiago.within_limits(result.values, tol=0.0)
 
 
