@@ -17,12 +17,12 @@ the tips move; ``--unlock`` keeps more, ``--lock`` locks some on the chain. The 
 from __future__ import annotations
 
 import argparse
-import json
 from typing import Any
 
 from ik_contract.robotfile import MAX_BYTES, model_id_of, read_description
 
 from ik_client.client import IKClient
+from ik_client.cliutil import UsageError, print_json
 
 
 def add_register_parser(sub: Any) -> argparse.ArgumentParser:
@@ -65,6 +65,7 @@ def add_register_parser(sub: Any) -> argparse.ArgumentParser:
         default=MAX_BYTES,
         help=f"largest description sent [bytes] (default {MAX_BYTES})",
     )
+    s.set_defaults(func=cmd_register)
     return s
 
 
@@ -72,14 +73,15 @@ def cmd_register(ik: IKClient, args: argparse.Namespace) -> int:
     """``ik register FILE --tip LINK``.
 
     Raises:
-        ValueError: a usage error, or a file that cannot be read (missing, not UTF-8, too big,
-            xacro missing or failing): ``ik`` prints it and exits 2.
+        UsageError: two ids, or more than ID FILE.
+        DescriptionError: a file that cannot be read (missing, not UTF-8, too big, xacro missing
+            or failing). Both are ValueErrors: ``ik`` prints them and exits 2.
     """
     if len(args.file) > 2:
-        raise ValueError(f"ik register takes FILE (or ID FILE), got {args.file}")
+        raise UsageError(f"ik register takes FILE (or ID FILE), got {args.file}")
     model, path = args.file if len(args.file) == 2 else [None, args.file[0]]
     if model is not None and args.id is not None and model != args.id:
-        raise ValueError(f"two ids given: {model} and --id {args.id}")
+        raise UsageError(f"two ids given: {model} and --id {args.id}")
     model = model or args.id or model_id_of(path)
     urdf = read_description(path, package_dirs=args.package_dir, max_bytes=args.max_bytes)
     m = ik.register(
@@ -93,8 +95,7 @@ def cmd_register(ik: IKClient, args: argparse.Namespace) -> int:
         replace=args.replace,
     )
     if args.json:
-        out = {"model": m.model, "dof": m.dof, "joints": m.joint_names, "tips": list(m.tips)}
-        print(json.dumps(out))
+        print_json(m.to_json())
     else:
         print(f"registered {m.model}: {m.dof} joints ({', '.join(m.joint_names)}), "
               f"tips {', '.join(m.tips)}")  # fmt: skip

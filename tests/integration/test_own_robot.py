@@ -102,7 +102,7 @@ def test_own_robots_are_solved_streamed_traced_and_survive_a_restart(tmp_path: P
         reg = ik_cli(svc, "register", str(tmp_path / "tiago.urdf"), "--tip", "arm_7_link",
                      "--package-dir", str(SHARE), "--json")  # fmt: skip
         assert reg.returncode == 0, reg.stderr
-        assert json.loads(reg.stdout)["joints"] == TIAGO_ARM
+        assert [j["name"] for j in json.loads(reg.stdout)["joints"]] == TIAGO_ARM
         sids = {}
         with IKClient(svc.endpoint) as ik, zenoh.open(zconf(svc.endpoint)) as z:
             assert ik.describe("jaco").dof == 6

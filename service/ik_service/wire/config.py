@@ -225,6 +225,8 @@ class ServiceConfig:
         model_files: models registered from files at start (``[[models]]``, ``--urdf``).
         zenoh: zenoh settings from the TOML ``[zenoh]`` table (``mode``, ``connect``, ``listen``,
             ``config``, ``multicast_scouting``, ``cfg``); flags override them.
+        ros2: the TOML ``[ros2]`` table as read (checked by ``ik_service.ros2.config`` only when
+            the adapter is enabled: ``--ros2`` or ``enabled = true`` in it), or None.
     """
 
     models: list[str] | None = None
@@ -236,6 +238,7 @@ class ServiceConfig:
     sessions: SessionsConfig = field(default_factory=SessionsConfig)
     zenoh: dict[str, Any] = field(default_factory=dict)
     model_files: list[ModelFile] = field(default_factory=list)
+    ros2: dict[str, Any] | None = None
 
     def validate(self) -> ServiceConfig:
         """Check the values.
@@ -297,7 +300,7 @@ def load_toml(path: str | Path) -> ServiceConfig:
         data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
     except (OSError, tomllib.TOMLDecodeError) as exc:
         raise InvalidOptions(f"cannot read config file {path}: {exc}") from exc
-    known = {"service", "limits", "sessions", "zenoh", "models"}
+    known = {"service", "limits", "sessions", "zenoh", "ros2", "models"}
     unknown = set(data) - known
     if unknown:
         raise InvalidOptions(f"unknown tables {sorted(unknown)} in {path}; valid: {sorted(known)}")
@@ -332,6 +335,8 @@ def load_toml(path: str | Path) -> ServiceConfig:
         zenoh=dict(data.get("zenoh", {})),
         model_files=files,
     )
+    if "ros2" in data:
+        cfg.ros2 = dict(data["ros2"])
     for key, value in svc.items():
         setattr(cfg, key, value)
     if isinstance(cfg.data_dir, str):
