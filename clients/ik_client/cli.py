@@ -8,7 +8,7 @@
     ik solve panda --pos 0.4 0.1 0.5 --quat 1 0 0 0     (quaternion x y z w)
     ik solve panda --pos 0.4 0.1 0.5 --rpy 3.14159 0 0  (roll pitch yaw [rad], the same target)
     ik bench panda --n 1000
-    ik register my_arm arm.urdf --tip tool0 [--lock J ...] [--replace]
+    ik register arm.urdf --tip tool0 [--id my_arm] [--lock J ...] [--replace]
     ik unregister my_arm
     ik stream panda [--rate 500 --duration 10]   (a figure-eight session, prints the error)
     ik trace panda SESSION --save refs.rrd       (Rerun; the ik-client[trace] extra)
@@ -31,7 +31,6 @@ import math
 import os
 import sys
 from collections.abc import Callable, Sequence
-from pathlib import Path
 from typing import Any
 
 from ik_contract.zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, options_from_args
@@ -41,6 +40,7 @@ from ik_client.client import IKClient
 from ik_client.cliutil import Parser, UsageError, common, print_json, table
 from ik_client.errors import IKClientError
 from ik_client.figure_eight import add_stream_parser, cmd_stream
+from ik_client.register_cli import add_register_parser
 from ik_client.types import rpy_from_quat
 
 
@@ -96,28 +96,6 @@ def cmd_fk(ik: IKClient, args: argparse.Namespace) -> int:
     print(f"position [m]        {p[0]: .6f} {p[1]: .6f} {p[2]: .6f}")
     print(f"orientation x y z w {q[0]: .6f} {q[1]: .6f} {q[2]: .6f} {q[3]: .6f}")
     print("rpy [rad]           {: .6f} {: .6f} {: .6f}".format(*rpy_from_quat(q)))
-    return 0
-
-
-def cmd_register(ik: IKClient, args: argparse.Namespace) -> int:
-    """``ik register MODEL URDF_FILE --tip TIP``."""
-    try:
-        urdf = Path(args.urdf).read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UsageError(f"cannot read {args.urdf}: {exc}") from exc
-    m = ik.register(
-        args.model,
-        urdf,
-        args.tip,
-        args.lock,
-        tips=args.tips,
-        description=args.description,
-        replace=args.replace,
-    )
-    if args.json:
-        print_json(m.to_json())
-    else:
-        print(f"registered {m.model}: {m.dof} joints, tips {', '.join(m.tips)}")
     return 0
 
 
@@ -196,18 +174,7 @@ def parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_fk)
     solve_cli.add_solve_parser(sub)
     common(bench_cli.add_bench_parser(sub))
-    s = sub.add_parser("register", help="register a model from a URDF file (every instance)")
-    s.add_argument("model", help="the new model's id ([a-z0-9_-]{1,64})")
-    s.add_argument("urdf", help="URDF file (meshes are never read)")
-    s.add_argument("--tip", required=True, help="default tip frame")
-    s.add_argument("--lock", nargs="+", default=[], metavar="JOINT", help="joints locked")
-    s.add_argument("--tips", nargs="+", default=[], metavar="FRAME", help="further tip frames")
-    s.add_argument("--description", default="", help="one line for listings")
-    s.add_argument(
-        "--replace", action="store_true", help="replace the model registered under this id"
-    )
-    common(s)
-    s.set_defaults(func=cmd_register)
+    common(add_register_parser(sub))
     s = sub.add_parser("unregister", help="remove a registered model (every instance)")
     s.add_argument("model", help="model id")
     common(s)
