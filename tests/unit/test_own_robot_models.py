@@ -8,11 +8,12 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from numba import njit
 from tests.unit import urdfs
 
 from ik_service.errors import FrameNotFound, InvalidSeed, JointNotFound
-from ik_service.models import model_from_urdf, robots_dir
-from ik_service.solver import IKSolver, SolveOptions
+from ik_service.models import load_preset, model_from_urdf, robots_dir
+from ik_service.solver import FrameTask, IKSolver, SolveOptions
 
 TIAGO = robots_dir() / "tiago_description/robots/tiago.urdf"
 ARM = [f"arm_{i}_joint" for i in range(1, 8)]
@@ -56,12 +57,6 @@ def test_tiago_chain_is_pinocchios(tiago):
     np.testing.assert_allclose(R, target.rotation, atol=1e-9)
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="order dependent: in a pytest process that ran tests/unit/test_diffik_session.py first "
-    "the compiled search fails on TIAGo (every attempt ends after one iteration); it passes alone, "
-    "in a script, with record=True and through the service",
-)
 def test_tiago_solves(tiago):
     rng = np.random.default_rng(3)
     target = tiago.fk(tiago.random_values(rng), "arm_7_link")
@@ -69,6 +64,43 @@ def test_tiago_solves(tiago):
     result = IKSolver(tiago).solve(target, options=options)
     assert result.success, result
     assert tiago.within_limits(result.values, tol=0.0)
+
+
+@njit(cache=False)
+def _leave_nan_on_the_heap(rows: int, cols: int, count: int) -> int:  # pragma: no cover - compiled
+    """Allocate ``count`` NaN-filled (rows, cols) arrays in compiled code and free them.
+
+    The next compiled ``np.empty`` of that size gets their memory back (the allocator reuses freed
+    blocks): the state a process is in after other work (another model's session or solves).
+    """
+    held = [np.full((rows, cols), np.nan) for _ in range(count)]
+    return len(held)
+
+
+def test_tiago_solves_after_other_work_left_nan_on_the_heap(tiago):
+    """A model with a prismatic joint (TIAGo's torso) solves whatever freed memory holds.
+
+    The compiled searches allocate their Jacobians with ``np.empty``; the linearisation must write
+    every entry (a prismatic column's rotation rows are 0). Before it did, this sequence (a solve
+    on another model, NaN left where the next Jacobians are allocated, a TIAGo solve) ended every
+    attempt of the plain search after one iteration; the multi-tip search allocates its Jacobian
+    the same way and is checked alike.
+    """
+    options = SolveOptions(timeout_ms=10_000, max_restarts=50, rng_seed=0)
+    rng = np.random.default_rng(3)
+    panda = load_preset("panda")
+    assert IKSolver(panda).solve(panda.fk(panda.random_values(rng)), options=options).success
+    solver = IKSolver(tiago)
+    n = len(tiago.joint_names)
+    for _ in range(3):
+        target = tiago.fk(tiago.random_values(rng), "arm_7_link")
+        _leave_nan_on_the_heap(6, n, 64)
+        result = solver.solve(target, options=options)
+        assert result.success, result
+        assert result.iterations > result.restarts + 1  # attempts iterate, not stop at once
+        _leave_nan_on_the_heap(6, n, 64)
+        tasks = solver.solve_tasks([FrameTask("arm_7_link", target)], options=options)
+        assert tasks.success, tasks
 
 
 def test_unlock_and_lock_change_the_chain():

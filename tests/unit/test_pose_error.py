@@ -88,7 +88,8 @@ def test_kernel_linearization_equals_pinocchio(name, seed, w_o):
     x, target = _inside(model, rng), model.fk(_inside(model, rng))
     lin = linearize_world(model, x, model.frame_id(model.default_tip), target)
     c = model.chain()
-    e, J = np.empty(6), np.empty((6, model.n))
+    # NaN-filled outputs: every entry must be written (a prismatic column's rotation rows too)
+    e, J = np.full(6, np.nan), np.full((6, model.n), np.nan)
     sw = np.sqrt([1.0, w_o])
     _E, pe, re = linearize(
         c.placement,

@@ -172,7 +172,8 @@ def linearize_chain(
     """Unweighted :func:`ik_service.numerics.chain.linearize` at the reference ``q`` (n,).
 
     ``e`` (6,) ``[p_d - p; Log(R_d R^T)]``, ``J`` (6, n) its matching Jacobian (``Jlog3`` in the
-    rotation rows when ``exact``; columns off the chain zero), ``R``, ``p`` the tip pose.
+    rotation rows when ``exact``; columns off the chain and a prismatic joint's rotation rows
+    zero: every entry written), ``R``, ``p`` the tip pose.
     """
     m = index.shape[0]
     x = np.empty(m)

@@ -131,7 +131,8 @@ def linearize(
         exact: multiply the rotation rows by ``Jlog3(R_d R^T)`` (exact); False uses ``J_w``.
         e: (6,) output ``[sw_p (p_d - p); sw_o Log(R_d R^T)]``.
         J: (6, n) output matching Jacobian, weighted like ``e``; when ``n > m`` the columns off
-            the chain are zero.
+            the chain are zero. Every entry is written (``J`` may come from ``np.empty``): a
+            prismatic column's rotation rows are 0.
         R: (3, 3) output tip rotation; p: (3,) output tip position [m].
         ws: workspace from :func:`workspace` (m).
 
@@ -173,10 +174,12 @@ def linearize(
     for k in range(m):
         c = index[k]
         a0, a1, a2 = axes_w[k, 0], axes_w[k, 1], axes_w[k, 2]
-        if kind[k] == PRISMATIC:
+        if kind[k] == PRISMATIC:  # a translation: no rotation rows (written: J may be empty)
             J[0, c] = sw[0] * a0
             J[1, c] = sw[0] * a1
             J[2, c] = sw[0] * a2
+            for i in range(3):
+                J[3 + i, c] = 0.0
         else:
             d0 = p[0] - origins[k, 0]
             d1 = p[1] - origins[k, 1]

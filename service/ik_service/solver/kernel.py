@@ -138,7 +138,7 @@ def lm_attempt(
     sw[0] = math.sqrt(params.position_weight)
     sw[1] = math.sqrt(params.orientation_weight)
     e = np.empty(6)
-    J = np.empty((6, n))
+    J = np.empty((6, n))  # linearize writes every entry (a prismatic column's rotation rows: 0)
     e_new = np.empty(6)
     J_new = np.empty((6, n))
     ws = np.empty((2 * n + 18, 3))  # linearize's workspace, then the tip pose

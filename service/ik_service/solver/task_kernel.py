@@ -85,7 +85,7 @@ def evaluate(
     n = x.shape[0]
     xc = np.empty(m_max)
     e = np.empty(6)
-    Ji = np.empty((6, n))
+    Ji = np.empty((6, n))  # linearize writes every entry (a prismatic column's rotation rows: 0)
     R = np.empty((3, 3))
     p = np.empty(3)
     ws = np.empty((2 * m_max + 14, 3))
