@@ -5,6 +5,7 @@
 | key | what |
 |---|---|
 | ``ik/v1/<model>/svc/<endpoint>`` | queries: ``info``, ``fk``, ``solve``, ``register``, ``unregister``, ``definition``, ``session/open``, ``session/close``, ``session/update`` |
+| ``ik/v1/<model>/svc/<endpoint>/@<zid>`` | ``fk`` and ``solve`` of one instance (the verbatim ``@<zid>`` chunk: wildcards never match it) |
 | ``ik/v1/<model>/sess/<sid>/<stream>`` | session streams: ``target``, ``state`` (clients publish), ``ref``, ``status`` (the service publishes) |
 | ``ik/v1/<model>/sess/<sid>/alive/<digest>`` | liveliness token of the client that opened a session |
 | ``ik/v1/alive/service/<zid>`` | liveliness token of each service instance |
@@ -18,6 +19,9 @@ PREFIX = "ik/v1"
 
 QUERIES = ("info", "fk", "solve")
 """Per-model queries answered by the model's own (complete) queryables."""
+
+INSTANCE_QUERIES = ("fk", "solve")
+"""Per-model queries each instance also answers under its own id (:func:`instance_svc`)."""
 
 SESSION_QUERIES = ("open", "close", "update")
 """Session queries: ``svc/session/<kind>``."""
@@ -38,6 +42,21 @@ CLIENT_ALIVE = f"{PREFIX}/alive/client"
 def svc(model: str, endpoint: str) -> str:
     """``ik/v1/<model>/svc/<endpoint>`` (``model`` may be ``*`` for a listing)."""
     return f"{PREFIX}/{model}/svc/{endpoint}"
+
+
+def instance_svc(model: str, endpoint: str, zid: str) -> str:
+    """``ik/v1/<model>/svc/<endpoint>/@<zid>``: one instance's own queryable (fk, solve).
+
+    ``@<zid>`` is a verbatim chunk: only a key with the same chunk matches it, so ``svc/**``
+    listings and the fallback queryable never see these queries.
+    """
+    return f"{svc(model, endpoint)}/@{zid}"
+
+
+def instance_of(key: str) -> str | None:
+    """The ``<zid>`` of an instance-addressed key (:func:`instance_svc`), else None."""
+    last = key.rsplit("/", 1)[-1]
+    return last[1:] if last.startswith("@") and len(last) > 1 else None
 
 
 def session_query(model: str, kind: str) -> str:
@@ -90,6 +109,7 @@ def parse_svc(key: str) -> tuple[str, str] | None:
 
 __all__ = [
     "CLIENT_ALIVE",
+    "INSTANCE_QUERIES",
     "MODEL_QUERIES",
     "PREFIX",
     "QUERIES",
@@ -98,6 +118,8 @@ __all__ = [
     "STREAMS",
     "any_svc",
     "client_alive",
+    "instance_of",
+    "instance_svc",
     "parse_svc",
     "service_alive",
     "session_alive",

@@ -1,8 +1,10 @@
 """``ik-service``: the command line of the zenoh IK service.
 
 With no arguments: zenoh peer listening on ``tcp/127.0.0.1:7447``, multicast scouting off, every
-preset loaded, one worker process per core. Logs are JSON lines on stderr. SIGINT and SIGTERM stop
-it cleanly.
+preset loaded, one worker process per core. In client mode (``--mode client --connect ROUTER``) no
+listen endpoint is bound unless ``--listen`` gives one, so any number of instances run on one
+machine behind a router; a peer whose listen port is taken stops with a message saying so. Logs
+are JSON lines on stderr. SIGINT and SIGTERM stop it cleanly.
 """
 
 from __future__ import annotations
@@ -165,9 +167,11 @@ def build(args: argparse.Namespace) -> tuple[ServiceConfig, Any]:
         if value is not None:
             setattr(cfg.sessions, name, value)
     cfg.validate()
+    client = (args.mode or cfg.zenoh.get("mode")) == "client"
     zopts = options_from_args(
-        args, default_mode="peer", default_listen=[DEFAULT_ENDPOINT], base=cfg.zenoh
-    )
+        args, default_mode="peer", default_listen=[] if client else [DEFAULT_ENDPOINT],
+        base=cfg.zenoh,
+    )  # fmt: skip
     return cfg, zopts.to_config()
 
 
@@ -198,6 +202,12 @@ def start_error(exc: Exception, zconf: Any) -> str:
     """
     if "Unable to connect" in str(exc):
         return connect_problem(zconf, exc)
+    if "in use" in str(exc).lower():
+        return (
+            f"a listen endpoint is taken (another ik-service on this machine?): {exc}. Give this "
+            "instance its own --listen (tcp/127.0.0.1:0 picks a free port), or run the instances "
+            "as --mode client --connect ROUTER behind a router (no listen endpoint needed)"
+        )
     return str(exc)
 
 

@@ -6,11 +6,15 @@ Keys (:mod:`ik_contract.keys`):
   query with the default target (BEST_MATCHING) reaches exactly one instance when several serve
   the model; ``svc/session/{open,close,update}`` likewise, handled by the session manager
   (:mod:`ik_service.wire.sessions`);
+- ``<prefix>/<model>/svc/{fk,solve}/@<zid>``: the same handlers under this instance's own id
+  (complete too), so a client can address one instance and spread a batch over several
+  (``ik_client.sharding``); the verbatim ``@<zid>`` chunk keeps every wildcard query off them;
 - ``<prefix>/*/svc/**`` (not complete): answers registrations, unregistrations, definitions
   (:mod:`ik_service.wire.registrations`), unknown models and unknown endpoints; silent for the
   keys the per-model queryables serve and for other wildcard queries, so it never doubles an
   answer;
-- ``<prefix>/alive/service/<zid>``: the instance's liveliness token, declared last at start;
+- ``<prefix>/alive/service/<zid>``: the instance's liveliness token, declared last at start (a
+  token carries no data: an info reply names the instance, ``service``, and its ``workers``);
 - the clients' tokens ``<prefix>/alive/client/<zid>`` are watched: when one vanishes, that
   client's waiting work is cancelled.
 
@@ -188,6 +192,8 @@ class IKService:
         ]
         routes += [(keys.session_query(m, kind), self._on_session, (kind,))
                    for kind in keys.SESSION_QUERIES]  # fmt: skip
+        routes += [(keys.instance_svc(m, "fk", self.zid), self._on_fk, ()),
+                   (keys.instance_svc(m, "solve", self.zid), self.solves.on_solve, ())]  # fmt: skip
         for name, handler, extra in routes:
             key = zenoh.KeyExpr(name)
             self._served.add(name)
@@ -221,7 +227,8 @@ class IKService:
             if described is None:
                 described = self._described[model] = self.registry.get(model).describe()
             rid = request.get("request_id")
-            queries.reply(query, codec.body(rid, **described, service=self.zid), key)
+            body = codec.body(rid, **described, service=self.zid, workers=self.pool.size)
+            queries.reply(query, body, key)
 
     def _on_fk(self, query: zenoh.Query, model: str, key: Any) -> None:
         request = queries.request(query, "fk_request", self.limits.max_payload_bytes)
