@@ -39,7 +39,7 @@ import zenoh
 from ik_contract import keys
 from ik_contract.zconfig import DEFAULT_ENDPOINT, ZenohOptions
 
-from ik_client import transport
+from ik_client import sharding, transport
 from ik_client.diagnose import alive_services, connect_error, no_reply_error
 from ik_client.errors import (
     CODES,
@@ -61,6 +61,11 @@ from ik_client.types import (
 
 DEADLINE_SHARE = 0.9
 """A solve's ``deadline_ms``: this share of its transport timeout (the reply must get back)."""
+
+BATCH_OPTIONS = frozenset(
+    ("seed", "tip", "timeout_ms", "tolerance", "weights", "mode", "rng_seed", "max_iterations")
+)
+"""The per-target options a batch takes (as :meth:`IKClient.solve`)."""
 
 
 def _deadline_ms(timeout_s: float, timeout_ms: float | None) -> float:
@@ -115,6 +120,8 @@ class IKClient:
         self._queriers: transport.Queriers | None = None
         self._info: dict[str, ModelInfo] = {}
         self._token: Any = None
+        self.last_shares: dict[str, int] = {}
+        """Targets per instance zid of the last spread batch (:meth:`solve_stream`)."""
 
     # -- life cycle ------------------------------------------------------------------------------
 
@@ -327,41 +334,100 @@ class IKClient:
         model: str,
         targets: Iterable[Any],
         *,
-        seed: Any = None,
-        tip: str | None = None,
-        timeout_ms: float | None = None,
-        tolerance: Any = None,
-        weights: Any = None,
-        mode: str | None = None,
-        rng_seed: int | None = None,
-        max_iterations: int | None = None,
+        spread: bool | None = None,
+        chunk: int = sharding.CHUNK,
+        in_flight: int | None = None,
         timeout: float | None = None,
+        **options: Any,
     ) -> list[SolveResult]:
-        """Solve many targets in one request; results in the order of ``targets``.
+        """Solve many targets; results in the order of ``targets``.
 
         Args:
             model: model id.
             targets: each a :class:`Pose`, ``(position, orientation)`` or a wire pose map.
-            seed, tip, timeout_ms, tolerance, weights, mode, rng_seed, max_iterations: as
-                :meth:`solve`, applied to every target.
-            timeout: transport timeout [s] (default scales with the batch and the time budget);
-                the service is told to give up at most of it (``deadline_ms``): targets it could
-                not start by then come back TIMED_OUT without a solution.
+            spread: cut the batch into chunks of ``chunk`` targets spread over every live
+                instance (:mod:`ik_client.sharding`); None: when there is more than one chunk.
+                Otherwise one request on the shared key (zenoh picks the instance).
+            chunk, in_flight: the chunk size and the chunks in flight per instance (see
+                :meth:`solve_stream`).
+            timeout: transport timeout [s] of the request (of each chunk when spread; default
+                scales with the targets and the time budget); the service is told to give up at
+                most of it (``deadline_ms``): targets it could not start by then come back
+                TIMED_OUT without a solution.
+            options: ``seed``, ``tip``, ``timeout_ms``, ``tolerance``, ``weights``, ``mode``,
+                ``rng_seed``, ``max_iterations``: as :meth:`solve`, applied to every target.
 
         Returns:
-            One result per target; an invalid target gives a result with its error code.
+            One result per target; an invalid target gives a result with its error code. When
+            spread, :attr:`last_shares` holds the targets each instance (zid) answered.
         """
         wire = [as_pose(t) for t in targets]
-        body = self._seed(model, seed) | solve_options(
-            tolerance, weights, tip=tip, timeout_ms=timeout_ms, mode=mode, rng_seed=rng_seed,
-            max_iterations=max_iterations,
-        )  # fmt: skip
+        if spread or (spread is None and len(wire) > chunk):
+            return list(self.solve_stream(model, wire, chunk=chunk, in_flight=in_flight,
+                                          timeout=timeout, **options))  # fmt: skip
+        body = self._solve_body(model, options)
         body["targets"] = wire
         if timeout is None:
-            timeout = self.timeout + len(wire) * (timeout_ms or 5.0) / 1000.0
-        body["deadline_ms"] = _deadline_ms(timeout, timeout_ms)
+            timeout = self.timeout + len(wire) * (options.get("timeout_ms") or 5.0) / 1000.0
+        body["deadline_ms"] = _deadline_ms(timeout, options.get("timeout_ms"))
         r = self.request(keys.svc(model, "solve"), body, timeout)
         return [SolveResult.from_wire(x) for x in r["results"]]
+
+    def solve_stream(
+        self,
+        model: str,
+        targets: Iterable[Any],
+        *,
+        chunk: int = sharding.CHUNK,
+        in_flight: int | None = None,
+        window: int | None = None,
+        timeout: float | None = None,
+        **options: Any,
+    ) -> sharding.Shards:
+        """Solve an iterable of targets of any length across every live instance, lazily.
+
+        The targets are read as needed, in chunks of ``chunk``, each chunk one request to one
+        instance on its own key; at most ``window`` chunks are held, so memory stays bounded
+        for 10^7 targets. See :mod:`ik_client.sharding` for the pulling, the back-off on BUSY
+        and the re-queueing of a vanished instance's chunks.
+
+        Args:
+            model: model id.
+            targets: an iterable of poses (read lazily).
+            chunk: targets per request.
+            in_flight: requests in flight per instance (default: its worker count plus one).
+            window: most chunks held at once (default: twice the slots).
+            timeout: [s] per chunk (default: the client's timeout plus the chunk's time budget);
+                an instance that does not answer a chunk in time takes no more.
+            options: as :meth:`solve_batch`.
+
+        Returns:
+            An iterable of :class:`SolveResult` in the order of ``targets``, with ``shares``
+            (targets per instance zid), ``count`` and ``solved`` as it goes.
+        """
+        body = self._solve_body(model, options)
+        if timeout is None:
+            timeout = self.timeout + chunk * (options.get("timeout_ms") or 5.0) / 1000.0
+        body["deadline_ms"] = _deadline_ms(timeout, options.get("timeout_ms"))
+        shards = sharding.Shards(
+            self._z(), model, targets, body,
+            lambda b: transport.envelope(b, f"{self._prefix}{next(self._ids)}"),
+            chunk=chunk, in_flight=in_flight, window=window, chunk_timeout=timeout,
+            wait_s=self.timeout,
+        )  # fmt: skip
+        self.last_shares = shards.shares
+        return shards
+
+    def _solve_body(self, model: str, options: dict[str, Any]) -> dict[str, Any]:
+        """The request fields of a batch's options (``seed`` and :func:`solve_options`)."""
+        unknown = sorted(set(options) - BATCH_OPTIONS)
+        if unknown:
+            raise TypeError(f"unknown solve options {unknown}; valid: {sorted(BATCH_OPTIONS)}")
+        opts = dict(options)
+        seed = opts.pop("seed", None)
+        return self._seed(model, seed) | solve_options(
+            opts.pop("tolerance", None), opts.pop("weights", None), **opts
+        )
 
     def register(
         self,
