@@ -31,6 +31,7 @@ from typing import Any
 
 from ik_contract.zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, options_from_args
 
+from ik_client.batch_cli import add_batch_parser, cmd_batch
 from ik_client.client import IKClient
 from ik_client.errors import AccessDeniedError, IKClientError, ServiceError, TransportError
 from ik_client.figure_eight import add_stream_parser, cmd_stream
@@ -320,6 +321,7 @@ def parser() -> argparse.ArgumentParser:
     common(s)
     s = add_stream_parser(sub)
     add_zenoh_arguments(s, repeat=True)
+    add_zenoh_arguments(add_batch_parser(sub), repeat=True)
     return p
 
 
@@ -332,6 +334,7 @@ COMMANDS = {
     "register": cmd_register,
     "unregister": cmd_unregister,
     "stream": cmd_stream,
+    "batch": cmd_batch,
 }
 
 

@@ -62,11 +62,6 @@ from ik_client.types import (
 DEADLINE_SHARE = 0.9
 """A solve's ``deadline_ms``: this share of its transport timeout (the reply must get back)."""
 
-BATCH_OPTIONS = frozenset(
-    ("seed", "tip", "timeout_ms", "tolerance", "weights", "mode", "rng_seed", "max_iterations")
-)
-"""The per-target options a batch takes (as :meth:`IKClient.solve`)."""
-
 
 def _deadline_ms(timeout_s: float, timeout_ms: float | None) -> float:
     """A solve's ``deadline_ms``: most of the transport timeout, never below the time budget."""
@@ -345,21 +340,18 @@ class IKClient:
         Args:
             model: model id.
             targets: each a :class:`Pose`, ``(position, orientation)`` or a wire pose map.
-            spread: cut the batch into chunks of ``chunk`` targets spread over every live
-                instance (:mod:`ik_client.sharding`); None: when there is more than one chunk.
-                Otherwise one request on the shared key (zenoh picks the instance).
-            chunk, in_flight: the chunk size and the chunks in flight per instance (see
-                :meth:`solve_stream`).
+            spread: cut the batch into chunks spread over every live instance (as
+                :meth:`solve_stream`, with ``chunk`` and ``in_flight``); None: when it is more
+                than one chunk. Otherwise one request on the shared key (zenoh picks the
+                instance). :attr:`last_shares` then holds each instance's share.
             timeout: transport timeout [s] of the request (of each chunk when spread; default
-                scales with the targets and the time budget); the service is told to give up at
-                most of it (``deadline_ms``): targets it could not start by then come back
-                TIMED_OUT without a solution.
+                scales with the targets and the time budget); the service gets most of it as
+                ``deadline_ms``: targets it could not start by then come back TIMED_OUT.
             options: ``seed``, ``tip``, ``timeout_ms``, ``tolerance``, ``weights``, ``mode``,
-                ``rng_seed``, ``max_iterations``: as :meth:`solve`, applied to every target.
+                ``rng_seed``, ``max_iterations``: as :meth:`solve`, for every target.
 
         Returns:
-            One result per target; an invalid target gives a result with its error code. When
-            spread, :attr:`last_shares` holds the targets each instance (zid) answered.
+            One result per target; an invalid target gives a result with its error code.
         """
         wire = [as_pose(t) for t in targets]
         if spread or (spread is None and len(wire) > chunk):
@@ -386,20 +378,11 @@ class IKClient:
     ) -> sharding.Shards:
         """Solve an iterable of targets of any length across every live instance, lazily.
 
-        The targets are read as needed, in chunks of ``chunk``, each chunk one request to one
-        instance on its own key; at most ``window`` chunks are held, so memory stays bounded
-        for 10^7 targets. See :mod:`ik_client.sharding` for the pulling, the back-off on BUSY
-        and the re-queueing of a vanished instance's chunks.
-
-        Args:
-            model: model id.
-            targets: an iterable of poses (read lazily).
-            chunk: targets per request.
-            in_flight: requests in flight per instance (default: its worker count plus one).
-            window: most chunks held at once (default: twice the slots).
-            timeout: [s] per chunk (default: the client's timeout plus the chunk's time budget);
-                an instance that does not answer a chunk in time takes no more.
-            options: as :meth:`solve_batch`.
+        Chunks of ``chunk`` targets, each one request to one instance's own key, pulled by
+        ``in_flight`` slots per instance (default: its workers plus one); at most ``window``
+        chunks held, so memory stays bounded (:mod:`ik_client.sharding`). ``timeout`` [s] is
+        per chunk (an instance silent that long takes no more); ``options`` as
+        :meth:`solve_batch`.
 
         Returns:
             An iterable of :class:`SolveResult` in the order of ``targets``, with ``shares``
@@ -419,15 +402,9 @@ class IKClient:
         return shards
 
     def _solve_body(self, model: str, options: dict[str, Any]) -> dict[str, Any]:
-        """The request fields of a batch's options (``seed`` and :func:`solve_options`)."""
-        unknown = sorted(set(options) - BATCH_OPTIONS)
-        if unknown:
-            raise TypeError(f"unknown solve options {unknown}; valid: {sorted(BATCH_OPTIONS)}")
-        opts = dict(options)
-        seed = opts.pop("seed", None)
-        return self._seed(model, seed) | solve_options(
-            opts.pop("tolerance", None), opts.pop("weights", None), **opts
-        )
+        """The request fields of a batch's options (:func:`ik_client.sharding.batch_fields`)."""
+        seed, fields = sharding.batch_fields(options)
+        return self._seed(model, seed) | fields
 
     def register(
         self,

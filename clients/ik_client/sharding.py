@@ -34,12 +34,31 @@ from ik_contract.codes import Code
 
 from ik_client import transport
 from ik_client.errors import NoServiceError, ProtocolError, error_for
-from ik_client.types import SolveResult, as_pose
+from ik_client.types import SolveResult, as_pose, solve_options
 
 CHUNK = 200
 """Default targets per chunk (one query)."""
 BACKOFF_S = (0.01, 0.5)
 """First and longest wait of an instance after a BUSY answer [s] (doubling in between)."""
+
+BATCH_OPTIONS = frozenset(
+    ("seed", "tip", "timeout_ms", "tolerance", "weights", "mode", "rng_seed", "max_iterations")
+)
+"""The per-target options of a batch (as ``IKClient.solve``)."""
+
+
+def batch_fields(options: dict[str, Any]) -> tuple[Any, dict[str, Any]]:
+    """``(seed, option fields)`` of a batch's keyword options (None values left out).
+
+    Raises:
+        TypeError: an option that is not one of :data:`BATCH_OPTIONS`.
+    """
+    unknown = sorted(set(options) - BATCH_OPTIONS)
+    if unknown:
+        raise TypeError(f"unknown solve options {unknown}; valid: {sorted(BATCH_OPTIONS)}")
+    opts = dict(options)
+    seed = opts.pop("seed", None)
+    return seed, solve_options(opts.pop("tolerance", None), opts.pop("weights", None), **opts)
 
 
 @dataclass
@@ -365,4 +384,4 @@ def key_of(querier: Any) -> str:
     return str(querier.key_expr)
 
 
-__all__ = ["BACKOFF_S", "CHUNK", "Shards"]
+__all__ = ["BACKOFF_S", "BATCH_OPTIONS", "CHUNK", "Shards", "batch_fields"]

@@ -117,3 +117,44 @@ def test_a_batch_is_spread_over_both_and_survives_one_being_killed(
         assert_in_order(results, wanted, robot)
         assert stream.count == len(wanted) and sum(stream.shares.values()) == len(wanted)
         assert stream.shares[instances[1].zid] > 0
+
+
+def test_ik_batch_streams_a_file_to_results_and_resumes(service: Any, tmp_path: Path) -> None:
+    import json
+    import subprocess
+
+    wanted, robot = targets(250)
+    src = tmp_path / "targets.jsonl"
+    src.write_text("".join(json.dumps(t) + "\n" for t in wanted))
+    out = tmp_path / "results.jsonl"
+    ik = [PY, "-m", "ik_client.cli", "--connect", service.endpoint, "--timeout", "10", "batch",
+          "panda", str(src), str(out), "--chunk", "40", "--timeout-ms", "1000",
+          "--json"]  # fmt: skip
+    done = subprocess.run(ik, capture_output=True, text=True, timeout=300, check=True)
+    summary = json.loads(done.stdout.strip().splitlines()[-1])
+    assert summary["targets"] == 250 and sum(summary["shares"].values()) == 250
+    assert "\r" not in done.stderr  # no progress bar off a terminal
+    lines = out.read_text().splitlines()
+    assert [json.loads(x)["index"] for x in lines] == list(range(250))
+    # an interrupted run: keep 100 whole lines and a torn one, then resume
+    out.write_text("\n".join(lines[:100]) + "\n" + lines[100][:10])
+    done = subprocess.run([*ik, "--resume"], capture_output=True, text=True, timeout=300,
+                          check=True)  # fmt: skip
+    summary = json.loads(done.stdout.strip().splitlines()[-1])
+    assert summary["skipped"] == 100 and summary["targets"] == 150
+    rows = [json.loads(x) for x in out.read_text().splitlines()]
+    assert [r["index"] for r in rows] == list(range(250))
+
+    class R:  # the fields assert_in_order reads
+        def __init__(self, row: dict[str, Any]) -> None:
+            self.success, self.positions = row["success"], row["positions"]
+            self.name = self.message = ""
+
+    assert_in_order([R(r) for r in rows], wanted, robot)
+    # .npy in, .npy out
+    arr = np.array([[*t["position"], *t["orientation"]] for t in wanted[:30]])
+    np.save(tmp_path / "t.npy", arr)
+    ik_npy = [*ik[:8], "panda", str(tmp_path / "t.npy"), str(tmp_path / "r.npy"), *ik[-3:]]
+    subprocess.run(ik_npy, capture_output=True, text=True, timeout=300, check=True)
+    res = np.load(tmp_path / "r.npy")
+    assert res.shape == (30, 4 + 7) and res[:, 0].all()
