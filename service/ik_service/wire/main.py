@@ -10,6 +10,7 @@ are JSON lines on stderr. SIGINT and SIGTERM stop it cleanly.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import signal
 import sys
@@ -221,6 +222,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     setup_logging(cfg.log_level)
     log = logging.getLogger("ik_service")
+    from ik_service.wire import forkserver  # loads the workers' models while the service imports
+
+    level = logging.getLogger().getEffectiveLevel()
+    forkserver.start(cfg.models, dataclasses.asdict(cfg.limits), level)
     from ik_service.wire.service import IKService
 
     stop = threading.Event()

@@ -1,6 +1,7 @@
 """The pool of solver worker processes, shared fairly between clients (the service side).
 
-Worker processes (:mod:`ik_service.wire.worker`) each on one persistent pipe carrying the jobs
+Worker processes (:mod:`ik_service.wire.worker`), forked from a server that loaded and warmed the
+models once (:mod:`ik_service.wire.forkserver`), each on one persistent pipe carrying the jobs
 and answers of :mod:`ik_service.wire.jobs`; :class:`WorkerPool` has the bounds, the dispatch, the
 watchdog and the restarts. A job's ``done`` callback gets the worker's answer or a pool-made
 :class:`~ik_service.wire.jobs.Failed` (never started, or its worker died or stopped responding).
@@ -8,8 +9,8 @@ watchdog and the restarts. A job's ``done`` callback gets the worker's answer or
 
 from __future__ import annotations
 
+import dataclasses
 import logging
-import multiprocessing as mp
 import threading
 import time
 import traceback
@@ -22,7 +23,7 @@ from typing import Any
 from ik_contract.codes import Code
 
 from ik_service.errors import Busy
-from ik_service.wire import jobs
+from ik_service.wire import forkserver, jobs
 from ik_service.wire.config import Limits
 from ik_service.wire.fairq import FairQueue, Job, Task
 from ik_service.wire.worker import READY, spawn
@@ -83,7 +84,7 @@ class WorkerPool:
         self.presets = presets
         self.limits = limits
         self.log_level = log_level
-        self._ctx = mp.get_context("spawn")
+        self._ctx: Any = None  # at start: the fork server's context (forkserver.start)
         self._lock = threading.Lock()
         self._queue = FairQueue(long_cap=max(1, workers - 1))
         self._long: Counter[str] = Counter()  # workers held with long jobs, per client
@@ -97,31 +98,26 @@ class WorkerPool:
 
     # -- life cycle ------------------------------------------------------------------------------
 
-    def start(
-        self, timeout_s: float = 120.0, while_waiting: Callable[[], None] | None = None
-    ) -> None:
-        """Start every worker and wait until each has loaded and warmed its models.
+    def start(self, while_waiting: Callable[[], None] | None = None) -> None:
+        """Start every worker; each takes jobs as soon as it reports ready (not waited for here).
+
+        The workers are forked from the fork server (:mod:`ik_service.wire.forkserver`), warm
+        when it is; until a worker is ready, requests wait in the queue as they would for busy
+        workers (bounded by their deadline).
 
         Args:
-            timeout_s: how long to wait for the workers [s].
-            while_waiting: run in this thread after the workers are spawned, before waiting for
-                them (the service warms its own solvers meanwhile).
-
-        Raises:
-            RuntimeError: if a worker is not ready within ``timeout_s``.
+            while_waiting: run in this thread while the workers are spawned (the service loads
+                its stored models meanwhile).
         """
-        for w in self._workers:
-            self._spawn(w)
-        if while_waiting is not None:
-            while_waiting()
-        deadline = time.monotonic() + timeout_s
-        for w in self._workers:
-            assert w.conn is not None
-            if not w.conn.poll(max(0.0, deadline - time.monotonic())):
-                raise RuntimeError(f"worker {w.index} not ready within {timeout_s:g} s")
-            if w.conn.recv_bytes() != READY:
-                raise RuntimeError(f"worker {w.index} sent something else than ready")
-            w.ready = True
+        self._ctx = forkserver.start(self.presets, dataclasses.asdict(self.limits), self.log_level)
+        # A fork returns once the server has loaded the models: spawn on a thread meanwhile.
+        spawner = threading.Thread(target=self._spawn_all, name="ik-pool-spawn")
+        spawner.start()
+        try:
+            if while_waiting is not None:
+                while_waiting()
+        finally:
+            spawner.join()
         for w in self._workers:
             w.reader = threading.Thread(
                 target=self._read, args=(w,), name=f"ik-worker-{w.index}", daemon=True
@@ -129,6 +125,10 @@ class WorkerPool:
             w.reader.start()
         self._watcher = threading.Thread(target=self._watch, name="ik-pool-watch", daemon=True)
         self._watcher.start()
+
+    def _spawn_all(self) -> None:
+        for w in self._workers:
+            self._spawn(w)
 
     def _spawn(self, w: _Worker) -> None:
         w.process, w.conn = spawn(self._ctx, w.index, self.presets, self.limits, self.log_level)
@@ -305,6 +305,7 @@ class WorkerPool:
     # -- answers, watchdog, restarts -------------------------------------------------------------
 
     def _read(self, w: _Worker) -> None:
+        self._come_up(w)  # a worker that dies first: its pipe ends, and the loop restarts it
         while True:
             conn = w.conn
             assert conn is not None
@@ -407,15 +408,29 @@ class WorkerPool:
         if w.process is not None:
             w.process.join(1.0)
         self._spawn(w)
+        if self._come_up(w):
+            log.info("worker restarted", extra={
+                "worker": w.index, "pid": w.process.pid, "old_pid": old, "restarts": w.restarts,
+                "worker_pids": self.pids(),
+            })  # fmt: skip
+
+    def _come_up(self, w: _Worker, timeout_s: float = 120.0) -> bool:
+        """Wait for a spawned worker's ready message, then let it take jobs (False: it did not).
+
+        A worker not ready within ``timeout_s`` is killed (its reader then replaces it).
+        """
         assert w.conn is not None
-        if not w.conn.poll(120.0):
-            log.error("restarted worker %d is not ready; replacing it again", w.index)
-            w.process.kill()  # its pipe ends: the reader comes back here
-            return
         try:
-            w.conn.recv_bytes()
-        except (EOFError, OSError):
-            return  # died while starting: the reader sees the pipe end
+            if not w.conn.poll(timeout_s):
+                log.error("worker %d is not ready within %g s; replacing it", w.index, timeout_s)
+                w.process.kill()  # its pipe ends: the reader comes back to _restart
+                return False
+            if w.conn.recv_bytes() != READY:
+                log.error("worker %d sent something else than ready; replacing it", w.index)
+                w.process.kill()
+                return False
+        except (EOFError, OSError, TypeError):  # TypeError: the pipe was closed under us
+            return False  # died while starting (or shutting down): the reader sees the pipe end
         with self._lock:
             w.stalled = False
             w.ready = not self._closed
@@ -423,16 +438,7 @@ class WorkerPool:
             if w.ready and not w.inflight:
                 self._sync(w, time.monotonic())
         self._drop(expired, Code.TIMED_OUT, NOT_STARTED)
-        log.info(
-            "worker restarted",
-            extra={
-                "worker": w.index,
-                "pid": w.process.pid,
-                "old_pid": old,
-                "restarts": w.restarts,
-                "worker_pids": self.pids(),
-            },
-        )
+        return True
 
     def pids(self) -> list[int]:
         """Process ids of the workers (for tests and logs)."""

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import os
 import time
 import traceback
 from multiprocessing.connection import Connection
@@ -23,7 +24,7 @@ from ik_contract.codes import Code
 from ik_service.errors import IKError, InvalidModel, MalformedRequest
 from ik_service.models import Registry
 from ik_service.solver import IKSolver, SolveResult
-from ik_service.wire import handlers, jobs
+from ik_service.wire import forkserver, handlers, jobs
 from ik_service.wire.codec import VERSION, encode, error_body, result_item
 from ik_service.wire.config import Limits
 
@@ -89,7 +90,8 @@ class SolverState:
         if solver is None:
             solver = IKSolver(self.registry.get(model))
         solver.warm_up()
-        self.solvers[model] = solver  # published only once warm (the fast path looks it up)
+        if self.registry.get(model) is solver.robot:  # not replaced meanwhile
+            self.solvers[model] = solver  # published only once warm (the fast path looks it up)
         return solver
 
     def solver(self, model: str) -> IKSolver:
@@ -219,14 +221,24 @@ class SolverState:
 def worker_main(
     conn: Connection, presets: list[str] | None, limits: dict[str, Any], level: int
 ) -> None:
-    """Entry point of a worker process: load and warm, then answer jobs until the pipe closes."""
+    """Entry point of a worker process: warm state, then answer jobs until the pipe closes.
+
+    The state is the fork server's (:mod:`ik_service.wire.preloaded`) when it was built for
+    these presets and limits, else loaded and warmed here.
+    """
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the service stops its workers itself
     from ik_service.wire.logs import setup_logging
 
     setup_logging(logging.getLevelName(level))
-    state = SolverState(presets, Limits(**limits))
+    state = None
+    if os.environ.get(forkserver.ENV) == forkserver.spec(presets, limits, level):
+        from ik_service.wire import preloaded  # built by the fork server: shared, warm
+
+        state = preloaded.take(presets, limits, level)
+    if state is None:
+        state = SolverState(presets, Limits(**limits))
     conn.send_bytes(READY)
     while True:
         try:
@@ -247,7 +259,8 @@ def spawn(
     """Start worker process ``index`` (daemon) and return it with the service's end of its pipe.
 
     Args:
-        ctx: the multiprocessing context (``spawn``: no state inherited from the service).
+        ctx: the multiprocessing context (the fork server's, or ``spawn``: nothing inherited
+            from the service process either way).
         index: the worker's number (its process name).
         presets: the preset models it loads.
         limits: the service's limits.
