@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -120,8 +119,8 @@ class IKService:
         """Start up; the liveliness token comes last, once every model is served.
 
         The data directory is read, the workers start (forked warm from the fork server; each
-        takes jobs once ready), and meanwhile the stored models are built (the fast path's
-        solvers warm on a thread behind); then zenoh opens, the fallback queryable is declared
+        takes jobs once ready), and meanwhile the stored models are built and the fast path's
+        solvers warmed; then zenoh opens, the fallback queryable is declared
         (registrations wait on the registrar until the end of the start), the models of the
         instances already running are taken, every model's queryables are declared, the
         registrar and the session ticks start, and the token is declared.
@@ -155,24 +154,12 @@ class IKService:
         })  # fmt: skip
 
     def _prepare(self, stored: list[Any]) -> None:
-        """While the workers start: build the stored models; the in-process solvers warm behind.
-
-        Until a model's in-process solver is warm, its single solves skip the first pass and go
-        to the workers (``Solves._first_pass``).
-        """
+        """While the fork server loads: build the stored models, warm the in-process solvers."""
         self.models.load_stored(stored)
         warmup()  # the session kernels (SessionManager.start would load them later)
         if self.local is not None:
-            threading.Thread(target=self._warm_local, name="ik-warm", daemon=True).start()
-
-    def _warm_local(self) -> None:
-        assert self.local is not None
-        for robot in list(self.registry):
-            try:
-                if robot.id in self.registry and robot.id not in self.local.solvers:
-                    self.local.warm(robot.id)
-            except Exception:
-                log.exception("warming the in-process solver of %s failed", robot.id)
+            for robot in list(self.registry):
+                self.local.warm(robot.id)
 
     def close(self) -> None:
         """Stop sessions, undeclare (by closing zenoh), stop the workers."""
