@@ -6,8 +6,9 @@
    then (unless ``--no-compare``) the bare querier against a service run with ``--no-fast-path``
    (every solve through the worker processes), and the time the in-process first pass holds the
    GIL on an unreachable target.
-2. Batch throughput: one request of N panda targets against a service with 1, then 2, worker
-   processes (median of ``--repeats`` runs); solves per second and the speed-up.
+   The IKClient p50 is also given above the floor (the do-nothing queryable's p50) in the run.
+2. Batch throughput: one request (``spread=False``) of N panda targets against a service with 1,
+   then 2, worker processes (median of ``--repeats`` runs); solves per second and the speed-up.
 3. Edge validation cost: fastjsonschema per message.
 
     python bench/e2e_bench.py [--n 500] [--batch 2000] [--no-compare] [--json-out FILE]
@@ -151,12 +152,12 @@ def batch_run(
     try:
         with IKClient(svc.endpoint, timeout=120.0) as ik:
             svc.wait_ready(ik)
-            ik.solve_batch(model, targets[:200])  # warm-up
+            ik.solve_batch(model, targets[:200], spread=False)  # warm-up
             times, raw_times, solved = [], [], 0
             payload = msgpack.packb({"v": 1, "targets": targets, "rng_seed": 1})
             for _ in range(repeats):
                 t0 = time.perf_counter()
-                results = ik.solve_batch(model, targets, rng_seed=1, timeout=300)
+                results = ik.solve_batch(model, targets, rng_seed=1, timeout=300, spread=False)
                 times.append(time.perf_counter() - t0)
                 solved = sum(r.success for r in results)
                 # the same batch with a bare querier: the service's own time plus the transfer
@@ -345,6 +346,8 @@ def main() -> int:
             "service_solve_ms": summary(server_solve),
             "overhead_p50_ms": round(pct(client_lat, 50) - pct(inproc_lat, 50), 4),
             "overhead_p50_raw_ms": round(pct(raw_lat, 50) - pct(inproc_lat, 50), 4),
+            "client_minus_floor_p50_ms": round(pct(client_lat, 50) - floor["p50"], 4),
+            "raw_minus_floor_p50_ms": round(pct(raw_lat, 50) - floor["p50"], 4),
             "zenoh_echo_floor_ms": floor,
             "e2e_raw_no_fast_path_ms": summary(workers_lat) if workers_lat else None,
             "first_pass_unreachable_ms": bound,
@@ -375,6 +378,10 @@ def main() -> int:
         print(f"{label:28s} {row['p50']:9.3f} {row['p95']:9.3f} {row['p99']:9.3f}{tail}")
     over, over_raw = s["overhead_p50_ms"], s["overhead_p50_raw_ms"]
     print(f"p50 overhead: {over:.3f} ms (client lib), {over_raw:.3f} ms (raw)")
+    print(
+        f"p50 above the zenoh floor: {s['client_minus_floor_p50_ms']:.3f} ms (IKClient), "
+        f"{s['raw_minus_floor_p50_ms']:.3f} ms (bare querier); target: IKClient <= 0.1 ms"
+    )
     print(
         f"batch of {args.batch}: 1 worker {b1['wall_s']:.3f} s ({b1['solves_per_s']:.0f}/s), "
         f"2 workers {b2['wall_s']:.3f} s ({b2['solves_per_s']:.0f}/s), speed-up {speedup:.2f}x "
