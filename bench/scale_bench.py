@@ -169,6 +169,10 @@ def in_order(results: list[Any], targets: list[dict[str, Any]], robot: Any) -> i
     return bad
 
 
+SPREAD: dict[str, Any] = {}
+"""``chunk`` / ``in_flight`` for solve_batch and solve_stream (from the flags)."""
+
+
 def part_throughput(targets: list[dict[str, Any]], repeats: int, tmp: Path) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for k in (1, 2):
@@ -180,7 +184,7 @@ def part_throughput(targets: list[dict[str, Any]], repeats: int, tmp: Path) -> d
                 c0 = cluster.cpu()
                 for _ in range(repeats):
                     t0 = time.perf_counter()
-                    res = ik.solve_batch("panda", targets, rng_seed=1, spread=True)
+                    res = ik.solve_batch("panda", targets, rng_seed=1, spread=True, **SPREAD)
                     walls.append(time.perf_counter() - t0)
                     shares, solved = dict(ik.last_shares), sum(r.success for r in res)
                 c1 = cluster.cpu()
@@ -210,7 +214,7 @@ def part_kill(targets: list[dict[str, Any]], robot: Any, tmp: Path) -> dict[str,
     try:
         victim = cluster.zid(0)
         with cluster.client() as ik:
-            stream = ik.solve_stream("panda", iter(targets), rng_seed=1)
+            stream = ik.solve_stream("panda", iter(targets), rng_seed=1, **SPREAD)
             results, killed_at = [], None
             t0 = time.perf_counter()
             for r in stream:
@@ -308,8 +312,14 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--stream-n", type=int, default=1_000_000)
     ap.add_argument("--every", type=float, default=2.0, help="RSS sampling period [s]")
+    ap.add_argument("--chunk", type=int, help="targets per chunk (default: the client's)")
+    ap.add_argument("--in-flight", type=int, help="chunks in flight per instance")
     ap.add_argument("--json-out")
     args = ap.parse_args()
+    if args.chunk:
+        SPREAD["chunk"] = args.chunk
+    if args.in_flight:
+        SPREAD["in_flight"] = args.in_flight
     parts = args.parts.split(",")
     tmp = Path(tempfile.mkdtemp(prefix="ik-scale-"))
     result: dict[str, Any] = {"load_avg": os.getloadavg(), "cpus": os.cpu_count()}

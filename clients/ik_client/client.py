@@ -379,7 +379,7 @@ class IKClient:
         """Solve an iterable of targets of any length across every live instance, lazily.
 
         Chunks of ``chunk`` targets, each one request to one instance's own key, pulled by
-        ``in_flight`` slots per instance (default: its workers plus one); at most ``window``
+        ``in_flight`` slots per instance (default: twice its workers plus two); at most ``window``
         chunks held, so memory stays bounded (:mod:`ik_client.sharding`). ``timeout`` [s] is
         per chunk (an instance silent that long takes no more); ``options`` as
         :meth:`solve_batch`.

@@ -5,7 +5,8 @@ instances behind a router share nothing by themselves. Here the client addresses
 on its own key (:func:`ik_contract.keys.instance_svc`, ``.../svc/solve/@<zid>``) and **pulls**:
 
 - the targets are cut into chunks of ``chunk`` targets, read from the source lazily;
-- each live instance runs ``in_flight`` slots (default: its worker count plus one), and a slot
+- each live instance runs ``in_flight`` slots (default: twice its worker count plus two, which
+  keeps its workers fed through the hops of a loaded machine), and a slot
   takes the next chunk only when its previous one is answered, so a faster instance takes more;
 - a ``BUSY`` answer gives the chunk back and the instance backs off (doubling, bounded);
 - when an instance's liveliness token ``<prefix>/alive/service/<zid>`` disappears, or a chunk
@@ -87,7 +88,7 @@ class Shards:
         body: the request fields shared by every chunk (options, seed; no targets).
         make_payload: ``body -> bytes`` (adds ``v`` and a fresh ``request_id``).
         chunk: targets per query.
-        in_flight: slots per instance (None: its worker count plus one).
+        in_flight: slots per instance (None: :func:`slots_for` its worker count).
         window: most chunks held at once (None: twice the total slots, at least 4).
         chunk_timeout: [s] for one chunk's answer; past it the instance counts as gone.
         wait_s: how long to wait for an instance when none is left [s].
@@ -183,7 +184,7 @@ class Shards:
         with self._cond:
             if zid in self._instances or self._closed:
                 return
-            inst = _Instance(zid, self.in_flight or workers + 1)
+            inst = _Instance(zid, self.in_flight or slots_for(workers))
             self._instances[zid] = inst
             for n in range(inst.slots):
                 t = threading.Thread(
@@ -379,9 +380,18 @@ class Shards:
             self._sub = None
 
 
+def slots_for(workers: int) -> int:
+    """Default chunks in flight to an instance of ``workers`` workers: ``2 * workers + 2``.
+
+    One chunk per worker being solved, one waiting in the instance's queue, and the others on
+    the way (request or reply) so the workers never wait for the client.
+    """
+    return 2 * max(1, workers) + 2
+
+
 def key_of(querier: Any) -> str:
     """The key expression of a querier, for messages."""
     return str(querier.key_expr)
 
 
-__all__ = ["BACKOFF_S", "BATCH_OPTIONS", "CHUNK", "Shards", "batch_fields"]
+__all__ = ["BACKOFF_S", "BATCH_OPTIONS", "CHUNK", "Shards", "batch_fields", "slots_for"]
