@@ -9,7 +9,8 @@
    The IKClient p50 is also given above the floor (the do-nothing queryable's p50) in the run.
 2. Batch throughput: one request (``spread=False``) of N panda targets against a service with 1,
    then 2, worker processes (median of ``--repeats`` runs); solves per second and the speed-up.
-3. Edge validation cost: fastjsonschema per message.
+3. Edge validation cost: fastjsonschema per message; the service's own share of a single solve
+   (``Solves.on_solve`` in-process on a stand-in query, minus the solve alone).
 
     python bench/e2e_bench.py [--n 500] [--batch 2000] [--no-compare] [--json-out FILE]
 
@@ -274,6 +275,80 @@ def first_pass_bound(model: str, n: int = 300) -> dict[str, Any]:
     return out
 
 
+class _Payload:
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+
+    def to_bytes(self) -> bytes:
+        return self.data
+
+
+class _Query:
+    """What ``Solves.on_solve`` reads of a zenoh query (payload, key, source) and its reply."""
+
+    key_expr = "ik/v1/panda/svc/solve"
+    source_info = None
+
+    def __init__(self, data: bytes) -> None:
+        self.payload = _Payload(data)
+        self.replied: bytes | None = None
+
+    def reply(self, key: Any, payload: bytes, **_: Any) -> None:
+        self.replied = payload
+
+    def drop(self) -> None:
+        pass
+
+
+def service_path(model: str, targets: list[dict[str, Any]]) -> dict[str, Any]:
+    """The service process's own work per single solve, in-process (no zenoh, no client).
+
+    ``Solves.on_solve`` on a stand-in query for each target (decode, schema check, options,
+    limits, deadline, the first pass, reply fields, encoding), its p50, against the p50 of the
+    first pass's ``IKSolver.solve`` alone; the difference is the service's overhead on the solve
+    path. Targets the first pass does not solve are left out (they go to a worker).
+    """
+    from ik_service.wire import handlers
+    from ik_service.wire.config import Limits
+    from ik_service.wire.solves import Solves
+    from ik_service.wire.worker import SolverState
+
+    registry = Registry.with_presets([model])
+    local = SolverState(None, Limits(), registry=registry)
+
+    class NoPool:  # a solve the first pass leaves goes nowhere (and is not counted)
+        def submit(self, task: Any) -> None:
+            pass
+
+    solves = Solves(registry, NoPool(), local, Limits())  # type: ignore[arg-type]
+    total, solve_only = [], []
+    solver = local.solvers[model]
+    first = solves._first_options_of(handlers.base_options({}, Limits()))
+    for i, t in enumerate(targets):
+        raw = msgpack.packb({"v": 1, "request_id": i, "target": t, "rng_seed": i})
+        pose = handlers.target_pose(t)
+        t0 = time.perf_counter()
+        r = solver.solve(pose, None, first.with_rng_seed(i))
+        t1 = time.perf_counter()
+        if not r.success:
+            continue
+        q = _Query(raw)
+        t2 = time.perf_counter()
+        solves.on_solve(q, model, q.key_expr)  # type: ignore[arg-type]
+        t3 = time.perf_counter()
+        if q.replied is None:
+            continue
+        total.append((t3 - t2) * 1e3)
+        solve_only.append((t1 - t0) * 1e3)
+    out = {
+        "n": len(total),
+        "on_solve_ms": summary(total),
+        "first_pass_solve_ms": summary(solve_only),
+    }
+    out["overhead_p50_ms"] = round(pct(total, 50) - pct(solve_only, 50), 4)
+    return out
+
+
 def validation_cost() -> dict[str, float]:
     import timeit
 
@@ -325,6 +400,7 @@ def main() -> int:
         finally:
             svc.stop()
     bound = first_pass_bound(args.model)
+    path = service_path(args.model, targets)
 
     batch_targets, _ = make_targets(args.model, args.batch, args.seed + 1)
     b1 = batch_run(args.model, 1, batch_targets, args.repeats)
@@ -351,6 +427,7 @@ def main() -> int:
             "zenoh_echo_floor_ms": floor,
             "e2e_raw_no_fast_path_ms": summary(workers_lat) if workers_lat else None,
             "first_pass_unreachable_ms": bound,
+            "service_path": path,
         },
         "batch": {
             "one_worker": b1,
@@ -397,6 +474,11 @@ def main() -> int:
             f"first pass on an unreachable target ({k}, {b['attempts']} attempts): "
             f"p50 {b['p50']:.3f} p99 {b['p99']:.3f} max {b['max']:.3f} ms (GIL held)"
         )
+    sp50, fp50 = path["on_solve_ms"]["p50"], path["first_pass_solve_ms"]["p50"]
+    print(
+        f"service path in-process ({path['n']} first-pass solves): on_solve p50 {sp50:.3f} ms,"
+        f" the solve alone {fp50:.3f} ms: own share {path['overhead_p50_ms']:.3f} ms"
+    )
     print("validation us/message:", result["validation_us_per_message"])
     print(json.dumps(result))
     if args.json_out:
