@@ -158,3 +158,21 @@ def test_ik_batch_streams_a_file_to_results_and_resumes(service: Any, tmp_path: 
     subprocess.run(ik_npy, capture_output=True, text=True, timeout=300, check=True)
     res = np.load(tmp_path / "r.npy")
     assert res.shape == (30, 4 + 7) and res[:, 0].all()
+
+
+def test_a_peer_whose_listen_port_is_taken_says_what_to_do(tmp_path: Path) -> None:
+    import socket
+    import subprocess
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+        done = subprocess.run(
+            [PY, "-m", "ik_service.wire.main", "--listen", ep, "--models", "ur5", "--workers",
+             "1", "--no-data-dir"],
+            capture_output=True, text=True, timeout=300,
+        )  # fmt: skip
+    assert done.returncode == 1
+    assert "listen endpoint is taken" in done.stderr and "--mode client" in done.stderr
+    assert ".rs:" not in done.stderr.split("cannot start", 1)[1].split("\n", 1)[0]

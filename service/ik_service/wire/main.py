@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import re
 import signal
 import sys
 import threading
@@ -204,10 +205,11 @@ def start_error(exc: Exception, zconf: Any) -> str:
     if "Unable to connect" in str(exc):
         return connect_problem(zconf, exc)
     if "in use" in str(exc).lower():
+        detail = re.sub(r"\s+at \S+\.rs:\d+\.?\]?", "", str(exc)).rstrip(".]")
         return (
-            f"a listen endpoint is taken (another ik-service on this machine?): {exc}. Give this "
-            "instance its own --listen (tcp/127.0.0.1:0 picks a free port), or run the instances "
-            "as --mode client --connect ROUTER behind a router (no listen endpoint needed)"
+            f"a listen endpoint is taken (another ik-service on this machine?): {detail}. Give "
+            "this instance its own --listen (tcp/127.0.0.1:0 picks a free port), or run the "
+            "instances as --mode client --connect ROUTER behind a router (no listen endpoint)"
         )
     return str(exc)
 
