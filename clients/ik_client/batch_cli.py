@@ -72,7 +72,7 @@ def _pose(values: Any, where: str) -> dict[str, Any]:
 def count_targets(path: Path) -> int:
     """How many targets a file holds (an ``.npy`` header, else its non-blank, non-header lines)."""
     if path.suffix == ".npy":
-        return int(np.load(path, mmap_mode="r").shape[0])
+        return int(np.load(path, mmap_mode="r").shape[0])  # the header only
     with path.open(encoding="utf-8") as f:
         n = sum(1 for line in f if line.strip())
     return n - int(path.suffix == ".csv" and _has_header(path))
@@ -106,14 +106,37 @@ def position_only(path: Path) -> bool:
     return isinstance(row, list) and len(row) == 3
 
 
+def npy_blocks(path: Path, rows: int = 4096) -> Iterator[np.ndarray]:
+    """An ``(N, 7)`` or ``(N, 3)`` ``.npy`` file in blocks of ``rows`` rows.
+
+    Read, not memory-mapped: pages read once are not kept in this process's memory.
+    """
+    with path.open("rb") as f:
+        version = np.lib.format.read_magic(f)
+        read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                else np.lib.format.read_array_header_2_0)  # fmt: skip
+        shape, fortran, dtype = read(f)
+        if len(shape) != 2 or shape[1] not in (3, 7) or fortran or dtype.hasobject:
+            raise ValueError(f"{path}: an (N, 7) or (N, 3) C-order array, got shape {shape}")
+        width = int(shape[1])
+        left = int(shape[0])
+        while left > 0:
+            k = min(rows, left)
+            data = f.read(k * width * dtype.itemsize)
+            if len(data) < k * width * dtype.itemsize:
+                raise ValueError(f"{path}: the file ends before its {shape[0]} rows")
+            yield np.frombuffer(data, dtype).reshape(k, width).astype(np.float64)
+            left -= k
+
+
 def read_targets(path: Path) -> Iterator[dict[str, Any]]:
-    """The targets of a file as wire poses, read lazily (an ``.npy`` is memory-mapped)."""
+    """The targets of a file as wire poses, read lazily."""
     if path.suffix == ".npy":
-        arr = np.load(path, mmap_mode="r")
-        if arr.ndim != 2 or arr.shape[1] not in (3, 7):
-            raise ValueError(f"{path}: an (N, 7) or (N, 3) array, got shape {arr.shape}")
-        for i in range(arr.shape[0]):
-            yield _pose(arr[i], f"{path} row {i}")
+        n = 0
+        for block in npy_blocks(path):
+            for row in block:
+                yield _pose(row, f"{path} row {n}")
+                n += 1
         return
     header = path.suffix == ".csv" and _has_header(path)
     with path.open(encoding="utf-8") as f:
@@ -145,9 +168,12 @@ class Writer:
         self.path = path
         self.nq = nq
         self._file: IO[str] | None = None
-        self._array: Any = None
+        self._npy: IO[bytes] | None = None
+        self._rows: list[list[float]] = []
         if path.suffix == ".npy":
-            self._array = np.lib.format.open_memmap(path, "w+", np.float64, (total, 4 + nq))
+            self._npy = path.open("wb")
+            header = {"descr": "<f8", "fortran_order": False, "shape": (total, 4 + nq)}
+            np.lib.format.write_array_header_2_0(self._npy, header)
             return
         self._file = path.open("a" if start else "w", encoding="utf-8", newline="")
         if path.suffix == ".csv":
@@ -158,9 +184,11 @@ class Writer:
     def write(self, i: int, r: SolveResult) -> None:
         """Write the result of target ``i``."""
         q = list(r.positions) or [math.nan] * self.nq
-        if self._array is not None:
-            self._array[i] = [float(r.success), r.code, r.position_residual,
-                              r.rotation_residual, *q]  # fmt: skip
+        if self._npy is not None:  # rows come in order: appended, in blocks
+            self._rows.append([float(r.success), r.code, r.position_residual,
+                               r.rotation_residual, *q])  # fmt: skip
+            if len(self._rows) >= 4096:
+                self._flush()
         elif self.path.suffix == ".csv":
             self._csv.writerow([*_row(i, r), *q])
         else:
@@ -168,11 +196,18 @@ class Writer:
             line = dict(zip(RESULT_FIELDS, _row(i, r), strict=True), positions=q)
             self._file.write(json.dumps(line, allow_nan=True) + "\n")
 
+    def _flush(self) -> None:
+        assert self._npy is not None
+        if self._rows:
+            self._npy.write(np.asarray(self._rows, dtype="<f8").tobytes())
+            self._rows = []
+
     def close(self) -> None:
-        """Flush and close."""
-        if self._array is not None:
-            self._array.flush()
-            self._array = None
+        """Flush and close (an ``.npy`` cut short holds the rows written, the header says all)."""
+        if self._npy is not None:
+            self._flush()
+            self._npy.close()
+            self._npy = None
         if self._file is not None:
             self._file.close()
             self._file = None

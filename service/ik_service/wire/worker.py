@@ -87,7 +87,7 @@ class SolverState:
         unreachable, with and without recording), so no request pays a compile or a build.
         """
         solver = self.solvers.get(model)
-        if solver is None:
+        if solver is None or solver.robot is not self.registry.get(model):
             solver = IKSolver(self.registry.get(model))
         solver.warm_up()
         if self.registry.get(model) is solver.robot:  # not replaced meanwhile
