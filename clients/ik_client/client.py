@@ -356,7 +356,8 @@ class IKClient:
         wire = [as_pose(t) for t in targets]
         if spread or (spread is None and len(wire) > chunk):
             return list(self.solve_stream(model, wire, chunk=chunk, in_flight=in_flight,
-                                          timeout=timeout, **options))  # fmt: skip
+                                          window=len(wire) // chunk + 1, timeout=timeout,
+                                          **options))  # fmt: skip
         body = self._solve_body(model, options)
         body["targets"] = wire
         if timeout is None:
@@ -380,7 +381,8 @@ class IKClient:
 
         Chunks of ``chunk`` targets, each one request to one instance's own key, pulled by
         ``in_flight`` slots per instance (default: twice its workers plus two); at most ``window``
-        chunks held, so memory stays bounded (:mod:`ik_client.sharding`). ``timeout`` [s] is
+        chunks held (default: four times the slots), so memory stays bounded
+        (:mod:`ik_client.sharding`). ``timeout`` [s] is
         per chunk (an instance silent that long takes no more); ``options`` as
         :meth:`solve_batch`.
 

@@ -14,7 +14,9 @@ on its own key (:func:`ik_contract.keys.instance_svc`, ``.../svc/solve/@<zid>``)
   its outstanding chunks go back to the queue and the instance takes no more;
 - the first answer of a chunk counts, a late second one is dropped: nothing is lost or doubled;
 - results come out in source order, and at most ``window`` chunks are held (sent, or answered
-  and waiting for an earlier one), which bounds the memory for a source of any length.
+  and waiting for an earlier one), which bounds the memory for a source of any length; when
+  the window is full and waits on its first chunk, a free slot of another instance asks for
+  that chunk too (a straggler on a slow or loaded instance does not hold the others back).
 
 :class:`Shards` is what ``IKClient.solve_batch`` and ``IKClient.solve_stream`` iterate.
 """
@@ -89,7 +91,7 @@ class Shards:
         make_payload: ``body -> bytes`` (adds ``v`` and a fresh ``request_id``).
         chunk: targets per query.
         in_flight: slots per instance (None: :func:`slots_for` its worker count).
-        window: most chunks held at once (None: twice the total slots, at least 4).
+        window: most chunks held at once (None: four times the total slots, at least 8).
         chunk_timeout: [s] for one chunk's answer; past it the instance counts as gone.
         wait_s: how long to wait for an instance when none is left [s].
 
@@ -213,7 +215,7 @@ class Shards:
     def _limit(self) -> int:
         if self.window is not None:
             return max(1, self.window)
-        return max(4, 2 * sum(i.slots for i in self._instances.values() if i.live))
+        return max(8, 4 * sum(i.slots for i in self._instances.values() if i.live))
 
     def _take(self, inst: _Instance) -> _Chunk | None:
         """The next chunk for a slot of ``inst`` (None: nothing more for it). Lock held."""
@@ -233,6 +235,10 @@ class Shards:
                     fresh.owners.add(inst.zid)
                     return fresh
                 continue
+            head = self._open.get(self._next)
+            if head is not None and inst.zid not in head.owners and len(head.owners) < 2:
+                head.owners.add(inst.zid)  # the window waits on it: ask here too, first wins
+                return head
             self._cond.wait(0.5)
 
     def _read(self) -> _Chunk | None:
@@ -303,7 +309,7 @@ class Shards:
             return
         with self._cond:
             if self._open.pop(c.index, None) is None:
-                return  # answered already by another instance
+                return  # answered already by another instance (a straggler asked twice)
             self._done[c.index] = results
             self.shares[inst.zid] += len(results)
             self._cond.notify_all()

@@ -41,9 +41,10 @@ class Instance(Proc):
         return str(next(r for r in self.records() if r.get("msg") == "service up")["zid"])
 
 
-@pytest.fixture
-def cluster(tmp_path: Path) -> Iterator[tuple[str, list[Instance]]]:
-    """A router and two client-mode instances, ready."""
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, list[Instance]]]:
+    """A router and two client-mode instances, ready (the kill test, last, ends one)."""
+    tmp_path = tmp_path_factory.mktemp("cluster")
     router_ep = f"tcp/127.0.0.1:{free_port()}"
     router = Proc([PY, "-m", "ik_client.router", "--listen", router_ep], tmp_path / "router.log")
     instances: list[Instance] = []
