@@ -25,7 +25,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -37,18 +36,13 @@ from typing import Any
 
 import numpy as np
 
+from e2e_bench import free_port
+from e2e_bench import make_targets as e2e_make_targets
 from ik_client import IKClient
-from ik_service.models import Registry
 from ik_service.solver import pose_to_lists
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def rss_mb(pid: int) -> float:
@@ -150,13 +144,7 @@ class Cluster:
 
 
 def make_targets(n: int, seed: int = 3) -> tuple[list[dict[str, Any]], Any]:
-    robot = Registry.with_presets(["panda"]).get("panda")
-    rng = np.random.default_rng(seed)
-    out = []
-    for _ in range(n):
-        p, q = pose_to_lists(robot.fk(robot.random_values(rng)))
-        out.append({"position": p, "orientation": q})
-    return out, robot
+    return e2e_make_targets("panda", n, seed)
 
 
 def in_order(results: list[Any], targets: list[dict[str, Any]], robot: Any) -> int:
