@@ -5,8 +5,9 @@ Starts ``ik-service`` with every preset (or ``--models``) and ``--workers N``, w
 fork server and each worker
 (PSS splits shared pages fairly between the processes mapping them). Then one solve per model
 through ``IKClient`` (so lazily loaded models are loaded where they are used), and measures
-again. Start-up is the service's own ``startup_s`` (start to ``ready``), median of ``--starts``
-runs (the first run warms the kernel cache and is not counted).
+again. Start-up is from the process launch to its ``ready`` line (and the service's own
+``startup_s``, which starts after its imports), median of ``--starts`` runs (the first run warms
+the kernel cache and is not counted).
 
     python bench/scale_memory_bench.py [--workers 2] [--models a,b] [--starts 3] [--json-out F]
 
@@ -50,6 +51,7 @@ def start(models: str | None, workers: int, tmp: Path, n: int) -> tuple[Any, str
     if models:
         args += ["--models", models]
     proc = subprocess.Popen(args, cwd=ROOT, stderr=log.open("wb"), stdout=subprocess.DEVNULL)
+    proc.launched = time.monotonic()  # type: ignore[attr-defined]
     return proc, ep, log
 
 
@@ -66,8 +68,10 @@ def wait_ready(proc: Any, log: Path, timeout: float = 300.0) -> dict[str, Any]:
                 continue
             recs[r.get("msg")] = r
         if "ready" in recs:
-            return {"startup_s": recs["ready"]["startup_s"], **recs["service up"]}
-        time.sleep(0.05)
+            wall = time.monotonic() - proc.launched
+            return {"startup_s": recs["ready"]["startup_s"], "wall_s": round(wall, 3),
+                    **recs["service up"]}  # fmt: skip
+        time.sleep(0.02)
     raise RuntimeError("ik-service not ready")
 
 
@@ -114,12 +118,13 @@ def main() -> int:
     from ik_client import IKClient
 
     tmp = Path(tempfile.mkdtemp(prefix="ik-mem-"))
-    startups = []
+    startups, walls = [], []
     for n in range(args.starts + 1):
         proc, ep, log = start(args.models, args.workers, tmp, n)
         up = wait_ready(proc, log)
         if n:
             startups.append(up["startup_s"])
+            walls.append(up["wall_s"])
         if n < args.starts:
             stop(proc)
     before = snapshot(proc.pid, up["worker_pids"])
@@ -137,11 +142,16 @@ def main() -> int:
         "workers": args.workers,
         "startup_s_median": round(statistics.median(startups), 3),
         "startup_s": startups,
+        "launch_to_ready_s_median": round(statistics.median(walls), 3),
+        "launch_to_ready_s": walls,
         "ready": before,
         "after_one_solve_per_model": after,
     }
     print(f"{len(infos)} models, {args.workers} workers, load {out['load']:.2f}")
-    print(f"ready after (median of {len(startups)}): {out['startup_s_median']:.2f} s")
+    print(
+        f"ready (median of {len(startups)}): {out['launch_to_ready_s_median']:.2f} s from the "
+        f"process launch, startup_s {out['startup_s_median']:.2f} s (after the imports)"
+    )
     print(f"{'process':<22}{'RSS ready':>11}{'PSS ready':>11}{'RSS used':>11}{'PSS used':>11}")
     rows = [("service", before["service"], after["service"])]
     rows += [(f"fork server {i}", b, a) for i, (b, a) in
