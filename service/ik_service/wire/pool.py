@@ -53,6 +53,7 @@ class _Worker:
     restarts: int = 0
     ready: bool = False  # started and warmed: jobs may be sent to it
     stalled: bool = False  # killed by the watchdog: answers are ignored until its pipe ends
+    failed_starts: int = 0  # consecutive starts that never reported ready (back-off)
 
 
 class WorkerPool:
@@ -99,15 +100,12 @@ class WorkerPool:
     # -- life cycle ------------------------------------------------------------------------------
 
     def start(self, while_waiting: Callable[[], None] | None = None) -> None:
-        """Start every worker; each takes jobs as soon as it reports ready (not waited for here).
+        """Start every worker; each takes jobs once it reports ready (not waited for here).
 
-        The workers are forked from the fork server (:mod:`ik_service.wire.forkserver`), warm
-        when it is; until a worker is ready, requests wait in the queue as they would for busy
-        workers (bounded by their deadline).
+        Workers fork warm from :mod:`ik_service.wire.forkserver`; requests wait as for busy ones.
 
         Args:
-            while_waiting: run in this thread while the workers are spawned (the service loads
-                its stored models meanwhile).
+            while_waiting: run in this thread while the workers are spawned.
         """
         self._ctx = forkserver.start(self.presets, dataclasses.asdict(self.limits), self.log_level)
         # A fork returns once the server has loaded the models: spawn on a thread meanwhile.
@@ -407,6 +405,10 @@ class WorkerPool:
         w.restarts += 1
         if w.process is not None:
             w.process.join(1.0)
+        if w.failed_starts:  # a worker that dies while starting is not respawned in a tight loop
+            self._stop.wait(min(5.0, 0.5 * w.failed_starts))
+            if self._closed:
+                return
         self._spawn(w)
         if self._come_up(w):
             log.info("worker restarted", extra={
@@ -424,13 +426,17 @@ class WorkerPool:
             if not w.conn.poll(timeout_s):
                 log.error("worker %d is not ready within %g s; replacing it", w.index, timeout_s)
                 w.process.kill()  # its pipe ends: the reader comes back to _restart
+                w.failed_starts += 1
                 return False
             if w.conn.recv_bytes() != READY:
                 log.error("worker %d sent something else than ready; replacing it", w.index)
                 w.process.kill()
+                w.failed_starts += 1
                 return False
         except (EOFError, OSError, TypeError):  # TypeError: the pipe was closed under us
+            w.failed_starts += 1
             return False  # died while starting (or shutting down): the reader sees the pipe end
+        w.failed_starts = 0
         with self._lock:
             w.stalled = False
             w.ready = not self._closed
