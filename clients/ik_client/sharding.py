@@ -15,8 +15,9 @@ on its own key (:func:`ik_contract.keys.instance_svc`, ``.../svc/solve/@<zid>``)
 - the first answer of a chunk counts, a late second one is dropped: nothing is lost or doubled;
 - results come out in source order, and at most ``window`` chunks are held (sent, or answered
   and waiting for an earlier one), which bounds the memory for a source of any length; when
-  the window is full and waits on its first chunk, a free slot of another instance asks for
-  that chunk too (a straggler on a slow or loaded instance does not hold the others back).
+  the next chunk to yield has been out three times the average round trip and a slot of
+  another instance has nothing else to do, it asks for that chunk too (a straggler on a slow or
+  loaded instance does not hold the others back).
 
 :class:`Shards` is what ``IKClient.solve_batch`` and ``IKClient.solve_stream`` iterate.
 """
@@ -78,6 +79,7 @@ class _Chunk:
     index: int
     targets: list[dict[str, Any]]
     owners: set[str] = field(default_factory=set)  # instances it is outstanding on
+    sent: float = 0.0  # when it was last sent [monotonic s]
 
 
 class Shards:
@@ -142,6 +144,7 @@ class Shards:
         self._closed = False
         self._sub: Any = None
         self._seen: set[str] = set()  # instances asked for (or given) their worker count
+        self._rtt = 0.0  # moving average of a chunk's round trip [s] (0: none answered yet)
 
     # -- instances -------------------------------------------------------------------------------
 
@@ -226,6 +229,7 @@ class Shards:
                 c = self._queue.popleft()
                 if c.index in self._open and not c.owners:
                     c.owners.add(inst.zid)
+                    c.sent = time.monotonic()
                     return c
             if self._exhausted and not self._open:
                 return None
@@ -233,13 +237,21 @@ class Shards:
                 fresh = self._read()
                 if fresh is not None:
                     fresh.owners.add(inst.zid)
+                    fresh.sent = time.monotonic()
                     return fresh
                 continue
             head = self._open.get(self._next)
-            if head is not None and inst.zid not in head.owners and len(head.owners) < 2:
-                head.owners.add(inst.zid)  # the window waits on it: ask here too, first wins
+            if (
+                head is not None
+                and inst.zid not in head.owners
+                and len(head.owners) < 2
+                and self._rtt > 0.0
+                and time.monotonic() - head.sent > 3.0 * self._rtt
+            ):
+                head.owners.add(inst.zid)  # everything waits on it: ask here too, first wins
+                head.sent = time.monotonic()
                 return head
-            self._cond.wait(0.5)
+            self._cond.wait(min(0.5, max(0.01, self._rtt)))
 
     def _read(self) -> _Chunk | None:
         """The next chunk from the source (None at its end). Lock held."""
@@ -308,6 +320,8 @@ class Shards:
                                      f"got {len(results or [])} results"))  # fmt: skip
             return
         with self._cond:
+            rtt = time.monotonic() - c.sent
+            self._rtt = rtt if self._rtt == 0.0 else 0.9 * self._rtt + 0.1 * rtt
             if self._open.pop(c.index, None) is None:
                 return  # answered already by another instance (a straggler asked twice)
             self._done[c.index] = results
