@@ -46,7 +46,17 @@ BACKOFF_S = (0.01, 0.5)
 """First and longest wait of an instance after a BUSY answer [s] (doubling in between)."""
 
 BATCH_OPTIONS = frozenset(
-    ("seed", "tip", "timeout_ms", "tolerance", "weights", "mode", "rng_seed", "max_iterations")
+    (
+        "seed",
+        "tip",
+        "timeout_ms",
+        "tolerance",
+        "weights",
+        "mode",
+        "rng_seed",
+        "max_iterations",
+        "max_restarts",
+    )
 )
 """The per-target options of a batch (as ``IKClient.solve``)."""
 

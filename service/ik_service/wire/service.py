@@ -230,7 +230,7 @@ class IKService:
             if described is None:
                 described = self._described[model] = self.registry.get(model).describe()
             rid = request.get("request_id")
-            body = codec.body(rid, **described, service=self.zid, workers=self.pool.size)
+            body = handlers.info_body(described, rid, self.zid, workers=self.pool.size)
             queries.reply(query, body, key)
 
     def _on_fk(self, query: zenoh.Query, model: str, key: Any) -> None:
