@@ -29,8 +29,6 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
 
-import numpy as np
-
 from ik_client.types import SolveResult
 
 FORMATS = (".npy", ".csv", ".jsonl")
@@ -72,7 +70,7 @@ def _pose(values: Any, where: str) -> dict[str, Any]:
 def count_targets(path: Path) -> int:
     """How many targets a file holds (an ``.npy`` header, else its non-blank, non-header lines)."""
     if path.suffix == ".npy":
-        return int(np.load(path, mmap_mode="r").shape[0])  # the header only
+        return int(_numpy().load(path, mmap_mode="r").shape[0])  # the header only
     with path.open(encoding="utf-8") as f:
         n = sum(1 for line in f if line.strip())
     return n - int(path.suffix == ".csv" and _has_header(path))
@@ -91,7 +89,7 @@ def _has_header(path: Path) -> bool:
 def position_only(path: Path) -> bool:
     """Whether the targets are positions only (3 numbers each, judged on the first)."""
     if path.suffix == ".npy":
-        return int(np.load(path, mmap_mode="r").shape[1]) == 3
+        return int(_numpy().load(path, mmap_mode="r").shape[1]) == 3
     with path.open(encoding="utf-8") as f:
         lines = (line for line in f if line.strip())
         if path.suffix == ".csv" and _has_header(path):
@@ -106,11 +104,21 @@ def position_only(path: Path) -> bool:
     return isinstance(row, list) and len(row) == 3
 
 
-def npy_blocks(path: Path, rows: int = 4096) -> Iterator[np.ndarray]:
+def _numpy() -> Any:
+    """numpy, needed for ``.npy`` files only (the light ``ik-client`` has no numpy)."""
+    try:
+        import numpy
+    except ImportError:
+        raise ValueError(".npy files need numpy: pip install numpy (or use .csv/.jsonl)") from None
+    return numpy
+
+
+def npy_blocks(path: Path, rows: int = 4096) -> Iterator[Any]:
     """An ``(N, 7)`` or ``(N, 3)`` ``.npy`` file in blocks of ``rows`` rows.
 
     Read, not memory-mapped: pages read once are not kept in this process's memory.
     """
+    np = _numpy()
     with path.open("rb") as f:
         version = np.lib.format.read_magic(f)
         read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
@@ -173,7 +181,7 @@ class Writer:
         if path.suffix == ".npy":
             self._npy = path.open("wb")
             header = {"descr": "<f8", "fortran_order": False, "shape": (total, 4 + nq)}
-            np.lib.format.write_array_header_2_0(self._npy, header)
+            _numpy().lib.format.write_array_header_2_0(self._npy, header)
             return
         self._file = path.open("a" if start else "w", encoding="utf-8", newline="")
         if path.suffix == ".csv":
@@ -199,7 +207,7 @@ class Writer:
     def _flush(self) -> None:
         assert self._npy is not None
         if self._rows:
-            self._npy.write(np.asarray(self._rows, dtype="<f8").tobytes())
+            self._npy.write(_numpy().asarray(self._rows, dtype="<f8").tobytes())
             self._rows = []
 
     def close(self) -> None:

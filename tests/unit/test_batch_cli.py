@@ -63,3 +63,20 @@ def test_results_are_written_in_each_format_and_resume_cuts_a_torn_line(tmp_path
     out = tmp_path / "r.jsonl"
     out.write_text(out.read_text() + '{"index": 3, "succ')
     assert done_lines(out) == 3 and out.read_text().endswith("}\n")
+
+
+def test_the_ik_command_and_ik_batch_need_no_numpy_for_csv_and_jsonl(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; sys.modules['numpy'] = None\n"
+        "import ik_client.cli\n"
+        "from pathlib import Path\n"
+        "from ik_client.batch_cli import read_targets\n"
+        f"print(len(list(read_targets(Path({str(tmp_path / 't.csv')!r})))))\n"
+    )
+    (tmp_path / "t.csv").write_text("0.4,0.1,0.5,0,0,0,1\n")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "1"
