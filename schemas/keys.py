@@ -4,7 +4,7 @@
 
 | key | what |
 |---|---|
-| ``ik/v1/<model>/svc/<endpoint>`` | queries: ``info``, ``fk``, ``solve``, ``register``, ``unregister``, ``definition``, ``session/open``, ``session/close``, ``session/update`` |
+| ``ik/v1/<model>/svc/<endpoint>`` | queries: ``info``, ``fk``, ``solve``, ``scene``, ``register``, ``unregister``, ``definition``, ``session/open``, ``session/close``, ``session/update`` |
 | ``ik/v1/<model>/svc/<endpoint>/@<zid>`` | ``fk`` and ``solve`` of one instance (the verbatim ``@<zid>`` chunk: wildcards never match it) |
 | ``ik/v1/<model>/sess/<sid>/<stream>`` | session streams: ``target``, ``state`` (clients publish), ``ref``, ``status`` (the service publishes) |
 | ``ik/v1/<model>/sess/<sid>/alive/<digest>`` | liveliness token of the client that opened a session |
@@ -22,6 +22,9 @@ QUERIES = ("info", "fk", "solve")
 
 INSTANCE_QUERIES = ("fk", "solve")
 """Per-model queries each instance also answers under its own id (:func:`instance_svc`)."""
+
+SCENE = "scene"
+"""The per-model scene query (``svc/scene``: add, remove, list, clear obstacles)."""
 
 SESSION_QUERIES = ("open", "close", "update")
 """Session queries: ``svc/session/<kind>``."""
@@ -113,6 +116,7 @@ __all__ = [
     "MODEL_QUERIES",
     "PREFIX",
     "QUERIES",
+    "SCENE",
     "SERVICE_ALIVE",
     "SESSION_QUERIES",
     "STREAMS",

@@ -49,6 +49,7 @@ from ik_client.errors import (
     ProtocolError,
     error_for,
 )
+from ik_client.tasks import TaskSolves
 from ik_client.types import (
     FKResult,
     ModelInfo,
@@ -69,7 +70,7 @@ def _deadline_ms(timeout_s: float, timeout_ms: float | None) -> float:
     return max(float(timeout_ms or 5.0), round(timeout_s * 1000.0 * DEADLINE_SHARE, 3))
 
 
-class IKClient:
+class IKClient(TaskSolves):
     """A zenoh session talking to IK service instances (a context manager).
 
     Args:
@@ -302,6 +303,9 @@ class IKClient:
         max_iterations: int | None = None,
         max_restarts: int | None = None,
         timeout: float | None = None,
+        axes: dict[str, Any] | None = None,
+        posture: Any = None,
+        posture_weight: float | None = None,
     ) -> SolveResult:
         """Solve IK for one target.
 
@@ -323,6 +327,9 @@ class IKClient:
                 (``TIMED_OUT``).
             timeout: transport timeout [s] (default: client timeout + the time budget); the
                 service is told to give up at most of it (``deadline_ms``).
+            axes: per-axis tolerance bounds (:func:`ik_client.tasks.axes`), or None.
+            posture: preferred joint values (``{name: value}`` or model order), or None.
+            posture_weight: the posture's weight (default: the service's).
 
         Returns:
             The result; ``success`` is False (with the best approximation) for NO_IK_SOLUTION and
@@ -333,7 +340,13 @@ class IKClient:
             tolerance, weights, tip=tip, timeout_ms=timeout_ms, mode=mode, rng_seed=rng_seed,
             max_iterations=max_iterations, max_restarts=max_restarts,
         )  # fmt: skip
+        body |= self._task_fields(model, body, axes, posture, posture_weight)
         body["target"] = target
+        return self._solve_one(model, body, timeout, timeout_ms)
+
+    def _solve_one(
+        self, model: str, body: dict[str, Any], timeout: float | None, timeout_ms: float | None
+    ) -> SolveResult:
         if timeout is None:
             timeout = self.timeout + (timeout_ms or 5.0) / 1000.0
         body["deadline_ms"] = _deadline_ms(timeout, timeout_ms)
@@ -366,8 +379,8 @@ class IKClient:
                 scales with the targets and the time budget); the service gets most of it as
                 ``deadline_ms``: targets it could not start by then come back TIMED_OUT.
             options: ``seed``, ``tip``, ``timeout_ms``, ``tolerance``, ``weights``, ``mode``,
-                ``rng_seed``, ``max_iterations``, ``max_restarts``: as :meth:`solve`, for every
-                target.
+                ``rng_seed``, ``max_iterations``, ``max_restarts``, ``axes``, ``posture``,
+                ``posture_weight``: as :meth:`solve`, for every target.
 
         Returns:
             One result per target; an invalid target gives a result with its error code.
@@ -424,8 +437,11 @@ class IKClient:
 
     def _solve_body(self, model: str, options: dict[str, Any]) -> dict[str, Any]:
         """The request fields of a batch's options (:func:`ik_client.sharding.batch_fields`)."""
-        seed, fields = sharding.batch_fields(options)
-        return self._seed(model, seed) | fields
+        opts = dict(options)
+        task = [opts.pop(k, None) for k in ("axes", "posture", "posture_weight")]
+        seed, fields = sharding.batch_fields(opts)
+        body = self._seed(model, seed) | fields
+        return body | self._task_fields(model, body, *task)
 
     def register(
         self,
@@ -438,6 +454,7 @@ class IKClient:
         description: str = "",
         replace: bool = False,
         timeout: float | None = None,
+        unlock: Sequence[str] = (),
     ) -> ModelInfo:
         """Register a model from URDF text (every instance registers it; the first reply counts).
 
@@ -449,11 +466,13 @@ class IKClient:
             model: the id (``[a-z0-9_-]{1,64}``).
             urdf: URDF text (meshes are never read).
             tip: default tip frame.
-            lock: joints to lock at neutral.
+            lock: joints to lock at neutral (on a tip's chain or not).
             tips: further tip frames.
             description: one line for listings.
             replace: replace a model registered under this id with other content.
             timeout: [s] (default: the client's timeout plus 30 s for the service's build).
+            unlock: joints off the tips' root-to-tip chains to keep movable (by default only the
+                chains' joints move; every other joint is locked at neutral).
 
         Raises:
             ModelExistsError: the id is taken by other content (or a preset) and ``replace`` is
@@ -464,6 +483,8 @@ class IKClient:
         body: dict[str, Any] = {"urdf": urdf, "tip": tip, "lock": list(lock)}
         if tips:
             body["tips"] = list(tips)
+        if unlock:
+            body["unlock"] = list(unlock)
         if description:
             body["description"] = description
         if replace:

@@ -5,7 +5,10 @@ model) over zenoh and logs, per reference: the position and rotation error, the 
 and velocities, the state (a text line at each change), the delivery latency (receive time minus
 the reference's ``stamp_ns``, both wall clocks) and the gaps in ``seq`` (references this process
 never received). Timelines: ``seq`` (the session's tick) and ``time`` (the reference's stamp).
-With ``--urdf FILE`` the robot is drawn too, moved by the references (joints matched by name).
+The robot is drawn too, moved by the references (joints matched by name): from ``--urdf FILE``
+(a URDF or xacro file; ``package://`` meshes from ``--package-dir``, the file's folders and
+``ROS_PACKAGE_PATH``), else, for a preset, from the example-robot-data installed here (the
+model's info names its file).
 
 ::
 
@@ -36,8 +39,13 @@ from typing import Any
 import msgpack
 import numpy as np
 import zenoh
-from ik_contract import keys
-from ik_contract.zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, options_from_args
+from ik_contract import VERSION, keys
+from ik_contract.zconfig import (
+    DEFAULT_ENDPOINT,
+    add_zenoh_arguments,
+    options_from_args,
+    viewer_problem,
+)
 
 DEFAULT_VIEWER = "rerun+http://127.0.0.1:9876/proxy"
 FLUSH_S = 0.1
@@ -74,7 +82,19 @@ def add_trace_parser(subparsers: Any, *, zenoh_options: bool = True) -> argparse
         metavar="URL",
         help=f"stream to a running viewer (default {DEFAULT_VIEWER}; the default sink)",
     )
-    p.add_argument("--urdf", type=Path, metavar="FILE", help="draw this robot, moved by the refs")
+    p.add_argument(
+        "--urdf",
+        type=Path,
+        metavar="FILE",
+        help="draw this URDF or xacro file, moved by the refs (default: a preset's own file)",
+    )
+    p.add_argument(
+        "--package-dir",
+        action="append",
+        default=[],
+        metavar="DIR",
+        help="where package://PKG mesh names of --urdf resolve (repeatable)",
+    )
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--max-refs", type=int, default=None, help="stop after this many references")
     p.add_argument(
@@ -138,6 +158,42 @@ def package_path_for(urdf: Path) -> list[str]:
     return found
 
 
+def resolved_urdf(path: Path, package_dirs: list[str]) -> Path:
+    """A URDF file with absolute mesh names (a xacro expanded), written beside the temp files.
+
+    Raises:
+        ValueError: the file cannot be read or expanded (:mod:`ik_contract.robotfile`).
+    """
+    import tempfile
+
+    from ik_contract.robotfile import read_description
+
+    text = read_description(path, package_dirs=package_dirs, max_bytes=64_000_000)
+    out = Path(tempfile.mkdtemp(prefix="ik-trace-")) / f"{path.name.split('.')[0]}.urdf"
+    out.write_text(text, encoding="utf-8")
+    return out
+
+
+def preset_urdf(z: zenoh.Session, model: str) -> Path | None:
+    """The URDF file of a preset model, from its info's ``source`` and example-robot-data here.
+
+    None (no robot drawn, the plots only) when the model is not a preset, the service does not
+    answer within 3 s, or example-robot-data is not installed.
+    """
+    from ik_contract.robotfile import shipped_file
+
+    request = msgpack.packb({"v": VERSION})
+    for reply in z.get(keys.svc(model, "info"), payload=request, timeout=3.0):
+        if reply.ok is None:
+            continue
+        try:
+            info = msgpack.unpackb(reply.ok.payload.to_bytes(), raw=False)
+        except Exception:
+            return None
+        return shipped_file(str(info.get("source", ""))) if isinstance(info, dict) else None
+    return None
+
+
 def _num(x: Any) -> float:
     return float(x) if isinstance(x, int | float) and not isinstance(x, bool) else math.nan
 
@@ -190,8 +246,9 @@ class _SessionLog:
                 f"{root}/{entity}", indexes=idx, columns=rr.Scalars.columns(scalars=values)
             )
 
-        scalars("error/position", np.array([_num(m.get("pos_err")) for _, m in batch]))
-        scalars("error/rotation", np.array([_num(m.get("rot_err")) for _, m in batch]))
+        pos_mm = 1e3 * np.array([_num(m.get("pos_err")) for _, m in batch])
+        scalars("error/position", pos_mm)  # [mm], as the service's own trace
+        scalars("error/rotation", np.degrees([_num(m.get("rot_err")) for _, m in batch]))
         scalars("latency", (recv - stamp) / 1e9)
         n = len(self.names)
         q = np.array([(list(m["position"]) + [math.nan] * n)[:n] for _, m in batch], dtype=float)
@@ -249,9 +306,9 @@ def _blueprint(sessions: dict[str, _SessionLog]) -> Any:
         tabs.append(
             rrb.Vertical(
                 rrb.Horizontal(
-                    rrb.TimeSeriesView(name="position error [m]", origin=f"{root}/error/position"),
+                    rrb.TimeSeriesView(name="position error [mm]", origin=f"{root}/error/position"),
                     rrb.TimeSeriesView(
-                        name="rotation error [rad]", origin=f"{root}/error/rotation"
+                        name="rotation error [deg]", origin=f"{root}/error/rotation"
                     ),
                     rrb.TimeSeriesView(name="delivery latency [s]", origin=f"{root}/latency"),
                 ),
@@ -283,16 +340,27 @@ def run_trace(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    viewer = args.viewer or DEFAULT_VIEWER
+    if args.save is None:
+        problem = viewer_problem(viewer)
+        if problem is not None:  # the SDK would retry for many seconds, then fail at exit
+            print(f"ik trace: {problem}, or write a file with --save FILE", file=sys.stderr)
+            return 3
     rec = rr.RecordingStream("ik-trace", recording_id=f"ik-trace-{args.model}-{time.time_ns()}")
     if args.save is not None:
         args.save.parent.mkdir(parents=True, exist_ok=True)
         rec.set_sinks(rr.FileSink(args.save))
     else:
-        rec.set_sinks(rr.GrpcSink(args.viewer or DEFAULT_VIEWER))
+        rec.set_sinks(rr.GrpcSink(viewer))
     if args.urdf is not None:
         extra = package_path_for(args.urdf)
         current = [p for p in os.environ.get("ROS_PACKAGE_PATH", "").split(os.pathsep) if p]
         os.environ["ROS_PACKAGE_PATH"] = os.pathsep.join(extra + current)
+        try:
+            args.urdf = resolved_urdf(args.urdf, args.package_dir)
+        except ValueError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
     key = keys.stream(args.model, args.session, "ref")
     collector = _Collector()
     stop = threading.Event()
@@ -302,6 +370,9 @@ def run_trace(args: argparse.Namespace) -> int:
     closed: set[str] = set()
     start = time.monotonic()
     with zenoh.open(zconf) as z:
+        if args.urdf is None:
+            preset = preset_urdf(z, args.model)
+            args.urdf = None if preset is None else resolved_urdf(preset, [])
         sub = z.declare_subscriber(key, collector)
         print(f"tracing {key}", flush=True)
         while not stop.is_set():
@@ -333,8 +404,13 @@ def run_trace(args: argparse.Namespace) -> int:
                 if closed >= set(sessions) or silent:
                     break
         sub.undeclare()
-    rec.flush()
-    rec.disconnect()
+    try:
+        rec.flush(timeout_sec=2.0)
+    except RuntimeError as exc:  # a viewer that went away while tracing
+        print(f"ik trace: not every reference reached the sink: {exc}", file=sys.stderr)
+        rr.unregister_shutdown()  # and do not wait for it again at exit
+    else:
+        rec.disconnect()
     summary = {
         "refs": sum(s.count for s in sessions.values()),
         "sessions": sorted(sessions),

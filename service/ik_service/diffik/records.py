@@ -20,6 +20,7 @@ import numpy as np
 class State(enum.Enum):
     """Session states (see :mod:`ik_service.diffik.session`)."""
 
+    WAITING_FOR_STATE = "waiting_for_state"
     IDLE = "idle"
     TRACKING = "tracking"
     HALTING = "halting"
@@ -38,6 +39,7 @@ class TargetCommand(NamedTuple):
             or None.
         position: the position as sent [m] (for traces).
         orientation: the quaternion as sent, ``[x, y, z, w]`` (for traces).
+        others: targets of the session's further tips (``diffik.tasks``), possibly none.
     """
 
     seq: int
@@ -46,6 +48,15 @@ class TargetCommand(NamedTuple):
     twist: np.ndarray | None
     position: list[float]
     orientation: list[float]
+    others: tuple[TipTarget, ...] = ()
+
+
+class TipTarget(NamedTuple):
+    """The target of one further tip of a session: rotation (3, 3), position (3,) [m], world."""
+
+    tip: str
+    R: np.ndarray
+    p: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -134,6 +145,10 @@ class StatusReport(NamedTuple):
     lateness_s: float
     max_lateness_s: float
     last_error: str
+    min_distance: float | None = None
+    """With collision avoidance: the closest active pair's distance at the latest reference [m]."""
+    min_distance_pair: tuple[str, ...] = ()
+    """That pair's geometry names."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -196,6 +211,8 @@ class TickRecord(NamedTuple):
     cond: Any
     target: Target | None
     achieved: Any
+    min_distance: float | None = None
+    """With collision avoidance: the closest pair's distance at the reference [m]."""
 
 
 @dataclasses.dataclass

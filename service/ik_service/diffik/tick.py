@@ -29,15 +29,19 @@ error obeys ``de/dt = -K e`` to first order: it decays at the time constants ``t
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import NamedTuple, TypeAlias
 
 import numpy as np
 import pinocchio as pin
 
 from ik_service.diffik import _kernels
+from ik_service.diffik.collisions import CollisionGuard
 from ik_service.diffik.limits import acceleration_limits, input_bounds, velocity_limits
 from ik_service.diffik.params import SessionParams
-from ik_service.errors import InvalidTarget
+from ik_service.diffik.records import TipTarget
+from ik_service.diffik.tasks import SessionTasks, TaskStepper
+from ik_service.errors import InvalidOptions, InvalidTarget
 from ik_service.models.robot import RobotModel
 from ik_service.numerics.lie import quaternion
 
@@ -73,6 +77,8 @@ FAULTS = {
     1: "non_finite_reference",
     2: "reference_out_of_limits",
     3: "reference_over_velocity_limit",
+    4: "collision_margin",
+    5: "collision_halt",
 }
 """Why a computed reference was withheld (:attr:`StepInfo.fault`)."""
 
@@ -171,7 +177,38 @@ class DiffIK:
             robot, self.tip
         )
         self.params = params
+        self.collisions: CollisionGuard | None = None
+        """Collision constraints of the reference (``diffik/collisions.py``), or None."""
+        self._collision_halt = False
         self.set_params(params)
+        self._tasks: TaskStepper | None = None
+
+    def set_tasks(self, tasks: SessionTasks | None) -> None:
+        """Steer further tips and/or keep a posture (:mod:`.tasks`); None: the plain tick.
+
+        Raises:
+            FrameNotFound: an unknown tip. InvalidOptions: a tip given twice.
+            InvalidSeed: a posture of the wrong size or outside the limits.
+        """
+        self._tasks = None if tasks is None else TaskStepper(self, tasks)
+
+    def set_tip_targets(self, targets: Sequence[TipTarget]) -> None:
+        """Targets of further tips (see :meth:`set_tasks`); each must be one this core steers.
+
+        Raises:
+            InvalidOptions: a tip this core does not steer.
+        """
+        if not targets:
+            return
+        if self._tasks is None:
+            raise InvalidOptions(f"this session steers only its tip '{self.tip}'")
+        for t in targets:
+            self._tasks.set_target(t.tip, t.R, t.p)
+
+    @property
+    def tasks(self) -> TaskStepper | None:
+        """The stacked-task step in use, or None (the plain tick)."""
+        return self._tasks
 
     # -- parameters ------------------------------------------------------------------------------
 
@@ -262,7 +299,10 @@ class DiffIK:
             R_d = np.ascontiguousarray(pin.exp3(advance * twist[3:]) @ R_d)
         np.copyto(self._q_prev, self.q)
         np.copyto(self._dq_prev, self.dq)
-        scale, clamped, accel = self._step(R_d, p_d, twist, dt)
+        if self._tasks is None:
+            scale, clamped, accel = self._step(R_d, p_d, twist, dt)
+        else:
+            scale, clamped, accel = self._tasks.step(self, R_d, p_d, twist, dt)
         fault = self._check()
         return StepInfo(self._R, self._p, self._e, self._J, scale, clamped, accel, fault)
 
@@ -279,6 +319,8 @@ class DiffIK:
                 V += twist
             dq, clamped = self._qp(J, V, dt)
             self.dq[:] = dq
+            if self.collisions is not None:  # the DLS fallback of a failed QP has no rows
+                self._collision_scale(self.q)
             _kernels.integrate(self.q, self.dq, dt, self.lo, self.hi, self._wrap)
             return 1.0, clamped, 0
         has_twist = twist is not None
@@ -304,13 +346,29 @@ class DiffIK:
             p,
             self.dq,
         )
+        if self.collisions is not None and self._collision_scale(self._q_prev) < 1.0:
+            np.copyto(self.q, self._q_prev)  # the step again, scaled for the dampers
+            _kernels.integrate(self.q, self.dq, dt, self.lo, self.hi, self._wrap)
         return scale, clamped, accel
+
+    def _collision_scale(self, q: np.ndarray) -> float:
+        """Scale :attr:`dq` (at ``q``) so that every collision damper holds; the scale."""
+        assert self.collisions is not None
+        s, halt = self.collisions.scale_in_place(q, self.dq)
+        self._collision_halt = halt and not self.use_qp
+        return s
 
     def _check(self) -> int:
         """Undo the last step if its reference is not publishable; its fault code (0: fine)."""
         fault = int(
             _kernels.reference_fault(self.q, self.dq, self._hard_lo, self._hard_hi, self._vmax_hw)
         )
+        if not fault and self.collisions is not None:
+            if not self.collisions.clear(self.q):
+                fault = 4
+            elif self._collision_halt:
+                fault = 5
+            self._collision_halt = False
         if fault:
             np.copyto(self.q, self._q_prev)
             np.copyto(self.dq, self._dq_prev)
@@ -334,8 +392,21 @@ class DiffIK:
             return True
         dq *= 1.0 - dt / t_stop
         _kernels.clamp_to_position_rates(dq, self.q, self.lo, self.hi, self.amax, dt)
+        if self.collisions is not None:
+            return self._halt_clear(dt)
         _kernels.integrate(self.q, dq, dt, self.lo, self.hi, self._wrap)
         return False
+
+    def _halt_clear(self, dt: float) -> bool:
+        """A halt step that keeps the collision dampers (it may brake harder than ``amax``)."""
+        assert self.collisions is not None
+        np.copyto(self._q_prev, self.q)
+        self._collision_scale(self.q)
+        _kernels.integrate(self.q, self.dq, dt, self.lo, self.hi, self._wrap)
+        if not self.collisions.clear(self.q):
+            np.copyto(self.q, self._q_prev)
+            self.dq[:] = 0.0
+        return not self.dq.any()
 
     def hold(self) -> None:
         """Hold the reference (zero velocity)."""
@@ -372,18 +443,37 @@ class DiffIK:
     # -- internals -------------------------------------------------------------------------------
 
     def _qp(self, J: np.ndarray, V: np.ndarray, dt: float) -> tuple[np.ndarray, int]:
-        import daqp  # imported lazily: only QP sessions pay for it
-
         P, c, lb, ub = self._qp_buf
         _kernels.qp_problem(
             J, V, self.rho, self.vmax, self.amax, self.lo, self.hi, self.q, self.dq, dt,
             P, c, lb, ub,
         )  # fmt: skip
-        dq, _, flag, _ = daqp.solve(P, c, self._qp_A, ub, lb)
+        return self._solve_qp(P, c, lb, ub, J, V, dt)
+
+    def _solve_qp(
+        self,
+        P: np.ndarray,
+        c: np.ndarray,
+        lb: np.ndarray,
+        ub: np.ndarray,
+        J: np.ndarray,
+        V: np.ndarray,
+        dt: float,
+    ) -> tuple[np.ndarray, int]:
+        """Solve the QP; if the solver fails, the DLS step of ``J``, ``V`` within the limits."""
+        import daqp  # imported lazily: only QP sessions pay for it
+
+        if self.collisions is not None:
+            dq, _, flag, _ = daqp.solve(
+                P, c, *self.collisions.qp_bounds(self.q, self._qp_A, lb, ub)
+            )
+        else:
+            dq, _, flag, _ = daqp.solve(P, c, self._qp_A, ub, lb)
         active = _kernels.clip_active(dq, lb, ub) if flag >= 1 else -1
         if active < 0:
             self._qp_failures += 1
-            dq = J.T @ np.linalg.solve(J @ J.T + max(self.rho, 1e-9) * self._eye6, V)
+            eye = self._eye6 if J.shape[0] == 6 else np.eye(J.shape[0])
+            dq = J.T @ np.linalg.solve(J @ J.T + max(self.rho, 1e-9) * eye, V)
             ratio = float(np.max(np.abs(dq) * self.inv_vmax))
             if ratio > 1.0:
                 dq /= ratio

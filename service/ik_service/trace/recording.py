@@ -6,7 +6,10 @@ tracer's logger thread only: a recording is not shared between threads.
 
 from __future__ import annotations
 
+import logging
 import os
+import subprocess
+import time
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +17,49 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from ik_service.trace.viewer import ViewerProcess
+
+log = logging.getLogger(__name__)
+
+
+MIN_COMPACT_S = 5.0
+"""A file is compacted at close only with at least this much of the close's time left [s]
+(per-session files at their session's end; not the run file at a SIGTERM)."""
+
+
+def rerun_cli() -> Path:
+    """The ``rerun`` command-line binary that rerun-sdk ships (package ``rerun_cli``)."""
+    import rerun_cli
+
+    return Path(rerun_cli.__file__).parent / "rerun"
+
+
+def compact(path: Path, timeout_s: float = 30.0) -> bool:
+    """Rewrite an ``.rrd`` file with its chunks compacted (``rerun rrd optimize``); True if done.
+
+    Each flush of the logger thread sends one chunk per entity; compaction merges a session's
+    small chunks into few large ones (the same data, loaded faster). The optimized file is
+    written next to the original and renamed over it, so a reader sees one or the other. On a
+    failure or after ``timeout_s`` [s] the original stays, with a warning.
+    """
+    tmp = path.with_name(path.name + ".compacting")
+    cmd = [str(rerun_cli()), "rrd", "optimize", str(path), "-o", str(tmp)]
+    try:
+        subprocess.run(cmd, check=True, capture_output=True, timeout=max(timeout_s, 0.1))
+        os.replace(tmp, path)
+        return True
+    except (OSError, subprocess.SubprocessError) as exc:
+        log.warning("tracing: %s left as written (not compacted): %s", path, exc)
+        tmp.unlink(missing_ok=True)
+        return False
+
+
+def skip_exit_flush() -> None:
+    """Do not let the SDK wait for its sinks again when the process exits.
+
+    For a shutdown that gave up waiting on a sink (:meth:`Tracer.close` with a deadline): the
+    SDK's own exit handler would wait for the same unreachable viewer.
+    """
+    rr.unregister_shutdown()
 
 
 def ensure_package_path(share_dir: Path) -> None:
@@ -80,12 +126,24 @@ class Recording:
     def close(self, timeout_s: float = 10.0) -> None:
         """Flush everything to the sinks (waiting at most ``timeout_s`` [s]) and disconnect.
 
-        The file gets its footer; a served viewer is stopped.
+        The file gets its footer and is compacted (:func:`compact`, with what is left of
+        ``timeout_s``); a served viewer is stopped. A sink that cannot take the data (a viewer
+        that went away) is reported as a warning, not raised.
         """
+        deadline = time.monotonic() + timeout_s
         try:
             self.rec.flush(timeout_sec=timeout_s)
+        except RuntimeError as exc:  # the SDK's way of saying a sink did not take everything
+            log.warning("tracing: %s: not everything reached its sinks: %s", self.file, exc)
         finally:
             self.rec.disconnect()
             if self.viewer is not None:
                 self.viewer.stop()
                 self.viewer = None
+        left = deadline - time.monotonic()
+        if self.file is not None and self.file.exists():
+            if left >= MIN_COMPACT_S:
+                compact(self.file, left)
+            else:  # a shutdown with a deadline: no time to compact, and no half-written copy
+                log.info("tracing: %s left as written (compact it with `rerun rrd optimize "
+                         "FILE -o OUT`)", self.file)  # fmt: skip

@@ -29,8 +29,10 @@ from ik_contract.zconfig import (
 )
 
 from ik_service.errors import IKError
+from ik_service.wire import oplog
 from ik_service.wire.config import ServiceConfig, load_toml
 from ik_service.wire.logs import setup_logging
+from ik_service.wire.model_files import add_model_arguments, model_file_from_args
 
 
 def version_line() -> str:
@@ -133,6 +135,7 @@ def parser() -> argparse.ArgumentParser:
         "--connect tcp/127.0.0.1:7447 --listen tcp/127.0.0.1:<free port>",
     )
     p.add_argument("--log-level", choices=("debug", "info", "warning", "error"))
+    add_model_arguments(p)
     try:
         from ik_service.trace import add_trace_arguments
     except ImportError:  # tracing is optional
@@ -185,6 +188,11 @@ def build(args: argparse.Namespace) -> tuple[ServiceConfig, Any]:
         value = getattr(args, flag)
         if value is not None:
             setattr(cfg.sessions, name, value)
+    model = model_file_from_args(args)
+    if model is not None:
+        cfg.model_files = [m for m in cfg.model_files if m.id != model.id] + [model]
+    if args.measured_tolerance is not None:
+        cfg.limits.measured_tolerance = args.measured_tolerance
     cfg.validate()
     client = (args.mode or cfg.zenoh.get("mode")) == "client"
     zopts = options_from_args(
@@ -204,6 +212,7 @@ def attach_tracer(args: argparse.Namespace, service: Any) -> Any:
     tracer = tracer_from_args(args, service.registry.get)
     if tracer is None:
         return None
+    tracer.scene_of = lambda model: service.scenes.get(model).to_wire()
     service.attach(
         Hooks(
             solve=lambda ev: tracer.log_solve(ev.model, None, ev.to_result(), ev.target_pose()),
@@ -212,6 +221,11 @@ def attach_tracer(args: argparse.Namespace, service: Any) -> Any:
         )
     )
     return tracer
+
+
+TRACE_CLOSE_S = 1.0
+"""At shutdown the trace sinks get this long [s] to take what is pending (a viewer that went
+away is not waited for: SIGTERM stops the service within 2 s)."""
 
 
 def ros2_config(args: argparse.Namespace, cfg: ServiceConfig) -> Any:
@@ -289,6 +303,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
     t0 = time.monotonic()
+    oplog.log_endpoints(zconf)
+    oplog.compile_kernels_if_cold()
     try:
         service = IKService(cfg, zconf)
     except IKError as exc:
@@ -305,7 +321,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             adapter.close()
         service.close()
         if tracer is not None:
-            tracer.close()
+            tracer.close(timeout_s=TRACE_CLOSE_S)
         return 1
     log.info("ready", extra={"startup_s": round(time.monotonic() - t0, 3)})
     try:
@@ -316,7 +332,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             adapter.close()
         service.close()
         if tracer is not None:
-            tracer.close()
+            tracer.close(timeout_s=TRACE_CLOSE_S)
     return 0
 
 

@@ -28,6 +28,7 @@ import queue
 import secrets
 import sys
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -37,13 +38,16 @@ from ik_contract import keys
 from ik_contract.codes import Code
 
 from ik_service import errors
+from ik_service.collision import CollisionChecker
 from ik_service.diffik import Scheduler, Session, SessionParams
+from ik_service.diffik.collisions import CollisionGuard
 from ik_service.diffik.records import TickRecord
 from ik_service.diffik.tick import warmup
 from ik_service.models.registry import Registry
 from ik_service.solver.types import pose_to_lists
 from ik_service.wire import codec
 from ik_service.wire.config import Limits, SessionsConfig
+from ik_service.wire.oplog import sessions_log
 
 log = logging.getLogger(__name__)
 
@@ -52,7 +56,7 @@ ENCODING = zenoh.Encoding(codec.ENCODING)
 OPEN_PARAM_FIELDS = (
     "tip", "rate_hz", "tau", "damping", "velocity_scale", "limit_margin", "stale_timeout",
     "halt_time", "max_acceleration", "idle_timeout", "liveliness_grace", "solver",
-    "exact_jacobian",
+    "exact_jacobian", "avoid_collisions", "collision_margin",
 )  # fmt: skip
 """Top-level fields of an open request that are session parameters (see ``SessionParams``)."""
 
@@ -117,6 +121,8 @@ class SessionManager:
         self.row_factory: RowFactory | None = None
         self.on_session_closed: Callable[[str], None] | None = None
         self.tick_hook: TickHook | None = None
+        self.checkers: Callable[[str], CollisionChecker] | None = None
+        """``checkers(model)``: a new collision checker of the model and its scene."""
         self.ros2: Any = None  # ik_service.ros2.streams.Streams when the ROS 2 adapter runs
         self.zsession: zenoh.Session | None = None
         self._schedulers: list[Scheduler] = []
@@ -217,6 +223,7 @@ class SessionManager:
         if "initial" in req:
             joints = req["initial"]
             initial = robot.values_from_named(joints["name"], joints["position"], "initial")
+        tasks = codec.session_tasks(robot, req)
         if "ros2" in req and self.ros2 is None:
             raise errors.InvalidOptions("'ros2' streams need the service started with --ros2")
         with self._lock:
@@ -230,6 +237,8 @@ class SessionManager:
         entities: list[Any] = []
         try:
             live = self._declare(z, model, sid, token, skeys, robot, params, initial, entities)
+            if tasks is not None:  # before the first tick
+                live.session.core.set_tasks(tasks)
             if "ros2" in req:  # the adapter's streams ride on this session's state/ref keys
                 entities += self.ros2.attach(token, skeys, robot, params.rate_hz, req["ros2"])
         except BaseException:
@@ -237,15 +246,19 @@ class SessionManager:
                 _undeclare_quietly(e)
             raise
         sess = live.session
-        position, orientation = pose_to_lists(sess.core.pose())
+        if params.avoid_collisions:
+            try:
+                sess.core.collisions = self._collision_guard(model, params, sess.core.q)
+            except BaseException:
+                for e in entities:
+                    _undeclare_quietly(e)
+                raise
         reply = {  # read before the first tick: the tick thread owns the reference from then on
             "session": sid,
             "token": token,
             "model": model,
             "keys": skeys,
             "params": sess.params.to_dict(),
-            "joints": {"name": robot.joint_names, "position": sess.core.q.tolist()},
-            "pose": {"position": position, "orientation": orientation},
             "limits": {
                 "lower": codec.finite_or_none(sess.core.lo),
                 "upper": codec.finite_or_none(sess.core.hi),
@@ -254,9 +267,18 @@ class SessionManager:
             },
             "state": sess.state.value,
         }
+        if initial is not None:  # else no reference exists until the robot's measured joints
+            position, orientation = pose_to_lists(sess.core.pose())
+            reply["joints"] = {"name": robot.joint_names, "position": sess.core.q.tolist()}
+            reply["pose"] = {"position": position, "orientation": orientation}
         with self._lock:
             self._live[sid] = live
         self._schedulers[next(self._rr)].add(sess)
+        p = sess.params
+        sessions_log.info(f"session {sid} opened on {model} ({sess.state.value})", extra={
+            "session": sid, "model": model, "tip": p.tip, "rate_hz": p.rate_hz,
+            "solver": p.solver, "state": sess.state.value, "initial": initial is not None,
+        })  # fmt: skip
         return reply
 
     def _declare(
@@ -295,6 +317,10 @@ class SessionManager:
         def on_target(sample: zenoh.Sample) -> None:
             try:
                 cmd = codec.target_command(codec.stream(sample.payload.to_bytes(), "target", token))
+                if cmd.others:  # the further tips' targets, bounded like the tip's own
+                    if sess.core.tasks is None:
+                        raise errors.InvalidTarget("this session steers no further tips")
+                    sess.core.tasks.check(cmd.others)
             except (codec.Rejected, errors.IKError) as exc:
                 sess.reject(str(exc))
             else:
@@ -322,7 +348,28 @@ class SessionManager:
         sess.request_close("closed_by_client")
         return {"session": sess.sid, "state": "closing"}
 
+    def _collision_guard(self, model: str, params: SessionParams, q: Any) -> CollisionGuard:
+        """The collision guard of a new session (its scene as it is now).
+
+        Raises:
+            InvalidOptions: the service has no scenes.
+            InvalidSeed: the initial joints do not keep the margin (the pair is named).
+        """
+        if self.checkers is None:
+            raise errors.InvalidOptions("avoid_collisions: this service has no collision models")
+        guard = CollisionGuard(self.checkers(model), params.collision_margin)
+        if not guard.clear(q):
+            assert guard.last is not None
+            raise errors.InvalidSeed(
+                f"the initial joints bring {guard.last.describe()}, within the collision margin "
+                f"{params.collision_margin:g} m: start the session from a collision-free pose"
+            )
+        return guard
+
     def _update(self, model: str, req: dict[str, Any]) -> dict[str, Any]:
+        fixed = sorted({"avoid_collisions", "collision_margin"} & set(req.get("params") or {}))
+        if fixed:
+            raise errors.InvalidOptions(f"{fixed} can only be set when the session opens")
         sess = self._find(model, req["session"], req)
         params = sess.update(req.get("params") or {})
         action = req.get("action")
@@ -356,6 +403,14 @@ class SessionManager:
         with self._lock:
             self._live.pop(live.session.sid, None)
         self._reaper_q.put(live)
+        s, c = live.session, live.session.count
+        duration = (time.monotonic_ns() - s.opened_ns) / 1e9
+        sessions_log.info(f"session {s.sid} closed ({s.reason}) after {duration:.1f} s", extra={
+            "session": s.sid, "model": live.model, "reason": s.reason,
+            "duration_s": round(duration, 3), "ticks": c.ticks, "overruns": c.overruns,
+            "targets": c.targets, "states": c.states, "rejected": c.rejected, "halts": c.halts,
+            "faults": c.faults, "max_lateness_ms": round(c.max_lateness_ns / 1e6, 3),
+        })  # fmt: skip
 
     def _reap(self) -> None:
         grace = threading.Event()
