@@ -36,6 +36,7 @@ from typing import Any
 from ik_contract.zconfig import DEFAULT_ENDPOINT, add_zenoh_arguments, options_from_args
 
 from ik_client import __version__, bench_cli, cliutil, solve_cli
+from ik_client.batch_cli import add_batch_parser, cmd_batch
 from ik_client.client import IKClient
 from ik_client.cliutil import Parser, UsageError, common, print_json, table
 from ik_client.errors import IKClientError
@@ -183,6 +184,9 @@ def parser() -> argparse.ArgumentParser:
     add_zenoh_arguments(s, repeat=True)
     s.set_defaults(func=cmd_stream)
     add_trace_parser(sub)
+    s = add_batch_parser(sub)
+    add_zenoh_arguments(s, repeat=True)
+    s.set_defaults(func=cmd_batch)
     return p
 
 
