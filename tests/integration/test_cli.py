@@ -225,6 +225,9 @@ def test_ctrl_c_ends_quietly_with_130(service: Service) -> None:
          "--duration", "60"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
         env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        # A shell without job control starts background jobs with SIGINT ignored, and Python then
+        # installs no handler: give the child the default disposition, as a terminal user has.
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )  # fmt: skip
     try:
         assert proc.stdout is not None

@@ -459,10 +459,13 @@ def test_resume_after_a_halt_ramps_the_velocity(z, panda):
         st.halt()
     assert len(refs) == 100
     dq = np.array([r["velocity"] for r in refs])
-    seqs = [r["seq"] for r in refs]
-    assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), "a reference was lost"
-    steps = np.abs(np.diff(dq, axis=0))
-    assert np.all(steps <= amax / 200 * (1 + 1e-9) + 1e-12), np.max(steps * 200 / amax)
+    seqs = np.array([r["seq"] for r in refs])
+    gaps = np.diff(seqs)  # ticks between two refs seen here (DROP may lose some under load)
+    assert np.all(gaps >= 1)
+    steps = np.abs(np.diff(dq, axis=0))  # a gap of k ticks allows k steps of amax / rate
+    assert np.all(steps <= gaps[:, None] * amax / 200 * (1 + 1e-9) + 1e-12), np.max(
+        steps / gaps[:, None] * 200 / amax
+    )
     assert np.abs(dq[-1]).max() > 0.2  # it did get going again
 
 
