@@ -322,6 +322,7 @@ def main() -> int:
     result["load_avg_end"] = os.getloadavg()
     print(json.dumps({k: v for k, v in result.items()}, default=str))
     if args.json_out:
+        Path(args.json_out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json_out).write_text(json.dumps(result, indent=2, default=str))
     return 0
 
