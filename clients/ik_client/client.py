@@ -39,7 +39,7 @@ import zenoh
 from ik_contract import keys
 from ik_contract.zconfig import DEFAULT_ENDPOINT, ZenohOptions
 
-from ik_client import transport
+from ik_client import sharding, transport
 from ik_client.diagnose import alive_services, connect_error, no_reply_error
 from ik_client.errors import (
     CODES,
@@ -117,6 +117,8 @@ class IKClient(TaskSolves):
         self._queriers: transport.Queriers | None = None
         self._info: dict[str, ModelInfo] = {}
         self._token: Any = None
+        self.last_shares: dict[str, int] = {}
+        """Targets per instance zid of the last spread batch (:meth:`solve_stream`)."""
 
     # -- life cycle ------------------------------------------------------------------------------
 
@@ -358,47 +360,88 @@ class IKClient(TaskSolves):
         model: str,
         targets: Iterable[Any],
         *,
-        seed: Any = None,
-        tip: str | None = None,
-        timeout_ms: float | None = None,
-        tolerance: Any = None,
-        weights: Any = None,
-        mode: str | None = None,
-        rng_seed: int | None = None,
-        max_iterations: int | None = None,
-        max_restarts: int | None = None,
+        spread: bool | None = None,
+        chunk: int = sharding.CHUNK,
+        in_flight: int | None = None,
         timeout: float | None = None,
-        axes: dict[str, Any] | None = None,
-        posture: Any = None,
-        posture_weight: float | None = None,
+        **options: Any,
     ) -> list[SolveResult]:
-        """Solve many targets in one request; results in the order of ``targets``.
+        """Solve many targets; results in the order of ``targets``.
 
         Args:
             model: model id.
             targets: each a :class:`Pose`, ``(position, orientation)`` or a wire pose map.
-            seed, tip, timeout_ms, tolerance, weights, mode, rng_seed, max_iterations,
-                max_restarts, axes, posture, posture_weight: as :meth:`solve`, applied to every
-                target.
-            timeout: transport timeout [s] (default scales with the batch and the time budget);
-                the service is told to give up at most of it (``deadline_ms``): targets it could
-                not start by then come back TIMED_OUT without a solution.
+            spread: cut the batch into chunks spread over every live instance (as
+                :meth:`solve_stream`, with ``chunk`` and ``in_flight``); None: when it is more
+                than one chunk. Otherwise one request on the shared key (zenoh picks the
+                instance). :attr:`last_shares` then holds each instance's share.
+            timeout: transport timeout [s] of the request (of each chunk when spread; default
+                scales with the targets and the time budget); the service gets most of it as
+                ``deadline_ms``: targets it could not start by then come back TIMED_OUT.
+            options: ``seed``, ``tip``, ``timeout_ms``, ``tolerance``, ``weights``, ``mode``,
+                ``rng_seed``, ``max_iterations``, ``max_restarts``, ``axes``, ``posture``,
+                ``posture_weight``: as :meth:`solve`, for every target.
 
         Returns:
             One result per target; an invalid target gives a result with its error code.
         """
         wire = [as_pose(t) for t in targets]
-        body = self._seed(model, seed) | solve_options(
-            tolerance, weights, tip=tip, timeout_ms=timeout_ms, mode=mode, rng_seed=rng_seed,
-            max_iterations=max_iterations, max_restarts=max_restarts,
-        )  # fmt: skip
-        body |= self._task_fields(model, body, axes, posture, posture_weight)
+        if spread or (spread is None and len(wire) > chunk):
+            return list(self.solve_stream(model, wire, chunk=chunk, in_flight=in_flight,
+                                          window=len(wire) // chunk + 1, timeout=timeout,
+                                          **options))  # fmt: skip
+        body = self._solve_body(model, options)
         body["targets"] = wire
         if timeout is None:
-            timeout = self.timeout + len(wire) * (timeout_ms or 5.0) / 1000.0
-        body["deadline_ms"] = _deadline_ms(timeout, timeout_ms)
+            timeout = self.timeout + len(wire) * (options.get("timeout_ms") or 5.0) / 1000.0
+        body["deadline_ms"] = _deadline_ms(timeout, options.get("timeout_ms"))
         r = self.request(keys.svc(model, "solve"), body, timeout)
         return [SolveResult.from_wire(x) for x in r["results"]]
+
+    def solve_stream(
+        self,
+        model: str,
+        targets: Iterable[Any],
+        *,
+        chunk: int = sharding.CHUNK,
+        in_flight: int | None = None,
+        window: int | None = None,
+        timeout: float | None = None,
+        **options: Any,
+    ) -> sharding.Shards:
+        """Solve an iterable of targets of any length across every live instance, lazily.
+
+        Chunks of ``chunk`` targets, each one request to one instance's own key, pulled by
+        ``in_flight`` slots per instance (default: twice its workers plus two); at most ``window``
+        chunks held (default: four times the slots), so memory stays bounded
+        (:mod:`ik_client.sharding`). ``timeout`` [s] is
+        per chunk (an instance silent that long takes no more); ``options`` as
+        :meth:`solve_batch`.
+
+        Returns:
+            An iterable of :class:`SolveResult` in the order of ``targets``, with ``shares``
+            (targets per instance zid), ``count`` and ``solved`` as it goes.
+        """
+        body = self._solve_body(model, options)
+        if timeout is None:
+            timeout = self.timeout + chunk * (options.get("timeout_ms") or 5.0) / 1000.0
+        body["deadline_ms"] = _deadline_ms(timeout, options.get("timeout_ms"))
+        shards = sharding.Shards(
+            self._z(), model, targets, body,
+            lambda b: transport.envelope(b, f"{self._prefix}{next(self._ids)}"),
+            chunk=chunk, in_flight=in_flight, window=window, chunk_timeout=timeout,
+            wait_s=self.timeout,
+        )  # fmt: skip
+        self.last_shares = shards.shares
+        return shards
+
+    def _solve_body(self, model: str, options: dict[str, Any]) -> dict[str, Any]:
+        """The request fields of a batch's options (:func:`ik_client.sharding.batch_fields`)."""
+        opts = dict(options)
+        task = [opts.pop(k, None) for k in ("axes", "posture", "posture_weight")]
+        seed, fields = sharding.batch_fields(opts)
+        body = self._seed(model, seed) | fields
+        return body | self._task_fields(model, body, *task)
 
     def register(
         self,

@@ -6,11 +6,15 @@ Keys (:mod:`ik_contract.keys`):
   query with the default target (BEST_MATCHING) reaches exactly one instance when several serve
   the model; ``svc/session/{open,close,update}`` likewise, handled by the session manager
   (:mod:`ik_service.wire.sessions`);
+- ``<prefix>/<model>/svc/{fk,solve}/@<zid>``: the same handlers under this instance's own id
+  (complete too), so a client can address one instance and spread a batch over several
+  (``ik_client.sharding``); the verbatim ``@<zid>`` chunk keeps every wildcard query off them;
 - ``<prefix>/*/svc/**`` (not complete): answers registrations, unregistrations, definitions
   (:mod:`ik_service.wire.registrations`), unknown models and unknown endpoints; silent for the
   keys the per-model queryables serve and for other wildcard queries, so it never doubles an
   answer;
-- ``<prefix>/alive/service/<zid>``: the instance's liveliness token, declared last at start;
+- ``<prefix>/alive/service/<zid>``: the instance's liveliness token, declared last at start (a
+  token carries no data: an info reply names the instance, ``service``, and its ``workers``);
 - the clients' tokens ``<prefix>/alive/client/<zid>`` are watched: when one vanishes, that
   client's waiting work is cancelled.
 
@@ -31,6 +35,7 @@ from typing import Any
 import zenoh
 from ik_contract import keys
 
+from ik_service.diffik.tick import warmup
 from ik_service.errors import IKError, MalformedRequest, ModelNotFound, TooLarge
 from ik_service.models import Registry, RobotModel
 from ik_service.wire import codec, handlers, jobs, queries
@@ -122,8 +127,9 @@ class IKService:
     def start(self) -> None:
         """Start up; the liveliness token comes last, once every model is served.
 
-        The data directory is read, the workers start, and meanwhile the stored models are built
-        and the fast path's solvers warmed; then zenoh opens, the fallback queryable is declared
+        The data directory is read, the workers start (forked warm from the fork server; each
+        takes jobs once ready), and meanwhile the stored models are built and the fast path's
+        solvers warmed; then zenoh opens, the fallback queryable is declared
         (registrations wait on the registrar until the end of the start), the models of the
         instances already running are taken, the models from files (``--urdf``, ``[[models]]``)
         registered, every model's queryables are declared, the
@@ -160,8 +166,9 @@ class IKService:
         })  # fmt: skip
 
     def _prepare(self, stored: list[Any]) -> None:
-        """While the workers start: build the stored models, warm the in-process solvers."""
+        """While the fork server loads: build the stored models, warm the in-process solvers."""
         self.models.load_stored(stored)
+        warmup()  # the session kernels (SessionManager.start would load them later)
         if self.local is not None:
             for robot in list(self.registry):
                 self.local.warm(robot.id)
@@ -201,6 +208,8 @@ class IKService:
         ]
         routes += [(keys.session_query(m, kind), self._on_session, (kind,))
                    for kind in keys.SESSION_QUERIES]  # fmt: skip
+        routes += [(keys.instance_svc(m, "fk", self.zid), self._on_fk, ()),
+                   (keys.instance_svc(m, "solve", self.zid), self.solves.on_solve, ())]  # fmt: skip
         for name, handler, extra in routes:
             key = zenoh.KeyExpr(name)
             self._served.add(name)
@@ -234,7 +243,8 @@ class IKService:
             if described is None:
                 described = self._described[model] = self.registry.get(model).describe()
             rid = request.get("request_id")
-            queries.reply(query, handlers.info_body(described, rid, self.zid), key)
+            body = handlers.info_body(described, rid, self.zid, workers=self.pool.size)
+            queries.reply(query, body, key)
 
     def _on_fk(self, query: zenoh.Query, model: str, key: Any) -> None:
         request = queries.request(query, "fk_request", self.limits.max_payload_bytes)
