@@ -229,7 +229,11 @@ def test_rpy_quaternion_is_pinocchios(roll: float, pitch: float, yaw: float) -> 
     x, y, z, w = quat_from_rpy(roll, pitch, yaw)
     R = pin.Quaternion(w, x, y, z).toRotationMatrix()  # Eigen's constructor order: w x y z
     assert np.allclose(R, pin.rpy.rpyToMatrix(roll, pitch, yaw), atol=1e-12)
-    assert np.allclose(rpy_from_quat((x, y, z, w)), (roll, pitch, yaw), atol=1e-6)
+    back = rpy_from_quat((x, y, z, w))
+    # the same rotation (angles themselves wrap at +-pi: yaw -pi comes back as +pi)
+    assert np.allclose(pin.rpy.rpyToMatrix(*back), R, atol=1e-9)
+    wrapped = np.angle(np.exp(1j * (np.array(back) - (roll, pitch, yaw))))
+    assert np.allclose(wrapped, 0.0, atol=1e-6)
 
 
 def test_quaternion_orders() -> None:
