@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import logging
+import os
 import re
 import signal
 import sys
@@ -336,5 +337,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
+def run() -> None:
+    """The ``ik-service`` entry point: :func:`main`, then exit without finalizing the interpreter.
+
+    By then :func:`main` has closed everything the service holds (sessions, zenoh session,
+    workers, store, traces). Threads of zenoh's native runtime can outlive that and call into
+    Python (dropping a callback); finalizing the interpreter under them aborts the process
+    (SIGABRT, "FATAL: exception not rethrown") instead of exiting with main's code. So the logs
+    and standard streams are flushed and the process exits directly.
+    """
+    code = main()
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()
